@@ -1,26 +1,29 @@
 """The ``sphjax`` command. ``sphjax run`` simulates the paper's swaying tank.
 
-The default is small: glycerine, no-slip walls, ω/ω1 = 1.2, H/dx = 9, 3 periods (about a
-minute on 2 CPU cores).
+The default is small: glycerine, no-slip walls, ω/ω1 = 1.2, H/dx = 9, 3 periods (about two
+minutes on 2 CPU cores). Other subcommands register themselves from ``COMMAND_MODULES``.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import math
 import os
 import sys
-import time
 
 import numpy as np
 
 from . import __version__
-from .config import ConfigError, Start, Viscosity
-from .kernels import Kernel
-from .theory import LIQUIDS, liquid, max_stable_dx, max_stable_reynolds, omega1, reynolds
+from .config import ConfigError, Start
+from .run import SimulationError
+from .sloshing import add_case_arguments
+from .theory import LIQUIDS, max_stable_dx, omega1, reynolds
 
-DEFAULT_PROBES = (0.01, 0.05, 0.5)  # distance from the left wall [m] (paper §VI-B)
+# Subcommands living in their own modules: each has register(subparsers), which adds its
+# parser and sets ``func`` (args -> exit code).
+COMMAND_MODULES: tuple[str, ...] = ()
 
 
 def _parser():
@@ -31,168 +34,78 @@ def _parser():
     t.add_argument("--depth", type=float, default=0.06, help="still depth H [m]")
     t.add_argument("--length", type=float, default=1.0, help="tank length L [m]")
     t.add_argument("--json", action="store_true", help="print a machine-readable summary")
+    t.set_defaults(func=cmd_theory)
     r = sub.add_parser("run", help="simulate the swaying tank of the paper")
-    r.add_argument("--liquid", choices=sorted(LIQUIDS), default="glycerine")
-    r.add_argument("--wall", choices=["free-slip", "no-slip", "no-slip-takeda"], default="no-slip")
-    r.add_argument("--omega-ratio", type=float, default=1.2, help="ω/ω1 (ω1 from the depth)")
-    r.add_argument("--depth", type=float, default=0.06, help="still depth H [m]")
-    r.add_argument("--length", type=float, default=1.0, help="tank length L [m]")
-    r.add_argument("--tank-height", type=float, default=0.3, help="tank height [m]")
-    r.add_argument("--amplitude", type=float, default=0.03, help="sway amplitude A [m]")
-    r.add_argument(
-        "--rows",
-        type=int,
-        default=9,
-        help="particle rows in the depth, H/dx (L/dx must be whole too)",
-    )
-    r.add_argument("--dx", type=float, default=None, help="particle spacing [m] (overrides --rows)")
-    r.add_argument("--periods", type=float, default=3.0, help="duration in excitation periods")
-    r.add_argument(
-        "--start",
-        choices=[m.value for m in Start],
-        default="tank-rest",
-        help="tank-rest: liquid at rest relative to the tank (default); lab-rest: at "
-        "rest in the laboratory (uniform -Aω in the tank frame); ramp: amplitude "
-        "ramped smoothly from 0 over --ramp-periods",
-    )
-    r.add_argument(
-        "--ramp-periods",
-        type=float,
-        default=2.0,
-        help="with --start ramp: ramp duration in excitation periods",
-    )
-    r.add_argument("--kernel", choices=[k.value for k in Kernel], default="gaussian")
-    r.add_argument(
-        "--alpha",
-        type=float,
-        default=None,
-        help="use Monaghan artificial viscosity with this α instead of the liquid's μ",
-    )
-    r.add_argument(
-        "--probes",
-        type=str,
-        default=",".join(map(str, DEFAULT_PROBES)),
-        help="probe distances from the left wall [m], comma-separated",
-    )
+    add_case_arguments(r)
     r.add_argument("--snapshots", type=int, default=6, help="number of state snapshots")
     r.add_argument(
-        "--allow-unstable",
-        action="store_true",
-        help="run even if the resolution cannot be stable for this liquid",
+        "--checkpoint",
+        default=None,
+        help="checkpoint file, written after every snapshot (default: OUTPUT with "
+        "-checkpoint.h5; removed once the result is written)",
     )
-    r.add_argument("--output", default="sphjax-out/run.h5", help="HDF5 result file")
-    r.add_argument("--no-figures", action="store_true")
-    r.add_argument("--json", action="store_true", help="print a machine-readable summary")
+    r.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue an interrupted run from its checkpoint (same options)",
+    )
+    r.set_defaults(func=cmd_run)
+    for name in COMMAND_MODULES:
+        importlib.import_module(f"sphjax.{name}").register(sub)
     return p
 
 
-def _scene_from_args(a):
-    from . import scenes
-
-    liq = liquid(a.liquid)
-    dx = a.dx if a.dx is not None else a.depth / a.rows
-    if dx <= 0 or a.depth <= 0:
-        raise ConfigError("--dx and --depth must be > 0")
-    rows = a.depth / dx
-    if abs(rows - round(rows)) > 1e-6 * rows:
-        raise ConfigError(f"--dx {dx} does not divide the depth {a.depth} m into whole rows")
-    if a.depth >= a.tank_height:
-        raise ConfigError(f"--depth {a.depth} m fills the tank (height {a.tank_height} m)")
-    if a.omega_ratio <= 0 or a.amplitude < 0 or a.periods <= 0:
-        raise ConfigError("--omega-ratio and --periods must be > 0 and --amplitude ≥ 0")
-    if not a.ramp_periods > 0:
-        raise ConfigError(f"--ramp-periods {a.ramp_periods} must be > 0")
-    scene, params = scenes.sloshing_tank(
-        length=a.length,
-        depth=a.depth,
-        height=a.tank_height,
-        dx=dx,
-        rho0=liq.rho,
-        mu=liq.mu,
-        amplitude=a.amplitude,
-        omega_ratio=a.omega_ratio,
-        wall_condition=a.wall,
-        kernel=Kernel(a.kernel),
-        start=Start(a.start),
-        ramp_periods=a.ramp_periods,
-    )
-    if a.alpha is not None:
-        if a.alpha < 0:
-            raise ConfigError(f"--alpha {a.alpha} must be ≥ 0")
-        scene = scene.replace(viscosity=Viscosity.ARTIFICIAL)
-        params = params.replace(alpha=a.alpha)
-    else:
-        re = reynolds(a.depth, liq.nu)
-        re_max = max_stable_reynolds(a.depth, dx)
-        if re > re_max and not a.allow_unstable:
-            raise ConfigError(
-                f"{a.liquid} at H = {a.depth} m has Re = {re:.0f}, above the Re ≈ {re_max:.0f} "
-                f"that dx = {dx:.4g} m can keep stable (paper eqs. 7-8). Use --dx "
-                f"{max_stable_dx(a.depth, re):.3g} or finer, or --alpha for artificial "
-                "viscosity, or --allow-unstable"
-            )
-    return scene, params
+def checkpoint_path(a) -> str:
+    return a.checkpoint or os.path.splitext(a.output)[0] + "-checkpoint.h5"
 
 
 def cmd_run(a) -> int:
-    import jax.numpy as jnp
-
-    from .fields import vorticity
     from .io import write_result
-    from .probes import check_probes, depth_at, period_maxima
-    from .run import choose_dt, run
+    from .sloshing import case_from_args, parse_probes, probe_summary, run_case
 
-    scene, params = _scene_from_args(a)
-    probes = tuple(float(s) for s in a.probes.split(",") if s.strip())
-    check_probes(scene, probes)
-    period = 2 * math.pi / float(params.omega)
-    t_end = a.periods * period
-    n_steps, dt = choose_dt(scene, params, t_end=t_end)
-    record_every = max(1, round(period / 100 / float(dt)))  # 100 records per period
-    n_records = math.ceil(n_steps / record_every)
-    n_steps = n_records * record_every
-    dt = t_end / n_steps  # exact end time, still within the stable step
-    seg = math.ceil(n_records / max(1, a.snapshots)) * record_every
-    probe_x = jnp.asarray(probes)
+    scene, params = case_from_args(a)
+    probes = parse_probes(a.probes)
+    ck = checkpoint_path(a)
+    if a.resume and not os.path.exists(ck):
+        raise ConfigError(f"--resume: no checkpoint {ck} (give --checkpoint PATH)")
 
-    def observe(scene_, params_, s):
-        return {"depth": depth_at(scene_, s.x, probe_x)}
+    def progress(done, total):
+        if not a.json:
+            print(f"\r  step {done}/{total}", end="", file=sys.stderr, flush=True)
 
-    t0 = time.perf_counter()
-    state, recs, snaps, done = None, [], {"t": [], "x": [], "v": [], "delta": [], "vort": []}, 0
-    nb = None
-    while done < n_steps:
-        k = min(seg, n_steps - done)
-        res = run(
+    try:
+        case = run_case(
             scene,
             params,
-            n_steps=k,
-            dt=dt,
-            observe=observe,
-            record_every=record_every,
-            state=state,
-            neighbours=nb,
+            probes,
+            periods=a.periods,
+            snapshots=a.snapshots,
+            progress=progress,
+            checkpoint=ck,
+            resume=ck if a.resume else None,
+            allow_unstable=a.allow_unstable,
         )
-        state, nb = res.state, res.neighbours
-        recs.append(res.records)
-        done += k
-        snaps["t"].append(np.asarray(state.t))
-        snaps["x"].append(np.asarray(state.x))
-        snaps["v"].append(np.asarray(state.v))
-        snaps["delta"].append(np.asarray(state.delta))
-        snaps["vort"].append(np.asarray(vorticity(scene, state.x, state.v, nb)))
+    except SimulationError as e:
         if not a.json:
-            print(
-                f"\r  t = {float(state.t):.3f} / {done * float(dt):.3f} s, step {done}/{n_steps}",
-                end="",
-                file=sys.stderr,
-                flush=True,
+            print(file=sys.stderr)
+        if e.case is not None and e.case.steps > 0:
+            c = e.case
+            write_result(
+                a.output,
+                scene,
+                params,
+                records={"t": c.t, "elevation": c.eta, "probe_x": np.asarray(probes)},
+                snapshots=c.snapshots,
+                meta={"error": str(e), "steps": c.steps, "sphjax_version": __version__},
             )
+            raise SimulationError(
+                f"{e}\n  written: {a.output} (the run up to step {c.steps})"
+                + (f"; checkpoint: {ck}" if os.path.exists(ck) else "")
+            ) from None
+        raise
     if not a.json:
         print(file=sys.stderr)
-    wall = time.perf_counter() - t0
-    t = np.concatenate([r["t"] for r in recs])
-    eta = np.concatenate([r["depth"] for r in recs]) - a.depth
+    t, eta, snaps = case.t, case.eta, case.snapshots
     summary = {
         "sphjax_version": __version__,
         "liquid": a.liquid,
@@ -202,36 +115,31 @@ def cmd_run(a) -> int:
         "omega1": omega1(a.length, a.depth),
         "dx": scene.dx,
         "particles": scene.n_particles,
-        "steps": done,
-        "dt": float(dt),
-        "wall_time_s": wall,
-        "t_end": float(state.t),
+        "steps": case.steps,
+        "dt": float(case.dt),
+        "wall_time_s": case.wall_time,
+        "t_end": float(t[-1]),
+        "resumed": bool(a.resume),
         "output": a.output,
-        "probes": {},
+        "probes": probe_summary(t, eta, case.period, probes),
     }
     if scene.start is Start.RAMP:
         summary["ramp_periods"] = scene.ramp_periods
-    for j, xp in enumerate(probes):
-        maxima, mean, std = period_maxima(t, eta[:, j], period)
-        summary["probes"][f"{xp:g}"] = {
-            "per_period_max": [float(m) for m in maxima],
-            "mean": float(mean),
-            "std": float(std),
-        }
     write_result(
         a.output,
         scene,
         params,
         records={"t": t, "elevation": eta, "probe_x": np.asarray(probes)},
-        snapshots={k: np.stack(v) for k, v in snaps.items()},
+        snapshots=snaps,
         meta={k: v for k, v in summary.items() if k != "probes"},
     )
+    os.remove(ck)
     if not a.no_figures:
         _figures(a.output, scene, t, eta, probes, snaps, a)
     if a.json:
         print(json.dumps(summary, indent=2))
     else:
-        print(f"{done} steps in {wall:.1f} s → {a.output}")
+        print(f"{case.steps} steps in {case.wall_time:.1f} s → {a.output}")
         for k, v in summary["probes"].items():
             print(
                 f"  probe {k} m: per-period max elevation {v['mean'] * 1e3:.2f} ± "
@@ -319,14 +227,13 @@ def cmd_theory(a) -> int:
 def main(argv=None) -> int:
     a = _parser().parse_args(argv)
     try:
-        if a.command == "run":
-            return cmd_run(a)
-        if a.command == "theory":
-            return cmd_theory(a)
+        return a.func(a)
     except ConfigError as e:
         print(f"sphjax: error: {e}", file=sys.stderr)
         return 2
-    raise AssertionError(a.command)
+    except SimulationError as e:
+        print(f"sphjax: {e}", file=sys.stderr)
+        return 3
 
 
 if __name__ == "__main__":

@@ -32,6 +32,7 @@ from .state import State, initial_state
 __all__ = ["simulate", "run", "RunResult", "SimulationError", "stack_params", "batch_size"]
 
 Observe = Callable[[Scene, Params, State], Any]
+MAX_ENLARGEMENTS = 8  # list enlargements (×1.5 each) within one chunk before giving up
 
 
 class SimulationError(RuntimeError):
@@ -142,7 +143,8 @@ class RunResult:
     state: final :class:`State`; neighbours: final lists; records: observables stacked over
     records (``records["t"]`` the record times [s]); dt: step [s]; n_steps: steps taken;
     wall_time: seconds (compile included); n_rebuilds: neighbour rebuilds; n_retries: times the
-    lists were enlarged after an overflow (the chunk concerned is re-run).
+    lists were enlarged after an overflow (the chunk concerned is re-run); snapshots: what
+    ``snapshot`` returned after each chunk, stacked on axis 0 (empty without ``snapshot``).
     """
 
     state: State
@@ -153,6 +155,7 @@ class RunResult:
     wall_time: float
     n_rebuilds: int
     n_retries: int
+    snapshots: dict = dataclasses.field(default_factory=dict)
 
 
 def _concrete(x) -> np.ndarray:
@@ -223,6 +226,7 @@ def run(
     checkpoint_every: int = 1,
     resume=None,
     allow_unstable: bool = False,
+    snapshot: Callable[[State, Neighbours], dict] | None = None,
 ) -> RunResult:
     """Run ``scene`` with ``params`` (one set, or a batch from :func:`stack_params`).
 
@@ -235,6 +239,9 @@ def run(
     ``checkpoint``: a path written (atomically) every ``checkpoint_every`` chunks with all
     that a resume needs. ``resume``: such a path; the run continues from it and, given the same
     scene, parameters, duration and observables, ends bit for bit as the uninterrupted run.
+    ``snapshot(state, neighbours)``: called on the host after every chunk (every
+    ``chunk_steps`` steps); its dicts of arrays are stacked into ``RunResult.snapshots`` and
+    kept in checkpoints.
     A blow-up raises :class:`SimulationError` whose ``result`` holds the records before it.
     Scenes that cannot be stable (:func:`sphjax.checks.check_run`) are refused unless
     ``allow_unstable``.
@@ -277,13 +284,15 @@ def run(
             enlargements[0] += 1
             nb = broadcast(enlarged(scene, _first(state.x, b), _first(nb, b)))
 
-    records, done, rebuilds = [], 0, 0
+    records, snaps, done, rebuilds = [], [], 0, 0
     if resume is not None:
-        state, nb, done, rebuilds, prev = _load_checkpoint(
+        state, nb, done, rebuilds, prev, prev_snaps = _load_checkpoint(
             resume, scene, params, n_steps, record_every, b
         )
         if prev:
             records.append(prev)
+        if prev_snaps:
+            snaps.append(prev_snaps)
     else:
         state, nb = primed(state, nb)
 
@@ -297,6 +306,7 @@ def run(
             wall_time=time.perf_counter() - t0,
             n_rebuilds=rebuilds,
             n_retries=enlargements[0],
+            snapshots=_concat(snaps, None),
         )
 
     per_chunk = max(record_every, (chunk_steps // record_every) * record_every)
@@ -310,6 +320,7 @@ def run(
             rec_every = k
         else:
             rec_every = record_every
+        tries = 0
         while True:
             out = _simulate_jit(
                 scene,
@@ -325,17 +336,28 @@ def run(
             new_state, new_nb, rec, count = out
             if not bool(jnp.any(new_nb.overflowed)):
                 break
+            tries += 1
+            if tries > MAX_ENLARGEMENTS:
+                raise SimulationError(
+                    f"blow-up: neighbour overflow between steps {done} and {done + k} not "
+                    f"cured by {MAX_ENLARGEMENTS} enlargements of the lists (particles "
+                    f"clustering); the result holds the run up to step {done}",
+                    result(),
+                )
             enlargements[0] += 1
             nb = broadcast(enlarged(scene, _first(state.x, b), _first(nb, b)))
             state, nb = primed(state, nb)
-        problem = _diagnose(scene, new_state, done, done + k, b)
+        problem = _diagnose(scene, new_state, f"between steps {done} and {done + k}", b)
         if problem:
+            problem = _locate(scene, params, state, nb, dt_arr, k, done, b) or problem
             raise SimulationError(
                 problem + f"; the result holds the run up to step {done}", result()
             )
         state, nb = new_state, new_nb
         if rec_every == record_every:
             records.append(jax.device_get(rec))
+        if snapshot is not None:
+            snaps.append(jax.tree.map(lambda a: np.asarray(a)[None], snapshot(state, nb)))
         rebuilds += int(count)
         done += k
         n_chunks += 1
@@ -351,6 +373,7 @@ def run(
                 record_every,
                 rebuilds,
                 records,
+                snaps,
                 b,
             )
         if progress is not None:
@@ -359,7 +382,7 @@ def run(
 
 
 def _save_checkpoint(
-    path, scene, params, state, nb, done, n_steps, record_every, rebuilds, records, b
+    path, scene, params, state, nb, done, n_steps, record_every, rebuilds, records, snaps, b
 ):
     from .io import write_checkpoint
 
@@ -371,6 +394,7 @@ def _save_checkpoint(
             "reference_position": np.asarray(nb.nbrs.reference_position),
         },
         "records": recs,
+        "snapshots": _concat(snaps, None),
     }
     meta = {
         "done": done,
@@ -421,7 +445,8 @@ def _load_checkpoint(path, scene, params, n_steps, record_every, b):
     nb = Neighbours(
         nbrs=nbrs, band_capacity=tuple(meta["band_capacity"]), band_overflow=band_overflow
     )
-    return state, nb, meta["done"], meta["rebuilds"], a["records"] or None
+    snaps = a.get("snapshots") or None
+    return state, nb, meta["done"], meta["rebuilds"], a["records"] or None, snaps
 
 
 def _concat(records, b) -> dict:
@@ -435,30 +460,52 @@ def _first(tree, b):
     return jax.tree.map(lambda a: a[0], tree) if b else tree
 
 
-def _diagnose(scene: Scene, state: State, step_from: int, step_no: int, b) -> str | None:
-    """A message when the state has blown up, else None. Causes, in order: non-finite
-    position or velocity, a particle outside the domain (by two supports), density outside
-    0.5-1.5 ρ0."""
-    x, v, d = (np.asarray(a) for a in (state.x, state.v, state.delta))
+def _causes(scene: Scene, x, v, d, xp=np):
+    """(cause, bad [..., n]) pairs in order of report: non-finite position or velocity, a
+    particle outside the domain (by two supports), density outside 0.5-1.5 ρ0."""
     m = 2.0 * scene.support
     outside = (x[..., 1] < -m) | (x[..., 1] > scene.height + m)
     if not scene.periodic_x:
         outside |= (x[..., 0] < -m) | (x[..., 0] > scene.length + m)
-    causes = (
+    return (
         (
             "non-finite position or velocity",
-            ~np.all(np.isfinite(x), axis=-1) | ~np.all(np.isfinite(v), axis=-1),
+            ~xp.all(xp.isfinite(x), axis=-1) | ~xp.all(xp.isfinite(v), axis=-1),
         ),
         ("particle left the domain", outside),
-        ("density outside 0.5-1.5 ρ0", ~np.isfinite(d) | (np.abs(d) > 0.5)),
+        ("density outside 0.5-1.5 ρ0", ~xp.isfinite(d) | (xp.abs(d) > 0.5)),
     )
-    for cause, bad in causes:
+
+
+def _blown_up(scene: Scene, params: Params, s: State) -> dict:
+    """Observable: has this member blown up (any cause of :func:`_causes`)?"""
+    bad = [jnp.any(b) for _, b in _causes(scene, s.x, s.v, s.delta, xp=jnp)]
+    return {"bad": jnp.any(jnp.stack(bad))}
+
+
+def _locate(scene, params, state, nb, dt, k, done, b) -> str | None:
+    """Re-run a chunk that blew up from its start (deterministic) to find the first bad
+    step, and describe the state there."""
+    run_ = functools.partial(_simulate_jit, scene, params, dt=dt, batched=b is not None)
+    _, _, rec, _ = run_(state, nb, n_steps=k, observe=_blown_up, record_every=1)
+    bad = np.asarray(rec["bad"]).reshape(-1, k).any(axis=0)
+    if not bad.any():
+        return None
+    j = int(np.argmax(bad)) + 1  # steps into the chunk
+    s, *_ = run_(state, nb, n_steps=j, observe=None, record_every=j)
+    return _diagnose(scene, s, f"at step {done + j}", b)
+
+
+def _diagnose(scene: Scene, state: State, when: str, b) -> str | None:
+    """A message when the state has blown up, else None (causes: :func:`_causes`)."""
+    x, v, d = (np.asarray(a) for a in (state.x, state.v, state.delta))
+    for cause, bad in _causes(scene, x, v, d):
         if np.any(bad):
             where = np.argwhere(bad)[0]
             member = f"member {where[0]}, " if b else ""
-            t = float(np.max(np.asarray(state.t)))
+            t = float(np.asarray(state.t)[where[0]] if b else state.t)
             return (
-                f"blow-up: {cause} between steps {step_from} and {step_no} (t ≤ {t:.6g} s): "
+                f"blow-up: {cause} {when} (t = {t:.6g} s): "
                 f"{member}particle {where[-1]} at {x[tuple(where)]}"
             )
     return None

@@ -1,5 +1,6 @@
 """`sphjax run` as a user meets it (tiny sizes)."""
 
+import importlib
 import json
 
 import h5py
@@ -62,3 +63,67 @@ def test_result_of_another_format_version_is_refused(tmp_path):
         f.attrs["format_version"] = 999
     with pytest.raises(ValueError, match="format version"):
         read_result(p)
+
+
+TINY = ["run", "--rows", "3", "--periods", "0.3", "--snapshots", "3", "--no-figures", "--json"]
+
+
+def test_resume_after_an_interruption_equals_the_uninterrupted_run(tmp_path, monkeypatch, capsys):
+    run_mod = importlib.import_module("sphjax.run")  # (sphjax.run is also the function)
+
+    ref_out = tmp_path / "ref.h5"
+    assert main(TINY + ["--output", str(ref_out)]) == 0
+    ref = read_result(ref_out)
+    out = tmp_path / "r.h5"
+    saves = []
+    real_save = run_mod._save_checkpoint
+
+    def save_then_stop(*args):
+        real_save(*args)
+        saves.append(1)
+        if len(saves) == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(run_mod, "_save_checkpoint", save_then_stop)
+    with pytest.raises(KeyboardInterrupt):
+        main(TINY + ["--output", str(out)])
+    assert not out.exists() and (tmp_path / "r-checkpoint.h5").exists()
+    monkeypatch.setattr(run_mod, "_save_checkpoint", real_save)
+    capsys.readouterr()
+    assert main(TINY + ["--output", str(out), "--resume"]) == 0
+    assert json.loads(capsys.readouterr().out)["resumed"] is True
+    res = read_result(out)
+    for group in ("records", "snapshots"):
+        for k, v in ref[group].items():
+            np.testing.assert_array_equal(res[group][k], v, err_msg=f"{group}/{k}")
+    assert not (tmp_path / "r-checkpoint.h5").exists()  # removed once the result is written
+
+
+def test_resume_without_a_checkpoint_is_refused(tmp_path, capsys):
+    assert main(TINY + ["--output", str(tmp_path / "r.h5"), "--resume"]) == 2
+    assert "no checkpoint" in capsys.readouterr().err
+
+
+def test_blow_up_is_reported_and_what_ran_before_is_written(tmp_path, monkeypatch, capsys):
+    """The CLI path of a blow-up (its detection is tested in test_run.py): a failure in the
+    third chunk is reported with exit code 3 and the first two chunks are written."""
+    run_mod = importlib.import_module("sphjax.run")  # (sphjax.run is also the function)
+
+    calls = []
+    real = run_mod._diagnose
+
+    def fail_third(scene, state, when, b):
+        calls.append(1)
+        return "blow-up: injected " + when if len(calls) == 3 else real(scene, state, when, b)
+
+    monkeypatch.setattr(run_mod, "_diagnose", fail_third)
+    out = tmp_path / "r.h5"
+    assert main(TINY + ["--output", str(out)]) == 3
+    err = capsys.readouterr().err
+    assert "blow-up: injected between steps" in err and str(out) in err
+    res = read_result(out)
+    assert "blow-up" in res["meta"]["error"]
+    n = res["meta"]["steps"]
+    assert n > 0 and res["snapshots"]["x"].shape[0] == 2
+    # Records and snapshots both end at the end of the last good chunk.
+    assert res["records"]["t"][-1] == pytest.approx(float(res["snapshots"]["t"][-1]))

@@ -1,5 +1,7 @@
 """The host driver: overflow re-runs, time-step choice and refusal, blow-up detection."""
 
+import re
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -41,13 +43,27 @@ def test_dt_beyond_the_stability_limit_is_refused_before_compute(tank):
         sj.run(scene, params, n_steps=10, dt=2 * limit)
 
 
-def test_blow_up_is_reported_with_step_and_particle(tank):
+def test_blow_up_is_reported_at_its_exact_step_with_particle(tank):
     scene, params = tank
     limit = float(sj.stable_dt(scene, params))
-    with pytest.raises(
-        sj.SimulationError, match=r"blow-up: .* between steps \d+ and \d+ .*particle \d+"
-    ):
-        sj.run(scene, params, n_steps=400, dt=40 * limit, allow_unstable_dt=True, chunk_steps=100)
+    kw = dict(dt=40 * limit, allow_unstable_dt=True, chunk_steps=100)
+    with pytest.raises(sj.SimulationError, match=r"blow-up: .* at step \d+ .*particle \d+") as e:
+        sj.run(scene, params, n_steps=400, **kw)
+    step = int(re.search(r"at step (\d+)", str(e.value)).group(1))
+    assert 0 < step <= 400
+    # The step before is still sane; the reported one is not (the chunk is re-run from its
+    # start, deterministically, to find it).
+    sj.run(scene, params, n_steps=step - 1, **kw)
+    with pytest.raises(sj.SimulationError, match=f"at step {step} "):
+        sj.run(scene, params, n_steps=step, **kw)
+
+
+def test_blow_up_in_a_batch_names_the_member(tank):
+    scene, params = tank
+    limit = float(sj.stable_dt(scene, params))
+    batch = sj.stack_params([params, params])
+    with pytest.raises(sj.SimulationError, match=r"at step \d+ .*: member 1, particle \d+"):
+        sj.run(scene, batch, n_steps=300, dt=[limit, 40 * limit], allow_unstable_dt=True)
 
 
 def test_records_follow_record_every(tank):

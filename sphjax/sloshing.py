@@ -1,0 +1,267 @@
+"""The paper's swaying-tank case as users run it: command-line options, the step and record
+plan, wave probes and snapshots, for one parameter set or a batch (a sweep).
+
+Used by ``sphjax run`` and the other commands that simulate the tank; the Python entry point
+is :func:`run_case`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .config import ConfigError, Params, Scene, Start, Viscosity
+from .kernels import Kernel
+from .theory import LIQUIDS, liquid, max_stable_dx, max_stable_reynolds, reynolds
+
+__all__ = ["add_case_arguments", "case_from_args", "run_case", "CaseRun", "probe_summary"]
+
+DEFAULT_PROBES = (0.01, 0.05, 0.5)  # distance from the left wall [m] (paper §VI-B)
+
+
+def add_case_arguments(p, *, omega_ratio: bool = True, output: str = "sphjax-out/run.h5"):
+    """The tank-case options shared by the commands (``--omega-ratio`` unless a command
+    brings its own frequencies)."""
+    p.add_argument("--liquid", choices=sorted(LIQUIDS), default="glycerine")
+    p.add_argument("--wall", choices=["free-slip", "no-slip", "no-slip-takeda"], default="no-slip")
+    if omega_ratio:
+        p.add_argument("--omega-ratio", type=float, default=1.2, help="ω/ω1 (ω1 from the depth)")
+    p.add_argument("--depth", type=float, default=0.06, help="still depth H [m]")
+    p.add_argument("--length", type=float, default=1.0, help="tank length L [m]")
+    p.add_argument("--tank-height", type=float, default=0.3, help="tank height [m]")
+    p.add_argument("--amplitude", type=float, default=0.03, help="sway amplitude A [m]")
+    p.add_argument(
+        "--rows", type=int, default=9, help="particle rows in the depth, H/dx (L/dx must be whole)"
+    )
+    p.add_argument("--dx", type=float, default=None, help="particle spacing [m] (overrides --rows)")
+    p.add_argument("--periods", type=float, default=3.0, help="duration in excitation periods")
+    p.add_argument(
+        "--start",
+        choices=[m.value for m in Start],
+        default="tank-rest",
+        help="tank-rest: liquid at rest relative to the tank (default); lab-rest: at "
+        "rest in the laboratory (uniform -Aω in the tank frame); ramp: amplitude "
+        "ramped smoothly from 0 over --ramp-periods",
+    )
+    p.add_argument(
+        "--ramp-periods",
+        type=float,
+        default=2.0,
+        help="with --start ramp: ramp duration in excitation periods",
+    )
+    p.add_argument("--kernel", choices=[k.value for k in Kernel], default="gaussian")
+    p.add_argument(
+        "--alpha",
+        type=float,
+        default=None,
+        help="use Monaghan artificial viscosity with this α instead of the liquid's μ",
+    )
+    p.add_argument(
+        "--probes",
+        type=str,
+        default=",".join(map(str, DEFAULT_PROBES)),
+        help="probe distances from the left wall [m], comma-separated",
+    )
+    p.add_argument(
+        "--allow-unstable",
+        action="store_true",
+        help="run even if the resolution cannot be stable for this liquid",
+    )
+    p.add_argument("--output", default=output, help="HDF5 result file")
+    p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--json", action="store_true", help="print a machine-readable summary")
+
+
+def parse_probes(text: str) -> tuple[float, ...]:
+    try:
+        probes = tuple(float(s) for s in text.split(",") if s.strip())
+    except ValueError:
+        raise ConfigError(f"--probes {text!r}: give distances in m, comma-separated") from None
+    if not probes:
+        raise ConfigError("--probes: give at least one probe distance [m]")
+    return probes
+
+
+def case_from_args(a, omega_ratio: float | None = None) -> tuple[Scene, Params]:
+    """(scene, params) of the tank case the options describe; refuses, before any compute,
+    a resolution that cannot be stable for the liquid (paper eqs. 7-8) unless
+    ``--allow-unstable`` or ``--alpha``."""
+    from . import scenes
+
+    omega_ratio = a.omega_ratio if omega_ratio is None else omega_ratio
+    liq = liquid(a.liquid)
+    dx = a.dx if a.dx is not None else a.depth / a.rows
+    if dx <= 0 or a.depth <= 0:
+        raise ConfigError("--dx and --depth must be > 0")
+    rows = a.depth / dx
+    if abs(rows - round(rows)) > 1e-6 * rows:
+        raise ConfigError(f"--dx {dx} does not divide the depth {a.depth} m into whole rows")
+    if a.depth >= a.tank_height:
+        raise ConfigError(f"--depth {a.depth} m fills the tank (height {a.tank_height} m)")
+    if omega_ratio <= 0 or a.amplitude < 0 or a.periods <= 0:
+        raise ConfigError("--omega-ratio and --periods must be > 0 and --amplitude ≥ 0")
+    if not a.ramp_periods > 0:
+        raise ConfigError(f"--ramp-periods {a.ramp_periods} must be > 0")
+    scene, params = scenes.sloshing_tank(
+        length=a.length,
+        depth=a.depth,
+        height=a.tank_height,
+        dx=dx,
+        rho0=liq.rho,
+        mu=liq.mu,
+        amplitude=a.amplitude,
+        omega_ratio=omega_ratio,
+        wall_condition=a.wall,
+        kernel=Kernel(a.kernel),
+        start=Start(a.start),
+        ramp_periods=a.ramp_periods,
+    )
+    if a.alpha is not None:
+        if a.alpha < 0:
+            raise ConfigError(f"--alpha {a.alpha} must be ≥ 0")
+        scene = scene.replace(viscosity=Viscosity.ARTIFICIAL)
+        params = params.replace(alpha=a.alpha)
+    else:
+        re = reynolds(a.depth, liq.nu)
+        re_max = max_stable_reynolds(a.depth, dx)
+        if re > re_max and not a.allow_unstable:
+            raise ConfigError(
+                f"{a.liquid} at H = {a.depth} m has Re = {re:.0f}, above the Re ≈ {re_max:.0f} "
+                f"that dx = {dx:.4g} m can keep stable (paper eqs. 7-8). Use --dx "
+                f"{max_stable_dx(a.depth, re):.3g} or finer, or --alpha for artificial "
+                "viscosity, or --allow-unstable"
+            )
+    return scene, params
+
+
+@dataclasses.dataclass
+class CaseRun:
+    """What :func:`run_case` returns (numpy; a batch has a leading member axis).
+
+    t [(B,) T] record times [s]; eta [(B,) T, P] elevation above the still level [m] at
+    ``probes`` [P] (distance from the left wall [m]); period [(B,)] excitation period [s];
+    snapshots: dict of t [S(, B)], x, v, delta, vort [S, (B,) n, ...]; steps, dt [(B,)],
+    wall_time [s]; result: the :class:`sphjax.RunResult`.
+    """
+
+    t: np.ndarray
+    eta: np.ndarray
+    probes: tuple
+    period: np.ndarray
+    snapshots: dict
+    steps: int
+    dt: np.ndarray
+    wall_time: float
+    result: object
+
+
+def plan(scene: Scene, params: Params, periods: float, records_per_period: int = 100):
+    """(n_steps, dt[(B,)], record_every) for ``periods`` excitation periods of each member:
+    all members take the same number of steps, each with its own Δt within its stable step,
+    and record ``records_per_period`` times per own period."""
+    from .run import choose_dt
+
+    period = 2 * np.pi / np.asarray(jax.device_get(params.omega), dtype=np.float64)
+    t_end = periods * period
+    n_steps, _ = choose_dt(scene, params, t_end=t_end)
+    record_every = max(1, round(n_steps / (periods * records_per_period)))
+    n_steps = math.ceil(n_steps / record_every) * record_every
+    return n_steps, t_end / n_steps, record_every
+
+
+def run_case(
+    scene: Scene,
+    params: Params,
+    probes=DEFAULT_PROBES,
+    *,
+    periods: float = 3.0,
+    snapshots: int = 6,
+    records_per_period: int = 100,
+    progress=None,
+    checkpoint=None,
+    resume=None,
+    allow_unstable: bool = False,
+) -> CaseRun:
+    """Run the swaying tank for ``periods`` excitation periods (each member of a batch its own
+    periods, in the same number of steps) recording the elevation at ``probes`` and
+    ``snapshots`` state snapshots with vorticity. ``checkpoint``/``resume``: as
+    :func:`sphjax.run` (a checkpoint after every snapshot). A blow-up raises
+    :class:`sphjax.SimulationError` with ``.case``, the :class:`CaseRun` up to it."""
+    from .fields import vorticity
+    from .probes import check_probes, depth_at
+    from .run import SimulationError, batch_size, run
+
+    probes = tuple(float(p) for p in probes)
+    check_probes(scene, probes)
+    if snapshots < 1:
+        raise ConfigError(f"snapshots={snapshots} must be ≥ 1")
+    n_steps, dt, record_every = plan(scene, params, periods, records_per_period)
+    n_records = n_steps // record_every
+    seg = math.ceil(n_records / snapshots) * record_every
+    probe_x = jnp.asarray(probes)
+    b = batch_size(params)
+
+    def observe(scene_, params_, s):
+        return {"depth": depth_at(scene_, s.x, probe_x)}
+
+    def vort(s, nb):
+        return vorticity(scene, s.x, s.v, nb)
+
+    vort_fn = jax.jit(jax.vmap(vort) if b else vort)
+
+    def snapshot(s, nb):
+        return {"t": s.t, "x": s.x, "v": s.v, "delta": s.delta, "vort": vort_fn(s, nb)}
+
+    kw = dict(
+        n_steps=n_steps,
+        dt=dt,
+        observe=observe,
+        record_every=record_every,
+        chunk_steps=seg,
+        progress=progress,
+        checkpoint=checkpoint,
+        resume=resume,
+        snapshot=snapshot,
+        allow_unstable=allow_unstable,
+    )
+    try:
+        return _case(scene, params, probes, run(scene, params, **kw))
+    except SimulationError as e:  # keep what was recorded before, as a CaseRun too
+        e.case = _case(scene, params, probes, e.result) if e.result is not None else None
+        raise
+
+
+def _case(scene, params, probes, res) -> CaseRun:
+    depth = float(scene.fluid[0].y1 - scene.fluid[0].y0)
+    records = res.records or {"t": np.zeros((0,)), "depth": np.zeros((0, len(probes)))}
+    return CaseRun(
+        t=records["t"],
+        eta=records["depth"] - depth,
+        probes=probes,
+        period=2 * np.pi / np.asarray(jax.device_get(params.omega), dtype=np.float64),
+        snapshots=res.snapshots,
+        steps=res.n_steps,
+        dt=res.dt,
+        wall_time=res.wall_time,
+        result=res,
+    )
+
+
+def probe_summary(t, eta, period: float, probes) -> dict:
+    """Per probe (keyed by its distance from the wall in m): the per-period maxima of the
+    elevation, their mean and standard deviation (the paper's statistic, §VI-B)."""
+    from .probes import period_maxima
+
+    out = {}
+    for j, xp in enumerate(probes):
+        maxima, mean, std = period_maxima(t, eta[:, j], float(period))
+        out[f"{xp:g}"] = {
+            "per_period_max": [float(m) for m in maxima],
+            "mean": float(mean),
+            "std": float(std),
+        }
+    return out
