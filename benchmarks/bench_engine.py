@@ -2,6 +2,7 @@
 
     python benchmarks/bench_engine.py            # the README table (several minutes)
     python benchmarks/bench_engine.py --quick    # N = 2k only
+    python benchmarks/bench_engine.py --terms    # only the cost of each optional term
 
 Prints, for a dam-break column (walls on all four sides) of N ≈ 2k, 8k, 16k particles:
 particle-evaluations/s and pair-interactions/s of one force evaluation (fluid pairs + ghost
@@ -122,11 +123,49 @@ def full_step(n_target, kernel, t_window=1.0, dtype="float32", skin=None, capaci
         )
 
 
+def terms_table(rows=15):
+    """What each optional term costs in one force evaluation of the swaying tank (L = 1 m,
+    H/dx = ``rows``): a scene without a term pays nothing for it."""
+    from sphjax import Viscosity, Wall
+
+    base, params = scenes.sloshing_tank(rows=rows)
+    cases = [
+        ("no viscosity, sway, 4 walls + corners", base.replace(viscosity=Viscosity.NONE)),
+        ("artificial viscosity (α)", base.replace(viscosity=Viscosity.ARTIFICIAL)),
+        ("Cleary viscosity (μ, the paper's)", base),
+        ("Morris viscosity (μ)", base.replace(viscosity=Viscosity.MORRIS)),
+        ("no viscosity, no sway", base.replace(viscosity=Viscosity.NONE, sway=False)),
+        (
+            "no viscosity, ghosts on the bottom only",
+            base.replace(viscosity=Viscosity.NONE, walls=frozenset({Wall.BOTTOM})),
+        ),
+        ("no viscosity, no ghosts", base.replace(viscosity=Viscosity.NONE, walls=frozenset())),
+    ]
+    print(f"\n## Cost of each term: one force evaluation, swaying tank, N = {base.n_particles}\n")
+    print("| scene | force eval [ms] | relative | compiled flops |")
+    print("|---|---|---|---|")
+    ref = None
+    for name, scene in cases:
+        s = initial_state(scene, params)
+        nb = allocate(scene, s.x)
+        f = jax.jit(lambda x, v, d, nb, sc=scene: rates(sc, params, x, v, d, 0.1, nb)[:2])
+        t_f = _median_time(f, s.x, s.v, s.delta, nb, repeat=15)
+        cost = f.lower(s.x, s.v, s.delta, nb).compile().cost_analysis()
+        cost = cost[0] if isinstance(cost, list) else cost
+        ref = ref or t_f
+        print(f"| {name} | {t_f * 1e3:.3f} | {t_f / ref:.2f} | {cost['flops']:.3g} |")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="N = 2k only")
     ap.add_argument("--skins", action="store_true", help="also the skin/capacity study")
+    ap.add_argument("--terms", action="store_true", help="only the cost of each optional term")
     args = ap.parse_args()
+    if args.terms:
+        print(f"jax {jax.__version__}, devices {jax.devices()}")
+        terms_table()
+        return
     sizes = (2000,) if args.quick else (2000, 8000, 16500)
     print(f"jax {jax.__version__}, devices {jax.devices()}")
     force_table(sizes, ("float32", "float64"))
