@@ -108,17 +108,26 @@ def drift(scene: Scene, state: State, dt):
     return x1, vh, dh
 
 
+def _add(t, err, dt):
+    """t + dt by compensated (Kahan) summation: (new t, its owed round-off). A plain float32
+    sum drifts by ~1e-4 relative over 10⁴ steps, a phase error of the sway forcing."""
+    y = dt - err
+    s = t + y
+    return s, (s - t) - y
+
+
 def kick(scene: Scene, params: Params, state: State, x1, vh, dh, nb: Neighbours, dt):
     """Force evaluation at x' and the second half-kick: returns (state', nb')."""
     vp = vh + (0.5 * dt) * state.dvdt
     dp = dh + (0.5 * dt) * state.ddelta
-    t1 = state.t + dt
+    t1, t_err = _add(state.t, state.t_err, dt)
     a1, d1, overflow = rates(scene, params, x1, vp, dp, t1, nb)
     new = State(
         x=x1,
         v=vh + (0.5 * dt) * a1,
         delta=dh + (0.5 * dt) * d1,
         t=t1,
+        t_err=t_err,
         step=state.step + 1,
         dvdt=a1,
         ddelta=d1,

@@ -18,7 +18,9 @@ class State(eqx.Module):
 
     x: positions [n, 2] [m]; v: velocities [n, 2] [m/s];
     delta: relative density ρ/ρ0 − 1 [n] (see :mod:`sphjax.eos`);
-    t: time [s] (scalar); step: number of steps taken (int32 scalar);
+    t: time [s] (scalar); t_err: the round-off that t owes (compensated summation of the
+    steps, so that t stays exact to one rounding over 10⁶ float32 steps); step: number of
+    steps taken (int32 scalar);
     dvdt [n, 2] and ddelta [n]: the rates at (x, v, delta, t), kept for the
     kick-drift-kick integrator (one force evaluation per step).
     """
@@ -27,6 +29,7 @@ class State(eqx.Module):
     v: jax.Array
     delta: jax.Array
     t: jax.Array
+    t_err: jax.Array
     step: jax.Array
     dvdt: jax.Array
     ddelta: jax.Array
@@ -72,6 +75,7 @@ def initial_state(scene: Scene, params: Params, velocity=(0.0, 0.0)) -> State:
         v=v,
         delta=delta.astype(dtype),
         t=zero,
+        t_err=zero,
         step=jnp.zeros((), jnp.int32),
         dvdt=jnp.zeros_like(x),
         ddelta=jnp.zeros_like(delta),

@@ -34,7 +34,7 @@ def test_resume_equals_uninterrupted_run_bit_for_bit(tank, tmp_path):
     with pytest.raises(Interrupt):
         sj.run(scene, params, checkpoint=ck, progress=stop_after_two, **kw)
     res = sj.run(scene, params, resume=ck, **kw)
-    for name in ("x", "v", "delta", "dvdt", "ddelta", "t", "step"):
+    for name in ("x", "v", "delta", "dvdt", "ddelta", "t", "t_err", "step"):
         np.testing.assert_array_equal(
             np.asarray(getattr(res.state, name)), np.asarray(getattr(ref.state, name)), name
         )
