@@ -55,6 +55,19 @@ def add_case_arguments(p, *, omega_ratio: bool = True, output: str = "sphjax-out
     )
     p.add_argument("--kernel", choices=[k.value for k in Kernel], default="gaussian")
     p.add_argument(
+        "--sound-speed-factor",
+        type=float,
+        default=20.0,
+        help="numerical sound speed c_s = F √(gH) (default 20: ten times the expected "
+        "maximum velocity 2√(gH), the paper's choice); lower is faster and more compressible",
+    )
+    p.add_argument(
+        "--dt-factor",
+        type=float,
+        default=1.0,
+        help="time step as a fraction (0, 1] of the stable step (acoustic, viscous, force)",
+    )
+    p.add_argument(
         "--alpha",
         type=float,
         default=None,
@@ -106,6 +119,10 @@ def case_from_args(a, omega_ratio: float | None = None) -> tuple[Scene, Params]:
         raise ConfigError("--omega-ratio and --periods must be > 0 and --amplitude ≥ 0")
     if not a.ramp_periods > 0:
         raise ConfigError(f"--ramp-periods {a.ramp_periods} must be > 0")
+    if not a.sound_speed_factor > 0:
+        raise ConfigError(f"--sound-speed-factor {a.sound_speed_factor} must be > 0")
+    if not 0 < a.dt_factor <= 1:
+        raise ConfigError(f"--dt-factor {a.dt_factor} must be in (0, 1] (1 = the stable step)")
     scene, params = scenes.sloshing_tank(
         length=a.length,
         depth=a.depth,
@@ -119,6 +136,9 @@ def case_from_args(a, omega_ratio: float | None = None) -> tuple[Scene, Params]:
         kernel=Kernel(a.kernel),
         start=Start(a.start),
         ramp_periods=a.ramp_periods,
+    )
+    params = params.replace(
+        c_s=a.sound_speed_factor * math.sqrt(float(-params.gravity[1]) * a.depth)
     )
     if a.alpha is not None:
         if a.alpha < 0:
@@ -159,15 +179,21 @@ class CaseRun:
     result: object
 
 
-def plan(scene: Scene, params: Params, periods: float, records_per_period: int = 100):
+def plan(
+    scene: Scene,
+    params: Params,
+    periods: float,
+    records_per_period: int = 100,
+    dt_factor: float = 1.0,
+):
     """(n_steps, dt[(B,)], record_every) for ``periods`` excitation periods of each member:
-    all members take the same number of steps, each with its own Δt within its stable step,
-    and record ``records_per_period`` times per own period."""
+    all members take the same number of steps, each with its own Δt within ``dt_factor``
+    times its stable step, and record ``records_per_period`` times per own period."""
     from .run import choose_dt
 
     period = 2 * np.pi / np.asarray(jax.device_get(params.omega), dtype=np.float64)
     t_end = periods * period
-    n_steps, _ = choose_dt(scene, params, t_end=t_end)
+    n_steps, _ = choose_dt(scene, params, t_end=t_end, dt_factor=dt_factor)
     record_every = max(1, round(n_steps / (periods * records_per_period)))
     n_steps = math.ceil(n_steps / record_every) * record_every
     return n_steps, t_end / n_steps, record_every
@@ -181,6 +207,7 @@ def run_case(
     periods: float = 3.0,
     snapshots: int = 6,
     records_per_period: int = 100,
+    dt_factor: float = 1.0,
     progress=None,
     checkpoint=None,
     resume=None,
@@ -188,7 +215,8 @@ def run_case(
 ) -> CaseRun:
     """Run the swaying tank for ``periods`` excitation periods (each member of a batch its own
     periods, in the same number of steps) recording the elevation at ``probes`` and
-    ``snapshots`` state snapshots with vorticity. ``checkpoint``/``resume``: as
+    ``snapshots`` state snapshots with vorticity; Δt is ``dt_factor`` (≤ 1) times the stable
+    step (:func:`sphjax.integrate.stable_dt`). ``checkpoint``/``resume``: as
     :func:`sphjax.run` (a checkpoint after every snapshot). A blow-up raises
     :class:`sphjax.SimulationError` with ``.case``, the :class:`CaseRun` up to it."""
     from .fields import vorticity
@@ -199,7 +227,7 @@ def run_case(
     check_probes(scene, probes)
     if snapshots < 1:
         raise ConfigError(f"snapshots={snapshots} must be ≥ 1")
-    n_steps, dt, record_every = plan(scene, params, periods, records_per_period)
+    n_steps, dt, record_every = plan(scene, params, periods, records_per_period, dt_factor)
     n_records = n_steps // record_every
     seg = math.ceil(n_records / snapshots) * record_every
     probe_x = jnp.asarray(probes)

@@ -1,0 +1,270 @@
+"""Speed against accuracy: per-period maximum wave heights and their phase at the three
+probes of the paper (1 cm, 5 cm, 50 cm from the wall), against the finest run, for a grid of
+resolution, kernel, sound-speed factor, time-step factor, precision and neighbour skin,
+with the wall time and peak memory of each run.
+
+    python benchmarks/convergence.py                 # the README study (about an hour, 2 cores)
+    python benchmarks/convergence.py --quick         # rows 3 and 6 against 9 (minutes)
+    python benchmarks/convergence.py --liquid oil --allow-unstable ...   # oil, see README
+
+Every configuration runs the excitation frequencies (default ω/ω1 = 1.0 and 1.2) as one
+batch (one compiled program), in a subprocess of its own so that its peak memory (max RSS)
+is its own. Error measures, over the periods after the first (the first is the start-up):
+
+- height: |mean per-period max − reference| / reference mean, the largest over the probes;
+- phase: the phase of the elevation's first harmonic at the excitation frequency (least
+  squares fit of a cos ωt + b sin ωt), its largest difference from the reference over the
+  probes, as a fraction of the period.
+
+Writes a markdown table to stdout, the rows as JSON (``--json-out``) and a Pareto figure of
+error against wall time (``--figure``); prints the observed order of convergence in dx of the
+default kernel from the rows series.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+import os
+import resource
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+PROBES = (0.01, 0.05, 0.5)
+
+
+def one(cfg: dict) -> dict:
+    """Run one configuration (in this process) and return its measurements."""
+    import jax
+
+    if cfg["dtype"] == "float64":
+        jax.config.update("jax_enable_x64", True)
+    import sphjax as sj
+    from sphjax import scenes
+    from sphjax.kernels import Kernel
+    from sphjax.sloshing import run_case
+    from sphjax.theory import liquid
+
+    liq = liquid(cfg["liquid"])
+    depth = 0.06
+    members = []
+    for r in cfg["omega_ratios"]:
+        scene, params = scenes.sloshing_tank(
+            rows=cfg["rows"],
+            kernel=Kernel(cfg["kernel"]),
+            omega_ratio=r,
+            rho0=liq.rho,
+            mu=liq.mu,
+            wall_condition=cfg["wall"],
+            dtype=cfg["dtype"],
+        )
+        members.append(params.replace(c_s=cfg["cs_factor"] * math.sqrt(9.81 * depth)))
+    scene = scene.replace(skin=cfg["skin"])
+    t0 = time.perf_counter()
+    c0 = time.process_time()
+    try:
+        case = run_case(
+            scene,
+            sj.stack_params(members),
+            PROBES,
+            periods=cfg["periods"],
+            snapshots=1,
+            records_per_period=200,
+            dt_factor=cfg["dt_factor"],
+            allow_unstable=cfg.get("allow_unstable", False),
+        )
+        error = None
+    except sj.SimulationError as e:
+        case, error = None, str(e)
+    out = dict(cfg)
+    out.update(
+        particles=scene.n_particles,
+        wall_s=time.perf_counter() - t0,
+        cpu_s=time.process_time() - c0,
+        max_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        error=error,
+    )
+    if case is not None:
+        out.update(steps=case.steps, t=case.t.tolist(), eta=case.eta.tolist())
+    return out
+
+
+def _stats(row):
+    """Per member and probe: mean per-period max after the first period, first-harmonic
+    phase [fraction of a period] over the same periods."""
+    from sphjax.probes import period_maxima
+
+    t, eta = np.asarray(row["t"]), np.asarray(row["eta"])
+    heights, phases = [], []
+    for m in range(len(row["omega_ratios"])):
+        period = t[m, -1] / row["periods"]
+        n_after = int(round(row["periods"])) - 1
+        _, mean, _ = period_maxima(t[m], eta[m], period, n_periods=n_after)
+        sel = t[m] > period
+        w = 2 * np.pi / period
+        basis = np.stack([np.cos(w * t[m, sel]), np.sin(w * t[m, sel])], axis=1)
+        coef, *_ = np.linalg.lstsq(basis, eta[m, sel], rcond=None)
+        heights.append(mean)
+        phases.append(np.arctan2(coef[1], coef[0]) / (2 * np.pi))
+    return np.asarray(heights), np.asarray(phases)
+
+
+def errors(row, ref):
+    h, p = _stats(row)
+    h0, p0 = _stats(ref)
+    dh = np.max(np.abs(h - h0) / np.abs(h0))
+    dp = (p - p0 + 0.5) % 1.0 - 0.5
+    return float(dh), float(np.max(np.abs(dp)))
+
+
+def _launch(cfg):
+    cmd = [sys.executable, __file__, "--one", json.dumps(cfg)]
+    out = subprocess.run(cmd, capture_output=True, text=True)
+    if out.returncode != 0:
+        raise RuntimeError(f"configuration {cfg} failed:\n{out.stderr[-3000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--one", help=argparse.SUPPRESS)
+    ap.add_argument("--quick", action="store_true", help="rows 3, 6 against 9, default kernel")
+    ap.add_argument("--liquid", default="glycerine")
+    ap.add_argument("--wall", default="no-slip")
+    ap.add_argument("--omega-ratios", default="1.0,1.2")
+    ap.add_argument("--periods", type=float, default=3.0)
+    ap.add_argument(
+        "--rows", default="3,6,9", help="the resolution series (H/dx; L/dx whole: multiples of 3)"
+    )
+    ap.add_argument("--ref-rows", type=int, default=12, help="the reference run's H/dx")
+    ap.add_argument("--kernels", default="gaussian,wendland-c2")
+    ap.add_argument(
+        "--variants",
+        default="cs_factor=10,dt_factor=0.5,dtype=float64,skin=0.5",
+        help="one-at-a-time changes from the default, each at the middle resolution",
+    )
+    ap.add_argument("--allow-unstable", action="store_true")
+    ap.add_argument("--json-out", default="sphjax-out/convergence.json")
+    ap.add_argument("--figure", default="sphjax-out/convergence.png")
+    a = ap.parse_args(argv)
+    if a.one:
+        print(json.dumps(one(json.loads(a.one))))
+        return 0
+    if a.quick:
+        a.rows, a.ref_rows, a.kernels, a.variants = "3,6", 9, "gaussian", "cs_factor=10"
+    base = dict(
+        liquid=a.liquid,
+        wall=a.wall,
+        omega_ratios=[float(r) for r in a.omega_ratios.split(",")],
+        periods=a.periods,
+        kernel="gaussian",
+        rows=a.ref_rows,
+        cs_factor=20.0,
+        dt_factor=1.0,
+        dtype="float32",
+        skin=1.0,
+        allow_unstable=a.allow_unstable,
+    )
+    rows_series = [int(r) for r in a.rows.split(",")]
+    cfgs = [
+        dict(base, kernel=k, rows=r)
+        for k, r in itertools.product(a.kernels.split(","), rows_series)
+    ]
+    mid = rows_series[len(rows_series) // 2]
+    for v in filter(None, a.variants.split(",")):
+        key, val = v.split("=")
+        val = val if key == "dtype" else float(val)
+        cfgs.append(dict(base, rows=mid, **{key: val}))
+    print(f"reference: {base['kernel']} H/dx = {a.ref_rows} ...", file=sys.stderr, flush=True)
+    ref = _launch(base)
+    if ref["error"]:
+        raise SystemExit(f"the reference run blew up: {ref['error']}")
+    results = [ref]
+    print(
+        "| kernel | H/dx | N | c_s/√(gH) | Δt factor | dtype | skin | steps | wall [s] "
+        "| CPU [s] | max RSS [MB] | height error | phase error [period] |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+
+    def line(r, dh, dp):
+        print(
+            f"| {r['kernel']} | {r['rows']} | {r['particles']} | {r['cs_factor']:g} "
+            f"| {r['dt_factor']:g} | {r['dtype']} | {r['skin']:g} | {r.get('steps', '-')} "
+            f"| {r['wall_s']:.0f} | {r['cpu_s']:.0f} | {r['max_rss_mb']:.0f} | {dh} | {dp} |",
+            flush=True,
+        )
+
+    line(ref, "(reference)", "(reference)")
+    for cfg in cfgs:
+        r = _launch(cfg)
+        results.append(r)
+        if r["error"]:
+            line(r, f"blew up: {r['error'][:60]}", "-")
+            continue
+        dh, dp = errors(r, ref)
+        r["height_error"], r["phase_error"] = dh, dp
+        line(r, f"{dh:.3f}", f"{dp:.4f}")
+    # Observed order in dx of the default kernel: slope of log(error) against log(dx).
+    series = [r for r in results[1:] if r["kernel"] == "gaussian" and "height_error" in r]
+    series = [
+        r
+        for r in series
+        if (r["cs_factor"], r["dt_factor"], r["dtype"], r["skin"]) == (20.0, 1.0, "float32", 1.0)
+    ]
+    if len(series) >= 2:
+        dx = np.array([0.06 / r["rows"] for r in series])
+        for key in ("height_error", "phase_error"):
+            e = np.array([max(r[key], 1e-12) for r in series])
+            order = np.polyfit(np.log(dx), np.log(e), 1)[0]
+            print(f"\nobserved order in dx ({key}, gaussian, vs H/dx = {a.ref_rows}): {order:.2f}")
+    os.makedirs(os.path.dirname(a.json_out) or ".", exist_ok=True)
+    slim = [{k: v for k, v in r.items() if k not in ("t", "eta")} for r in results]
+    with open(a.json_out, "w") as f:
+        json.dump(slim, f, indent=1)
+    _figure(slim, a.figure)
+    return 0
+
+
+def _figure(rows, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for ax, key, label in (
+        (axes[0], "height_error", "per-period max height error"),
+        (axes[1], "phase_error", "phase error [period]"),
+    ):
+        for r in rows:
+            if key not in r:
+                continue
+            marker = "o" if r["kernel"] == "gaussian" else "s"
+            ax.loglog(r["wall_s"], max(r[key], 1e-5), marker, color="C0" if marker == "o" else "C1")
+            tag = f"{r['rows']}"
+            if (r["cs_factor"], r["dt_factor"], r["dtype"], r["skin"]) != (
+                20.0,
+                1.0,
+                "float32",
+                1.0,
+            ):
+                tag += (
+                    f" cs{r['cs_factor']:g} dt{r['dt_factor']:g} {r['dtype'][-2:]} sk{r['skin']:g}"
+                )
+            ax.annotate(tag, (r["wall_s"], max(r[key], 1e-5)), fontsize=7)
+        ax.set_xlabel("wall time [s] (2 CPU cores)")
+        ax.set_ylabel(label)
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].set_title("○ Gaussian 3h   □ Wendland C2 (labels: H/dx)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

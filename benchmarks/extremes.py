@@ -1,0 +1,127 @@
+"""The extreme cases too long for the test suite (issue 5; the cheap ones are in
+``tests/test_extremes.py``).
+
+    python benchmarks/extremes.py --float32   # float32 against float64 over 10⁶ steps
+    python benchmarks/extremes.py --water     # water at coarse resolutions: the α it needs
+
+``--float32``: a tank at rest (H = 0.03 m, 5 rows, 0.09 m long, Gaussian kernel, α = 0.02)
+advanced 10⁶ steps (about 12 s of physical time) in float32 and in float64. Printed: the time
+reached, the largest drift of a particle from its start, the largest speed, the bottom
+pressure against ρ g H, and the float32-float64 differences. Density is stored as
+δ = ρ/ρ0 − 1, so float32 resolves it to ~1e-7 δ-units instead of ~1e-7 ρ0.
+
+``--water``: water (ν = 1e-6 m²/s) in the paper's tank, which no CPU resolution can make
+stable with its physical viscosity (eq. 7 needs dx ≤ 11 µm, 46e6 particles). With Monaghan's
+artificial viscosity α the run is stable when α ≥ 0.01 (eq. 7's α_min); the script runs
+α = 0.01, 0.02, 0.05 at H/dx = 6 and 9 for 3 periods at ω/ω1 = 1.0 and prints whether it stayed
+sane and the numerical viscosity α h c_s / 8 it carries, against water's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import numpy as np
+
+
+def float32_vs_float64(n_steps=1_000_000):
+    import sphjax as sj
+    from sphjax import scenes
+
+    out = {}
+    for dtype in ("float32", "float64"):
+        with jax.enable_x64(dtype == "float64"):
+            scene, params = scenes.hydrostatic(depth=0.03, length=0.09, height=0.06, rows=5)
+            params = sj.Params.make(
+                alpha=0.02, c_s=float(params.c_s), dtype=dtype
+            )  # same values, this precision
+            s0 = sj.initial_state(scene, params)
+            t0 = time.perf_counter()
+            res = sj.run(scene, params, n_steps=n_steps, chunk_steps=100_000)
+            wall = time.perf_counter() - t0
+            s = res.state
+            x0, x = np.asarray(s0.x, np.float64), np.asarray(s.x, np.float64)
+            delta = np.asarray(s.delta, np.float64)
+            bottom = x[:, 1] < 1.5 * scene.dx
+            p_bottom = float(params.c_s) ** 2 * np.mean(delta[bottom])  # P/ρ0 ≈ c² δ
+            y_b = np.mean(x[bottom, 1])
+            out[dtype] = dict(
+                t=float(s.t),
+                drift=float(np.max(np.linalg.norm(x - x0, axis=1))),
+                vmax=float(np.max(np.linalg.norm(np.asarray(s.v, np.float64), axis=1))),
+                p_rel=p_bottom / (9.81 * (0.03 - y_b)),
+                x=x,
+                delta=delta,
+                wall=wall,
+                dt=float(res.dt),
+            )
+    print(f"\n## float32 against float64, tank at rest, {n_steps} steps\n")
+    print(
+        "| dtype | t end [s] | Δt [s] | max drift [dx] | max speed [m/s] | P(bottom)/ρg(H−y) "
+        "| wall [s] |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    dx = 0.03 / 5
+    for k, v in out.items():
+        print(
+            f"| {k} | {v['t']:.6f} | {v['dt']:.4g} | {v['drift'] / dx:.3g} | {v['vmax']:.3g} "
+            f"| {v['p_rel']:.4f} | {v['wall']:.0f} |"
+        )
+    a, b = out["float32"], out["float64"]
+    print(
+        f"\nfloat32 − float64: t {a['t'] - b['t']:.3g} s, positions "
+        f"{np.max(np.abs(a['x'] - b['x'])) / dx:.3g} dx, "
+        f"δ {np.max(np.abs(a['delta'] - b['delta'])):.3g}"
+    )
+
+
+def water(rows_list=(6, 9), alphas=(0.01, 0.02, 0.05), periods=3.0):
+    import sphjax as sj
+    from sphjax import Viscosity, scenes
+    from sphjax.sloshing import run_case
+    from sphjax.theory import liquid
+
+    w = liquid("water")
+    print("\n## Water at coarse resolutions, ω/ω1 = 1.0, no-slip, artificial viscosity\n")
+    print(
+        "| H/dx | N | α | numerical ν = α h c_s / 8 [m²/s] | × water's ν | steps | wall [s] "
+        "| outcome | max elevation at 5 cm [mm] |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
+    for rows in rows_list:
+        for alpha in alphas:
+            scene, params = scenes.sloshing_tank(rows=rows, omega_ratio=1.0, rho0=w.rho, mu=w.mu)
+            scene = scene.replace(viscosity=Viscosity.ARTIFICIAL)
+            params = params.replace(alpha=alpha)
+            nu_num = alpha * scene.h * float(params.c_s) / 8
+            t0 = time.perf_counter()
+            try:
+                case = run_case(scene, params, (0.05,), periods=periods, snapshots=1)
+                outcome, steps = "sane", case.steps
+                emax = f"{1e3 * float(np.max(case.eta)):.1f}"
+            except sj.SimulationError as e:
+                outcome, steps, emax = f"blew up: {str(e)[:50]}", "-", "-"
+            print(
+                f"| {rows} | {scene.n_particles} | {alpha} | {nu_num:.3g} | {nu_num / w.nu:.0f} "
+                f"| {steps} | {time.perf_counter() - t0:.0f} | {outcome} | {emax} |",
+                flush=True,
+            )
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--float32", action="store_true")
+    ap.add_argument("--water", action="store_true")
+    ap.add_argument("--steps", type=int, default=1_000_000)
+    a = ap.parse_args()
+    print(f"jax {jax.__version__}, devices {jax.devices()}")
+    if a.float32 or not a.water:
+        float32_vs_float64(a.steps)
+    if a.water or not a.float32:
+        water()
+
+
+if __name__ == "__main__":
+    main()
