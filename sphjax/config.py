@@ -138,6 +138,7 @@ class Scene:
     skin: float = 1.0  # neighbour-list skin, in units of dx (chosen by benchmarks/bench_engine.py)
     start: Start = Start.TANK_REST  # how a swaying run starts (needs ``sway`` unless TANK_REST)
     ramp_periods: float = 2.0  # with Start.RAMP: ramp duration in excitation periods 2π/ω
+    density_diffusion: bool = False  # δ-SPH term in the continuity equation (params.diffusion)
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)
@@ -253,6 +254,7 @@ class Params(eqx.Module):
       amplitude, omega: sway x_T = A sin(ωt) [m], [rad/s] (used when ``scene.sway``)
       wall_velocity: tangential velocity of each wall [4] [m/s] (LEFT, RIGHT, BOTTOM, TOP)
       eps: the ε of eq. 2 that keeps 1/(r² + ε h²) finite [-]
+      diffusion: the δ of δ-SPH density diffusion [-] (used when ``scene.density_diffusion``)
     """
 
     rho0: jax.Array
@@ -264,6 +266,7 @@ class Params(eqx.Module):
     omega: jax.Array
     wall_velocity: jax.Array
     eps: jax.Array
+    diffusion: jax.Array
 
     @classmethod
     def make(
@@ -278,6 +281,7 @@ class Params(eqx.Module):
         omega=0.0,
         wall_velocity=(0.0, 0.0, 0.0, 0.0),
         eps=0.01,
+        diffusion=0.1,
         dtype=None,
     ) -> Params:
         """Parameters as arrays of ``dtype`` (default: JAX's default float, float32 unless
@@ -294,6 +298,7 @@ class Params(eqx.Module):
             omega=a(omega),
             wall_velocity=a(wall_velocity),
             eps=a(eps),
+            diffusion=a(diffusion),
         )
 
     def __check_init__(self):
@@ -305,6 +310,7 @@ class Params(eqx.Module):
             ("eps", lambda v: v > 0, "> 0"),
             ("amplitude", lambda v: v >= 0, "≥ 0 [m]"),
             ("omega", lambda v: v >= 0, "≥ 0 [rad/s]"),
+            ("diffusion", lambda v: v >= 0, "≥ 0"),
         )
         for name, ok, what in checks:
             v = getattr(self, name)

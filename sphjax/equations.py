@@ -18,6 +18,12 @@ Notation: δ = ρ/ρ0 − 1, V0 = dx² the particle volume (mass m = ρ0 V0), p�
   On a square lattice with h = 1.33 dx, Cleary's (v·r) r / r² weighting is not a smooth
   integrand and its lattice sum gives 0.94 ν for a shear flow; Morris's gives 0.999 ν
   (tests/test_viscous_flows.py measures both).
+- δ-SPH density diffusion (Molteni & Colagrossi 2009), optional (``scene.density_diffusion``),
+  with its hydrostatic part removed (Fourtakas et al. 2019) so that a liquid at rest under a
+  body force f stays at rest:
+                       dδ_a/dt += 2 δ h c_s V0 Σ_b F [(δ_a − δ_b) − f·r_ab / c_s²],
+  the Laplacian 2 Σ_b (g_a − g_b) F V0 of the dynamic density (δ minus its hydrostatic
+  part, whose difference between a and b is f·r_ab / c_s² to first order in δ).
 - Tait EOS (eq. 6) in :mod:`sphjax.eos`; x' = v (eq. 5) in :mod:`sphjax.integrate`.
 
 The functions take target fields shaped [M, 1] and neighbour fields shaped [M, K] and return
@@ -49,8 +55,9 @@ class Fields(NamedTuple):
     delta: object
 
 
-def pair_sums(scene: Scene, params: Params, a: Fields, b: Fields):
-    """Σ_b of the momentum and continuity terms: returns (dv_x/dt, dv_y/dt, dδ/dt), each [M]."""
+def pair_sums(scene: Scene, params: Params, a: Fields, b: Fields, f_body=None):
+    """Σ_b of the momentum and continuity terms: returns (dv_x/dt, dv_y/dt, dδ/dt), each [M].
+    ``f_body`` [2] (the body force) is needed with density diffusion."""
     rx = a.x - b.x
     if scene.periodic_x:
         rx = rx - scene.length * jnp.round(rx / scene.length)
@@ -78,4 +85,8 @@ def pair_sums(scene: Scene, params: Params, a: Fields, b: Fields):
         ax = ax + (2.0 * nu * v0) * jnp.sum(k * (a.u - b.u), axis=-1)
         ay = ay + (2.0 * nu * v0) * jnp.sum(k * (a.v - b.v), axis=-1)
     dd = v0 * jnp.sum(f * vr, axis=-1)  # (eq. 3)
+    if scene.density_diffusion:  # δ-SPH, hydrostatic part removed
+        dyn = (a.delta - b.delta) - (f_body[0] * rx + f_body[1] * ry) / params.c_s**2
+        coef = 2.0 * params.diffusion * scene.h * params.c_s * v0
+        dd = dd + coef * jnp.sum(f * dyn, axis=-1)
     return ax, ay, dd

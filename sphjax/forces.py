@@ -47,7 +47,7 @@ def rates(scene: Scene, params: Params, x, v, delta, t, nb: Neighbours):
     # Fluid-fluid pairs: the [n, K] Dense list, each field gathered on its own.
     idx = nb.idx
     a = Fields(*(f[:n, None] for f in fp))
-    ax, ay, dd = pair_sums(scene, params, a, _take(fp, idx))
+    ax, ay, dd = pair_sums(scene, params, a, _take(fp, idx), f_body)
 
     # Ghost pairs: the fluid particles near each wall and corner (see walls.py), all families
     # in one pass; each slot carries the affine map of its family.
@@ -73,11 +73,14 @@ def rates(scene: Scene, params: Params, x, v, delta, t, nb: Neighbours):
             raw_p = jnp.concatenate([p, jnp.zeros((1,), p.dtype)])
             head = f_body[0] * (gx - b.x) + f_body[1] * (gy - b.y)
             g_pterm = (raw_p[cand] + (1.0 + b.delta) * head) * b.inv * b.inv
+            # The ghost's density carries the same head (first order), so that density
+            # diffusion sees the hydrostatic state across the wall.
+            g_delta = b.delta + head / params.c_s**2 if scene.density_diffusion else b.delta
         else:
-            g_pterm = b.pterm
-        ghost = Fields(gx, gy, gu, gv, g_pterm, b.inv, b.delta)
+            g_pterm, g_delta = b.pterm, b.delta
+        ghost = Fields(gx, gy, gu, gv, g_pterm, b.inv, g_delta)
         target = Fields(*(f[band][:, None] for f in fp))
-        gax, gay, gdd = pair_sums(scene, params, target, ghost)
+        gax, gay, gdd = pair_sums(scene, params, target, ghost, f_body)
         ax = ax.at[band].add(gax, mode="drop")
         ay = ay.at[band].add(gay, mode="drop")
         dd = dd.at[band].add(gdd, mode="drop")

@@ -74,6 +74,13 @@ def add_case_arguments(p, *, omega_ratio: bool = True, output: str = "sphjax-out
         help="use Monaghan artificial viscosity with this α instead of the liquid's μ",
     )
     p.add_argument(
+        "--delta-sph",
+        type=float,
+        default=None,
+        metavar="DELTA",
+        help="add δ-SPH density diffusion with this coefficient (typically 0.1)",
+    )
+    p.add_argument(
         "--probes",
         type=str,
         default=",".join(map(str, DEFAULT_PROBES)),
@@ -140,6 +147,11 @@ def case_from_args(a, omega_ratio: float | None = None) -> tuple[Scene, Params]:
     params = params.replace(
         c_s=a.sound_speed_factor * math.sqrt(float(-params.gravity[1]) * a.depth)
     )
+    if a.delta_sph is not None:
+        if not a.delta_sph > 0:
+            raise ConfigError(f"--delta-sph {a.delta_sph} must be > 0 (typically 0.1)")
+        scene = scene.replace(density_diffusion=True)
+        params = params.replace(diffusion=a.delta_sph)
     if a.alpha is not None:
         if a.alpha < 0:
             raise ConfigError(f"--alpha {a.alpha} must be ≥ 0")
