@@ -139,6 +139,7 @@ class Scene:
     start: Start = Start.TANK_REST  # how a swaying run starts (needs ``sway`` unless TANK_REST)
     ramp_periods: float = 2.0  # with Start.RAMP: ramp duration in excitation periods 2π/ω
     density_diffusion: bool = False  # δ-SPH term in the continuity equation (params.diffusion)
+    shifting: bool = False  # particle shifting after each step (params.shift)
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)
@@ -255,6 +256,7 @@ class Params(eqx.Module):
       wall_velocity: tangential velocity of each wall [4] [m/s] (LEFT, RIGHT, BOTTOM, TOP)
       eps: the ε of eq. 2 that keeps 1/(r² + ε h²) finite [-]
       diffusion: the δ of δ-SPH density diffusion [-] (used when ``scene.density_diffusion``)
+      shift: the A of particle shifting, D = A h |v| Δt [-] (used when ``scene.shifting``)
     """
 
     rho0: jax.Array
@@ -267,6 +269,7 @@ class Params(eqx.Module):
     wall_velocity: jax.Array
     eps: jax.Array
     diffusion: jax.Array
+    shift: jax.Array
 
     @classmethod
     def make(
@@ -282,6 +285,7 @@ class Params(eqx.Module):
         wall_velocity=(0.0, 0.0, 0.0, 0.0),
         eps=0.01,
         diffusion=0.1,
+        shift=2.0,
         dtype=None,
     ) -> Params:
         """Parameters as arrays of ``dtype`` (default: JAX's default float, float32 unless
@@ -299,6 +303,7 @@ class Params(eqx.Module):
             wall_velocity=a(wall_velocity),
             eps=a(eps),
             diffusion=a(diffusion),
+            shift=a(shift),
         )
 
     def __check_init__(self):
@@ -311,6 +316,7 @@ class Params(eqx.Module):
             ("amplitude", lambda v: v >= 0, "≥ 0 [m]"),
             ("omega", lambda v: v >= 0, "≥ 0 [rad/s]"),
             ("diffusion", lambda v: v >= 0, "≥ 0"),
+            ("shift", lambda v: v >= 0, "≥ 0"),
         )
         for name, ok, what in checks:
             v = getattr(self, name)

@@ -7,11 +7,12 @@ import jax.numpy as jnp
 from .config import GhostPressure, Params, Scene
 from .eos import pressure_over_rho0
 from .equations import Fields, pair_sums
+from .kernels import kernel_f, kernel_w
 from .motion import body_force
 from .neighbours import Neighbours
 from .walls import ImageMap, band_mask, image_map, images
 
-__all__ = ["rates"]
+__all__ = ["rates", "concentration"]
 
 _FAR = 1.0e4  # [m] the padding particle sits here: outside every support, in every scene
 
@@ -34,6 +35,57 @@ def _take(fields: Fields, idx) -> Fields:
     return Fields(*(f[idx] for f in fields))
 
 
+def _ghost_slots(scene: Scene, params: Params, x, nb: Neighbours):
+    """Ghost pairs: the fluid particles near each wall and corner (see walls.py), all families
+    in one pass. Returns (band [M] the target particles, cand [M, K+1] the particles whose
+    images are their ghost neighbours (list + self), the affine map of each slot's family
+    [M, 1] per component, band overflow)."""
+    n = x.shape[0]
+    overflow = jnp.array(False)
+    bands, maps = [], []
+    for im, cap in zip(images(scene), nb.band_capacity, strict=True):
+        mask = band_mask(scene, im, x[:, 0], x[:, 1])
+        overflow = overflow | (jnp.sum(mask) > cap)
+        bands.append(jnp.nonzero(mask, size=cap, fill_value=n)[0])
+        m = image_map(scene, params, im)
+        maps.append([jnp.full((cap,), c, x.dtype) for c in m])
+    band = jnp.concatenate(bands)
+    m = ImageMap(*(jnp.concatenate(c)[:, None] for c in zip(*maps)))
+    idx = nb.idx
+    idx_pad = jnp.concatenate([idx, jnp.full((1, idx.shape[1]), n, idx.dtype)], axis=0)
+    cand = jnp.concatenate([idx_pad[band], band[:, None]], axis=1)  # neighbours + self
+    return band, cand, m, overflow
+
+
+def concentration(scene: Scene, params: Params, x, nb: Neighbours):
+    """Particle concentration C_a = Σ_b V0 W_ab (1 inside the liquid, ghosts included; < 1
+    near a free surface) and its gradient ∇C_a = Σ_b V0 F_ab r_ab, over fluid and ghost
+    neighbours: (C [n], ∇C [n, 2]). Used by particle shifting."""
+    n = x.shape[0]
+    v0 = scene.volume
+    xp = jnp.concatenate([x, jnp.full((1, 2), _FAR, x.dtype)])
+
+    def sums(xa, xb):
+        r = xa - xb
+        if scene.periodic_x:
+            r = r.at[..., 0].add(-scene.length * jnp.round(r[..., 0] / scene.length))
+        r2 = jnp.sum(r * r, axis=-1)
+        w = kernel_w(scene.kernel, r2, scene.h)
+        f = kernel_f(scene.kernel, r2, scene.h)
+        return v0 * jnp.sum(w, axis=-1), v0 * jnp.sum(f[..., None] * r, axis=-2)
+
+    c, g = sums(x[:, None, :], xp[nb.idx])
+    c = c + v0 * kernel_w(scene.kernel, jnp.zeros((), x.dtype), scene.h)  # self
+    if images(scene):
+        band, cand, m, _ = _ghost_slots(scene, params, x, nb)
+        bx, by = xp[cand, 0], xp[cand, 1]
+        ghost = jnp.stack([m.ox + m.sx * bx, m.oy + m.sy * by], axis=-1)
+        gc, gg = sums(xp[band][:, None, :], ghost)
+        c = c.at[band].add(gc, mode="drop")
+        g = g.at[band].add(gg, mode="drop")
+    return c[:n], g[:n]
+
+
 def rates(scene: Scene, params: Params, x, v, delta, t, nb: Neighbours):
     """(dv/dt [n, 2], dδ/dt [n], band_overflow) at positions x [n, 2], velocities v [n, 2],
     relative densities δ [n] and time t, with neighbour list ``nb`` valid for ``x``."""
@@ -49,22 +101,9 @@ def rates(scene: Scene, params: Params, x, v, delta, t, nb: Neighbours):
     a = Fields(*(f[:n, None] for f in fp))
     ax, ay, dd = pair_sums(scene, params, a, _take(fp, idx), f_body)
 
-    # Ghost pairs: the fluid particles near each wall and corner (see walls.py), all families
-    # in one pass; each slot carries the affine map of its family.
     overflow = jnp.array(False)
-    fams = images(scene)
-    if fams:
-        bands, maps = [], []
-        for im, cap in zip(fams, nb.band_capacity, strict=True):
-            mask = band_mask(scene, im, x[:, 0], x[:, 1])
-            overflow = overflow | (jnp.sum(mask) > cap)
-            bands.append(jnp.nonzero(mask, size=cap, fill_value=n)[0])
-            m = image_map(scene, params, im)
-            maps.append([jnp.full((cap,), c, x.dtype) for c in m])
-        band = jnp.concatenate(bands)
-        m = ImageMap(*(jnp.concatenate(c)[:, None] for c in zip(*maps)))
-        idx_pad = jnp.concatenate([idx, jnp.full((1, idx.shape[1]), n, idx.dtype)], axis=0)
-        cand = jnp.concatenate([idx_pad[band], band[:, None]], axis=1)  # neighbours + self
+    if images(scene):
+        band, cand, m, overflow = _ghost_slots(scene, params, x, nb)
         b = _take(fp, cand)
         gx, gy = m.ox + m.sx * b.x, m.oy + m.sy * b.y
         gu, gv = m.cu + m.su * b.u, m.cv + m.sv * b.v

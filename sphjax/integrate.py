@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from .config import Params, Scene, Viscosity, Wall
-from .forces import rates
+from .forces import concentration, rates
 from .motion import max_body_force
 from .neighbours import Neighbours, needs_rebuild, rebuild
 from .state import State
@@ -108,6 +108,21 @@ def drift(scene: Scene, state: State, dt):
     return x1, vh, dh
 
 
+def _shift(scene: Scene, params: Params, x, v, nb: Neighbours, dt):
+    """Particle shifting (Lind et al. 2012, with the diffusivity of Skillen et al. 2013):
+    δr_a = −D_a ∇C_a, D_a = A h |v_a| Δt, which moves particles down the gradient of their
+    concentration C (towards a uniform distribution) by a fraction of their own step. Near a
+    free surface (C < 0.95) only the component along the surface is kept, so that the
+    surface does not diffuse outwards. Velocity and density are not corrected for the shift
+    (a Taylor correction would be O(|δr| ∇φ), below the scheme's error for these shifts)."""
+    c, g = concentration(scene, params, x, nb)
+    speed = jnp.sqrt(jnp.sum(v * v, axis=-1))
+    dr = -(params.shift * scene.h * dt) * speed[:, None] * g
+    norm = g / (jnp.sqrt(jnp.sum(g * g, axis=-1, keepdims=True)) + 1e-12 / scene.dx)
+    along = dr - jnp.sum(dr * norm, axis=-1, keepdims=True) * norm
+    return jnp.where((c < 0.95)[:, None], along, dr)
+
+
 def _add(t, err, dt):
     """t + dt by compensated (Kahan) summation: (new t, its owed round-off). A plain float32
     sum drifts by ~1e-4 relative over 10⁴ steps, a phase error of the sway forcing."""
@@ -122,6 +137,8 @@ def kick(scene: Scene, params: Params, state: State, x1, vh, dh, nb: Neighbours,
     dp = dh + (0.5 * dt) * state.ddelta
     t1, t_err = _add(state.t, state.t_err, dt)
     a1, d1, overflow = rates(scene, params, x1, vp, dp, t1, nb)
+    if scene.shifting:
+        x1, vh = _wrap(scene, x1 + _shift(scene, params, x1, vh, nb, dt), vh)
     new = State(
         x=x1,
         v=vh + (0.5 * dt) * a1,

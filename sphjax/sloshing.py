@@ -81,6 +81,13 @@ def add_case_arguments(p, *, omega_ratio: bool = True, output: str = "sphjax-out
         help="add δ-SPH density diffusion with this coefficient (typically 0.1)",
     )
     p.add_argument(
+        "--shifting",
+        type=float,
+        default=None,
+        metavar="A",
+        help="add particle shifting, D = A h |v| Δt (typically 2)",
+    )
+    p.add_argument(
         "--probes",
         type=str,
         default=",".join(map(str, DEFAULT_PROBES)),
@@ -152,6 +159,11 @@ def case_from_args(a, omega_ratio: float | None = None) -> tuple[Scene, Params]:
             raise ConfigError(f"--delta-sph {a.delta_sph} must be > 0 (typically 0.1)")
         scene = scene.replace(density_diffusion=True)
         params = params.replace(diffusion=a.delta_sph)
+    if a.shifting is not None:
+        if not a.shifting > 0:
+            raise ConfigError(f"--shifting {a.shifting} must be > 0 (typically 2)")
+        scene = scene.replace(shifting=True)
+        params = params.replace(shift=a.shifting)
     if a.alpha is not None:
         if a.alpha < 0:
             raise ConfigError(f"--alpha {a.alpha} must be ≥ 0")
