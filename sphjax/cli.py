@@ -60,8 +60,9 @@ def checkpoint_path(a) -> str:
 
 
 def cmd_run(a) -> int:
+    from .fields import displacement_thickness
     from .io import write_result
-    from .sloshing import case_from_args, parse_probes, probe_summary, run_case
+    from .sloshing import case_from_args, parse_probes, probe_summary, profile_heights, run_case
 
     scene, params = case_from_args(a)
     probes = parse_probes(a.probes)
@@ -106,7 +107,11 @@ def cmd_run(a) -> int:
         raise
     if not a.json:
         print(file=sys.stderr)
-    t, eta, snaps = case.t, case.eta, case.snapshots
+    t, eta, snaps = case.t, case.eta, dict(case.snapshots)
+    snaps["profile_y"] = profile_heights(scene)
+    snaps["displacement_thickness"] = np.asarray(
+        [displacement_thickness(snaps["profile_y"], u) for u in snaps["profile_u"]]
+    )
     summary = {
         "sphjax_version": __version__,
         "liquid": a.liquid,
@@ -125,6 +130,9 @@ def cmd_run(a) -> int:
         "resumed": bool(a.resume),
         "output": a.output,
         "probes": probe_summary(t, eta, case.period, probes),
+        "displacement_thickness_mid_tank": [
+            None if not np.isfinite(d) else float(d) for d in snaps["displacement_thickness"]
+        ],
     }
     if scene.start is Start.RAMP:
         summary["ramp_periods"] = scene.ramp_periods

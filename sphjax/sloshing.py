@@ -243,7 +243,7 @@ def run_case(
     step (:func:`sphjax.integrate.stable_dt`). ``checkpoint``/``resume``: as
     :func:`sphjax.run` (a checkpoint after every snapshot). A blow-up raises
     :class:`sphjax.SimulationError` with ``.case``, the :class:`CaseRun` up to it."""
-    from .fields import vorticity
+    from .fields import bottom_profile, vorticity
     from .probes import check_probes, depth_at
     from .run import SimulationError, batch_size, run
 
@@ -260,13 +260,17 @@ def run_case(
     def observe(scene_, params_, s):
         return {"depth": depth_at(scene_, s.x, probe_x)}
 
-    def vort(s, nb):
-        return vorticity(scene, s.x, s.v, nb)
+    heights = profile_heights(scene)
 
-    vort_fn = jax.jit(jax.vmap(vort) if b else vort)
+    def fields(s, nb):
+        u = bottom_profile(scene, s.x, s.v, 0.5 * scene.length, heights)
+        return vorticity(scene, s.x, s.v, nb), u
+
+    fields_fn = jax.jit(jax.vmap(fields) if b else fields)
 
     def snapshot(s, nb):
-        return {"t": s.t, "x": s.x, "v": s.v, "delta": s.delta, "vort": vort_fn(s, nb)}
+        w, u = fields_fn(s, nb)
+        return {"t": s.t, "x": s.x, "v": s.v, "delta": s.delta, "vort": w, "profile_u": u}
 
     kw = dict(
         n_steps=n_steps,
@@ -285,6 +289,13 @@ def run_case(
     except SimulationError as e:  # keep what was recorded before, as a CaseRun too
         e.case = _case(scene, params, probes, e.result) if e.result is not None else None
         raise
+
+
+def profile_heights(scene: Scene):
+    """Heights above the bottom [m] of the snapshot's velocity profile at mid-tank: 40
+    points from dx/4 to half the still depth."""
+    depth = float(scene.fluid[0].y1 - scene.fluid[0].y0)
+    return np.linspace(0.25 * scene.dx, 0.5 * depth, 40)
 
 
 def _case(scene, params, probes, res) -> CaseRun:

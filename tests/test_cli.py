@@ -38,6 +38,8 @@ def test_run_writes_hdf5_json_and_figures(tmp_path, capsys):
     assert float(res["params"]["mu"]) == pytest.approx(0.934)
     n = 50 * 3
     assert res["snapshots"]["x"].shape == (2, n, 2)
+    assert res["snapshots"]["profile_u"].shape == (2, 40)  # mid-tank bottom profile
+    assert res["snapshots"]["displacement_thickness"].shape == (2,)
     # Elevation starts at the still level: the probe reads exactly H on the lattice.
     assert np.all(np.abs(res["records"]["elevation"][0]) < 2e-3)
     assert (tmp_path / "r-probes.png").stat().st_size > 0

@@ -1,0 +1,57 @@
+"""Snapshot fields against closed forms: the wall-normal velocity profile and the
+displacement thickness of a boundary layer."""
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sphjax import scenes
+from sphjax.fields import bottom_profile, displacement_thickness
+
+
+@pytest.fixture(scope="module")
+def tank():
+    scene, params = scenes.sloshing_tank(length=0.3, depth=0.06, height=0.2, rows=20)
+    from sphjax import initial_state
+
+    return scene, initial_state(scene, params).x
+
+
+def test_profile_of_an_exponential_layer_and_its_displacement_thickness(tank):
+    """u = U (1 − e^(−y/δ)) on the lattice (δ = 6 mm = 2 dx = 1.5 h). The interpolant is the
+    profile smoothed by the kernel, to second order u + (h²/4) u'' (the Gaussian's variance
+    h²/2 per axis): within 0.3 % of U from y = h on, and 5 % below, where the odd extension
+    about the wall has a jump in u''. The displacement thickness from 0 to 5δ is
+    δ (1 − e⁻⁵) plus the smoothing's share, at most ∫ (h²/4)|u''|/U dy = h²/(4δ)."""
+    scene, x = tank
+    U, delta = 0.1, 0.006
+    v = jnp.stack([U * (1 - jnp.exp(-x[:, 1] / delta)), jnp.zeros_like(x[:, 0])], axis=-1)
+    ys = np.linspace(0.25 * delta, 5 * delta, 40)
+    u = np.asarray(bottom_profile(scene, x, v, 0.15, ys))
+    h = scene.h
+    smoothed = U * (1 - np.exp(-ys / delta)) - (h * h / 4) * U / delta**2 * np.exp(-ys / delta)
+    far = ys >= h
+    np.testing.assert_allclose(u[far], smoothed[far], atol=0.003 * U)
+    np.testing.assert_allclose(u, smoothed, atol=0.05 * U)
+    d_star = displacement_thickness(ys, u)
+    exact = delta * (1 - math.exp(-5))
+    assert exact < d_star < exact + h * h / (4 * delta)
+
+
+def test_flow_with_the_wall_has_no_layer_and_no_outer_flow_is_nan(tank):
+    """A uniform stream moving with the wall (U_w = U) is read exactly down to the wall (the
+    odd extension about U_w is U itself); with no outer flow relative to the wall the
+    thickness is undefined (NaN); above the liquid there is no particle (NaN)."""
+    scene, x = tank
+    ys = np.linspace(0.002, 0.03, 15)
+    v = jnp.stack([jnp.full_like(x[:, 0], 0.2), jnp.zeros_like(x[:, 0])], axis=-1)
+    u = np.asarray(bottom_profile(scene, x, v, 0.15, ys, u_wall=0.2))
+    np.testing.assert_allclose(u, 0.2, rtol=1e-5)
+    assert math.isnan(displacement_thickness(ys, u, u_wall=0.2))
+    assert np.isnan(np.asarray(bottom_profile(scene, x, v, 0.15, [0.15]))).all()
+    # A stream slipping over a still wall is not a boundary layer of the liquid: the
+    # interpolant still goes to 0 at the wall, over the kernel's width only.
+    u0 = np.asarray(bottom_profile(scene, x, v, 0.15, ys))
+    assert abs(u0[0]) < 0.2 * 0.6 and np.all(np.abs(u0[ys > 3 * scene.h] - 0.2) < 1e-3)
