@@ -22,6 +22,14 @@ __all__ = ["add_case_arguments", "case_from_args", "run_case", "CaseRun", "probe
 
 DEFAULT_PROBES = (0.01, 0.05, 0.5)  # distance from the left wall [m] (paper §VI-B)
 
+# Named by their measured trade (benchmarks/convergence.py; errors and costs in README,
+# "Presets"). "balanced" is the default of every command.
+PRESETS = {
+    "fast": dict(rows=6, kernel="wendland-c2", sound_speed_factor=20.0, dt_factor=1.0),
+    "balanced": dict(rows=9, kernel="gaussian", sound_speed_factor=20.0, dt_factor=1.0),
+    "accurate": dict(rows=12, kernel="gaussian", sound_speed_factor=20.0, dt_factor=1.0),
+}
+
 
 def add_case_arguments(p, *, omega_ratio: bool = True, output: str = "sphjax-out/run.h5"):
     """The tank-case options shared by the commands (``--omega-ratio`` unless a command
@@ -35,7 +43,17 @@ def add_case_arguments(p, *, omega_ratio: bool = True, output: str = "sphjax-out
     p.add_argument("--tank-height", type=float, default=0.3, help="tank height [m]")
     p.add_argument("--amplitude", type=float, default=0.03, help="sway amplitude A [m]")
     p.add_argument(
-        "--rows", type=int, default=9, help="particle rows in the depth, H/dx (L/dx must be whole)"
+        "--preset",
+        choices=sorted(PRESETS),
+        default="balanced",
+        help="resolution, kernel and sound speed by their measured speed/accuracy trade "
+        "(README, 'Presets'); explicit --rows/--kernel/--sound-speed-factor/--dt-factor win",
+    )
+    p.add_argument(
+        "--rows",
+        type=int,
+        default=None,
+        help="particle rows in the depth, H/dx (L/dx must be whole; default: the preset's)",
     )
     p.add_argument("--dx", type=float, default=None, help="particle spacing [m] (overrides --rows)")
     p.add_argument("--periods", type=float, default=3.0, help="duration in excitation periods")
@@ -53,18 +71,18 @@ def add_case_arguments(p, *, omega_ratio: bool = True, output: str = "sphjax-out
         default=2.0,
         help="with --start ramp: ramp duration in excitation periods",
     )
-    p.add_argument("--kernel", choices=[k.value for k in Kernel], default="gaussian")
+    p.add_argument("--kernel", choices=[k.value for k in Kernel], default=None)
     p.add_argument(
         "--sound-speed-factor",
         type=float,
-        default=20.0,
+        default=None,
         help="numerical sound speed c_s = F √(gH) (default 20: ten times the expected "
         "maximum velocity 2√(gH), the paper's choice); lower is faster and more compressible",
     )
     p.add_argument(
         "--dt-factor",
         type=float,
-        default=1.0,
+        default=None,
         help="time step as a fraction (0, 1] of the stable step (acoustic, viscous, force)",
     )
     p.add_argument(
@@ -119,6 +137,9 @@ def case_from_args(a, omega_ratio: float | None = None) -> tuple[Scene, Params]:
     ``--allow-unstable`` or ``--alpha``."""
     from . import scenes
 
+    for key, value in PRESETS[getattr(a, "preset", None) or "balanced"].items():
+        if getattr(a, key, None) is None:
+            setattr(a, key, value)
     omega_ratio = a.omega_ratio if omega_ratio is None else omega_ratio
     liq = liquid(a.liquid)
     dx = a.dx if a.dx is not None else a.depth / a.rows

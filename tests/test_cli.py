@@ -129,3 +129,21 @@ def test_blow_up_is_reported_and_what_ran_before_is_written(tmp_path, monkeypatc
     assert n > 0 and res["snapshots"]["x"].shape[0] == 2
     # Records and snapshots both end at the end of the last good chunk.
     assert res["records"]["t"][-1] == pytest.approx(float(res["snapshots"]["t"][-1]))
+
+
+def test_presets_set_resolution_and_kernel_and_explicit_options_win():
+    from sphjax.cli import _parser
+    from sphjax.sloshing import PRESETS, case_from_args
+
+    for name, preset in PRESETS.items():
+        scene, params = case_from_args(_parser().parse_args(["run", "--preset", name]))
+        assert scene.kernel.value == preset["kernel"]
+        assert scene.dx == pytest.approx(0.06 / preset["rows"])
+        assert float(params.c_s) == pytest.approx(
+            preset["sound_speed_factor"] * (9.81 * 0.06) ** 0.5
+        )
+    a = _parser().parse_args(["run", "--preset", "fast", "--rows", "3", "--kernel", "gaussian"])
+    scene, _ = case_from_args(a)
+    assert (scene.dx, scene.kernel.value) == (pytest.approx(0.02), "gaussian")
+    default, _ = case_from_args(_parser().parse_args(["run"]))
+    assert default.dx == pytest.approx(0.06 / PRESETS["balanced"]["rows"])
