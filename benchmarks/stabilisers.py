@@ -5,10 +5,10 @@
     python benchmarks/stabilisers.py                # H/dx = 9, 6 periods, four variants
     python benchmarks/stabilisers.py --rows 6 --periods 3
 
-Variants: none, δ-SPH (δ = 0.1), particle shifting (A = 2), both. Printed per variant: how
+Variants: none, δ-SPH (δ = 0.1), particle shifting (A = 2), both, and the paper's rezoning
+onto the lattice every 0.1 s. Printed per variant: how
 far it ran (or where it blew up), the largest liquid volume error Σ V0/(1+δ) over the run
 relative to the initial volume, the largest elevation at 5 cm from the wall, the wall time.
-The paper's own stabiliser, periodic rezoning onto a lattice, is not implemented yet.
 """
 
 from __future__ import annotations
@@ -42,6 +42,7 @@ def main():
         "δ-SPH 0.1": base.replace(density_diffusion=True),
         "shifting A=2": base.replace(shifting=True),
         "δ-SPH + shifting": base.replace(density_diffusion=True, shifting=True),
+        "rezoning every 0.1 s": "rezone",
     }
     print(
         f"{a.liquid}, no-slip, ω/ω1 = {a.omega_ratio}, H/dx = {a.rows} "
@@ -62,7 +63,9 @@ def main():
         }
 
     for name, scene in variants.items():
-        n_steps, dt, rec = plan(scene, params, a.periods)
+        n_steps, dt, rec = plan(base, params, a.periods)
+        if scene == "rezone":
+            scene = base.replace(rezone_every=max(1, round(0.1 / float(dt))))
         t0 = time.perf_counter()
         try:
             res = sj.run(

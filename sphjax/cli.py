@@ -82,6 +82,7 @@ def cmd_run(a) -> int:
             periods=a.periods,
             snapshots=a.snapshots,
             dt_factor=a.dt_factor,
+            rezone_interval=a.rezone_interval,
             progress=progress,
             checkpoint=ck,
             resume=ck if a.resume else None,

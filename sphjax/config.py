@@ -140,6 +140,7 @@ class Scene:
     ramp_periods: float = 2.0  # with Start.RAMP: ramp duration in excitation periods 2π/ω
     density_diffusion: bool = False  # δ-SPH term in the continuity equation (params.diffusion)
     shifting: bool = False  # particle shifting after each step (params.shift)
+    rezone_every: int = 0  # steps between rezonings onto the lattice (sphjax.rezone); 0: never
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)
@@ -154,6 +155,11 @@ class Scene:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ConfigError(f"{name}={v!r} must be a finite number > 0 [m]")
+        if not (isinstance(self.rezone_every, int) and self.rezone_every >= 0):
+            raise ConfigError(
+                f"rezone_every={self.rezone_every!r} must be a whole number of steps ≥ 0 "
+                "(0: never)"
+            )
         if self.skin < 0:
             raise ConfigError(f"skin={self.skin!r} must be ≥ 0 (in units of dx)")
         if self.start is not Start.TANK_REST and not self.sway:

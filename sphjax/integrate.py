@@ -159,4 +159,14 @@ def step(scene: Scene, params: Params, state: State, nb: Neighbours, dt):
     need = needs_rebuild(scene, x1, nb)
     nb = jax.lax.cond(need, lambda n: rebuild(scene, x1, n), lambda n: n, nb)
     state, nb = kick(scene, params, state, x1, vh, dh, nb, dt)
+    if scene.rezone_every:
+        from .rezone import rezoned
+
+        state, nb = jax.lax.cond(
+            state.step % scene.rezone_every == 0,
+            lambda s, n: rezoned(scene, params, s, n),
+            lambda s, n: (s, n),
+            state,
+            nb,
+        )
     return state, nb, need

@@ -106,6 +106,14 @@ def add_case_arguments(p, *, omega_ratio: bool = True, output: str = "sphjax-out
         help="add particle shifting, D = A h |v| Δt (typically 2)",
     )
     p.add_argument(
+        "--rezone-interval",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="rezone the particles onto the lattice this often, keeping the volume (the "
+        "paper's 0.1 s for oil)",
+    )
+    p.add_argument(
         "--probes",
         type=str,
         default=",".join(map(str, DEFAULT_PROBES)),
@@ -185,6 +193,8 @@ def case_from_args(a, omega_ratio: float | None = None) -> tuple[Scene, Params]:
             raise ConfigError(f"--shifting {a.shifting} must be > 0 (typically 2)")
         scene = scene.replace(shifting=True)
         params = params.replace(shift=a.shifting)
+    if getattr(a, "rezone_interval", None) is not None and not a.rezone_interval > 0:
+        raise ConfigError(f"--rezone-interval {a.rezone_interval} must be > 0 [s]")
     if a.alpha is not None:
         if a.alpha < 0:
             raise ConfigError(f"--alpha {a.alpha} must be ≥ 0")
@@ -253,6 +263,7 @@ def run_case(
     snapshots: int = 6,
     records_per_period: int = 100,
     dt_factor: float = 1.0,
+    rezone_interval: float | None = None,
     progress=None,
     checkpoint=None,
     resume=None,
@@ -261,7 +272,8 @@ def run_case(
     """Run the swaying tank for ``periods`` excitation periods (each member of a batch its own
     periods, in the same number of steps) recording the elevation at ``probes`` and
     ``snapshots`` state snapshots with vorticity; Δt is ``dt_factor`` (≤ 1) times the stable
-    step (:func:`sphjax.integrate.stable_dt`). ``checkpoint``/``resume``: as
+    step (:func:`sphjax.integrate.stable_dt`). ``rezone_interval`` [s]: rezone onto the
+    lattice this often (:mod:`sphjax.rezone`). ``checkpoint``/``resume``: as
     :func:`sphjax.run` (a checkpoint after every snapshot). A blow-up raises
     :class:`sphjax.SimulationError` with ``.case``, the :class:`CaseRun` up to it."""
     from .fields import bottom_profile, vorticity
@@ -273,6 +285,10 @@ def run_case(
     if snapshots < 1:
         raise ConfigError(f"snapshots={snapshots} must be ≥ 1")
     n_steps, dt, record_every = plan(scene, params, periods, records_per_period, dt_factor)
+    if rezone_interval is not None:  # in steps of the smallest member Δt
+        if not rezone_interval > 0:
+            raise ConfigError(f"rezone_interval={rezone_interval} must be > 0 [s]")
+        scene = scene.replace(rezone_every=max(1, round(rezone_interval / float(np.min(dt)))))
     n_records = n_steps // record_every
     seg = math.ceil(n_records / snapshots) * record_every
     probe_x = jnp.asarray(probes)
