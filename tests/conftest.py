@@ -17,3 +17,24 @@ def jittered():
         return x + rng.uniform(-amplitude, amplitude, size=x.shape) * scene.dx
 
     return _jittered
+
+
+@pytest.fixture
+def channel():
+    """A function (columns, rows, dx=0.01, **scene options) -> Scene: a liquid-filled channel
+    periodic in x with walls at y = 0 and y = rows·dx, no viscosity unless asked."""
+    from sphjax import Block, Scene, Viscosity, Wall
+
+    def _channel(columns, rows, dx=0.01, **kw):
+        kw.setdefault("viscosity", Viscosity.NONE)
+        return Scene(
+            length=columns * dx,
+            height=rows * dx,
+            fluid=(Block(0.0, 0.0, columns * dx, rows * dx),),
+            dx=dx,
+            walls=frozenset({Wall.BOTTOM, Wall.TOP}),
+            periodic_x=True,
+            **kw,
+        )
+
+    return _channel

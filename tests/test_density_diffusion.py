@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 import sphjax as sj
-from sphjax import Block, Scene, Viscosity, Wall, scenes
+from sphjax import scenes
 from sphjax.forces import rates
 from sphjax.neighbours import allocate
 
 
-def test_rate_of_a_density_wave_is_the_kernel_laplacian():
+def test_rate_of_a_density_wave_is_the_kernel_laplacian(channel):
     """For δ = ε cos(kx) at rest, without body force, the δ-SPH rate is D L[δ] with
     D = δ_SPH h c_s and the Gaussian's Brookshaw Laplacian of cos(kx),
     L = −(4/h²)(1 − exp(−k²h²/4)) / (1 − 10 e⁻⁹) (its Fourier symbol; the last factor is
@@ -25,17 +25,7 @@ def test_rate_of_a_density_wave_is_the_kernel_laplacian():
     and a lattice resolves that cut only to a fraction of a cell: tolerance 3e-3 (measured
     1.8e-3). Dropping the finite-h symbol (1 − e^(−k²h²/4))/(k²h²/4) would be 4.6 % off.
     Ghost rows at the channel walls mirror δ(x), which does not vary in y."""
-    dx = 0.01
-    scene = Scene(
-        length=40 * dx,
-        height=12 * dx,
-        fluid=(Block(0.0, 0.0, 40 * dx, 12 * dx),),
-        dx=dx,
-        walls=frozenset({Wall.BOTTOM, Wall.TOP}),
-        periodic_x=True,
-        viscosity=Viscosity.NONE,
-        density_diffusion=True,
-    )
+    scene = channel(40, 12, density_diffusion=True)
     params = sj.Params.make(c_s=10.0, gravity=(0.0, 0.0), diffusion=0.1, dtype="float32")
     s = sj.initial_state(scene, params)
     k = 2 * math.pi / scene.length * 3
