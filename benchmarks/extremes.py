@@ -12,9 +12,10 @@ pressure against ρ g H, and the float32-float64 differences. Density is stored 
 
 ``--water``: water (ν = 1e-6 m²/s) in the paper's tank, which no CPU resolution can make
 stable with its physical viscosity (eq. 7 needs dx ≤ 11 µm, 46e6 particles). With Monaghan's
-artificial viscosity α the run is stable when α ≥ 0.01 (eq. 7's α_min); the script runs
-α = 0.01, 0.02, 0.05 at H/dx = 6 and 9 for 3 periods at ω/ω1 = 1.0 and prints whether it stayed
-sane and the numerical viscosity α h c_s / 8 it carries, against water's.
+artificial viscosity α the paper expects stability for α ≥ 0.01 (eq. 7's α_min); the script
+runs α = 0.005, 0.01, 0.05 (``--alphas``) at H/dx = 6 (``--rows``) for 3 periods at
+ω/ω1 = 1.0 and prints whether it stayed sane and the numerical viscosity α h c_s / 8 it
+carries, against water's.
 """
 
 from __future__ import annotations
@@ -77,7 +78,7 @@ def float32_vs_float64(n_steps=1_000_000):
     )
 
 
-def water(rows_list=(6, 9), alphas=(0.01, 0.02, 0.05), periods=3.0):
+def water(rows_list=(6,), alphas=(0.005, 0.01, 0.05), periods=3.0):
     import sphjax as sj
     from sphjax import Viscosity, scenes
     from sphjax.sloshing import run_case
@@ -115,12 +116,16 @@ def main():
     ap.add_argument("--float32", action="store_true")
     ap.add_argument("--water", action="store_true")
     ap.add_argument("--steps", type=int, default=1_000_000)
+    ap.add_argument("--rows", default="6", help="--water: resolutions H/dx (multiples of 3)")
+    ap.add_argument("--alphas", default="0.005,0.01,0.05", help="--water: α values")
     a = ap.parse_args()
     print(f"jax {jax.__version__}, devices {jax.devices()}")
     if a.float32 or not a.water:
         float32_vs_float64(a.steps)
     if a.water or not a.float32:
-        water()
+        water(
+            tuple(int(r) for r in a.rows.split(",")), tuple(float(x) for x in a.alphas.split(","))
+        )
 
 
 if __name__ == "__main__":
