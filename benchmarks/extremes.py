@@ -5,7 +5,7 @@
     python benchmarks/extremes.py --water     # water at coarse resolutions: the α it needs
 
 ``--float32``: a tank at rest (H = 0.03 m, 5 rows, 0.09 m long, Gaussian kernel, α = 0.02)
-advanced 10⁶ steps (about 12 s of physical time) in float32 and in float64. Printed: the time
+advanced 10⁶ steps (184 s of physical time) in float32 and in float64. Printed: the time
 reached, the largest drift of a particle from its start, the largest speed, the bottom
 pressure against ρ g H, and the float32-float64 differences. Density is stored as
 δ = ρ/ρ0 − 1, so float32 resolves it to ~1e-7 δ-units instead of ~1e-7 ρ0.
