@@ -2,7 +2,7 @@
 
 The probe at x_p reports the liquid area per unit length under it,
 
-    d(x_p) = Σ_b V0 w(x_b − x_p),   w(s) = exp(−s²/ℓ²) / (ℓ √π)   (truncated at 3ℓ, ℓ = h),
+    d(x_p) = Σ_b V0 w(x_b − x_p),   w(s) ∝ exp(−s²/ℓ²) − e⁻⁹ for |s| < 3ℓ (ℓ = h, unit area),
 
 with the particles mirrored across a side wall within 3ℓ of the probe, so that a flat layer of
 depth H reads exactly H right up to the wall. For a single-valued free surface this is the
@@ -20,6 +20,11 @@ import jax.numpy as jnp
 from .config import Scene, Wall
 
 __all__ = ["depth_at", "check_probes"]
+
+# The weight is shifted to vanish at its cut, 3ℓ (a jump there would bias gradients, and the
+# lattice sums), and normalised: ∫ (e^(−s²/ℓ²) − e⁻⁹) ds over |s| < 3ℓ = ℓ (√π erf 3 − 6 e⁻⁹).
+_E9 = math.exp(-9.0)
+_NORM = math.sqrt(math.pi) * math.erf(3.0) - 6.0 * _E9
 
 
 def check_probes(scene: Scene, xs) -> None:
@@ -39,7 +44,7 @@ def depth_at(scene: Scene, x, probe_x):
 
     def w(s):
         q2 = (s / ell) ** 2
-        return jnp.where(q2 < 9.0, jnp.exp(-q2), 0.0) / (ell * math.sqrt(math.pi))
+        return jnp.where(q2 < 9.0, jnp.exp(-q2) - _E9, 0.0) * (1.0 / (ell * _NORM))
 
     total = w(xb - px)
     if Wall.LEFT in scene.walls:

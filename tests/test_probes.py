@@ -6,9 +6,9 @@ the Gaussian smoothing of the column depths n_i dx, sampled at spacing dx. Two e
 
 - a linear depth profile is reproduced exactly away from walls: the lattice sums
   Σ dx w(x_i − x_p) = 1 and Σ dx (x_i − x_p) w = 0 hold to 2 exp(−π² ℓ²/dx²) ≈ 5e-8 at
-  ℓ = 1.33 dx (Poisson summation), but for the truncation at 3ℓ, whose jump e^−9 w(0) makes
-  the lattice sum err by up to ≈ e^−9 dx w(0) per edge: TRUNC ≈ 1e-4 relative (erfc(3) =
-  2.2e-5 of the weight is lost too);
+  ℓ = 1.33 dx (Poisson summation), but for the cut at 3ℓ: the weight is shifted to vanish
+  there and renormalised, and its kink (slope jump 6 e⁻⁹/ℓ relative) makes the lattice sum
+  err by ~ (dx/ℓ)² e⁻⁹: TRUNC = 5e-5 relative;
 - at a wall the particles are mirrored, so the probe smooths the even extension of the
   profile: for d = H + s x near x = 0 it reads H + s E|ξ| = H + s ℓ/√π at the wall itself.
 """
@@ -22,7 +22,7 @@ import pytest
 from sphjax import scenes
 from sphjax.probes import depth_at
 
-TRUNC = 2 * math.exp(-9) / (1.33 * math.sqrt(math.pi))  # 2 e^−9 dx w(0), ℓ = 1.33 dx
+TRUNC = 5e-5  # the weight's kink at its cut: ≈ (dx/ℓ)² e⁻⁹ ≈ 7e-5 at most, measured 2.8e-5
 
 
 @pytest.fixture(scope="module")
