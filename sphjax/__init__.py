@@ -1,6 +1,9 @@
 """sphjax: differentiable weakly-compressible SPH for viscous shallow-depth sloshing."""
 
 from ._version import __version__ as __version__
+from .calibrate import Reference as Reference
+from .calibrate import calibrate as calibrate
+from .calibrate import load_reference as load_reference
 from .config import Block as Block
 from .config import ConfigError as ConfigError
 from .config import GhostPressure as GhostPressure
@@ -9,6 +12,7 @@ from .config import Scene as Scene
 from .config import Viscosity as Viscosity
 from .config import Wall as Wall
 from .config import WallCondition as WallCondition
+from .grad import Objective as Objective
 from .integrate import dt_limits as dt_limits
 from .integrate import stable_dt as stable_dt
 from .kernels import Kernel as Kernel
@@ -20,3 +24,8 @@ from .run import simulate as simulate
 from .run import stack_params as stack_params
 from .state import State as State
 from .state import initial_state as initial_state
+from .sweep import SweepResult as SweepResult
+from .sweep import read_sweep as read_sweep
+from .sweep import run_sweep as run_sweep
+from .sweep import sweep_params as sweep_params
+from .sweep import write_sweep as write_sweep

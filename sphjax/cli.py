@@ -23,7 +23,7 @@ from .theory import LIQUIDS, max_stable_dx, omega1, reynolds
 
 # Subcommands living in their own modules: each has register(subparsers), which adds its
 # parser and sets ``func`` (args -> exit code).
-COMMAND_MODULES: tuple[str, ...] = ()
+COMMAND_MODULES: tuple[str, ...] = ("cli_calibrate", "cli_sweep")
 
 
 def _parser():

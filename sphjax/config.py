@@ -157,8 +157,7 @@ class Scene:
                 raise ConfigError(f"{name}={v!r} must be a finite number > 0 [m]")
         if not (isinstance(self.rezone_every, int) and self.rezone_every >= 0):
             raise ConfigError(
-                f"rezone_every={self.rezone_every!r} must be a whole number of steps ≥ 0 "
-                "(0: never)"
+                f"rezone_every={self.rezone_every!r} must be a whole number of steps ≥ 0 (0: never)"
             )
         if self.skin < 0:
             raise ConfigError(f"skin={self.skin!r} must be ≥ 0 (in units of dx)")

@@ -64,6 +64,7 @@ def simulate(
     observe: Observe | None = None,
     record_every: int = 1,
     batched: bool = False,
+    remat: str | int = "nested",
 ):
     """Advance ``n_steps`` steps of size ``dt``; record ``observe`` every ``record_every``.
 
@@ -71,9 +72,23 @@ def simulate(
     ``observe(scene, params, state)`` plus ``"t"``, stacked over the n_steps // record_every
     records (axis 0; axis 1 when batched). ``state`` must have its rates evaluated
     (:func:`sphjax.integrate.prime`). Overflow is data: ``nb.overflowed``.
+
+    ``remat`` is the checkpoint policy of reverse-mode differentiation (it changes nothing
+    else: the forward computation is the same for every policy):
+
+    - ``"none"``: every step's intermediates are kept (memory ∝ n_steps × a step's residuals);
+    - ``"steps"``: only the carry of each step is kept, a step is recomputed in the backward
+      pass (memory ∝ n_steps × the carry);
+    - ``"nested"`` (default, = 2) or an int L ≥ 2: the steps between two records and the
+      records are each split into L nested, rematerialised scans of ≈ n^(1/L) iterations
+      (:func:`sphjax.grad.nested_scan`): memory ∝ L (n_records^(1/L) + record_every^(1/L))
+      carries, for about L − 1 extra forward passes.
     """
     if n_steps % record_every:
         raise ValueError(f"n_steps={n_steps} is not a multiple of record_every={record_every}")
+    from .grad import nested_scan, remat_levels
+
+    levels = remat_levels(remat)
 
     def observe_one(p, s):
         out = {"t": s.t}
@@ -96,6 +111,18 @@ def simulate(
             s, n = jax.vmap(lambda p, st, x, v, d, m, h: kick(scene, p, st, x, v, d, m, h))(
                 params, s, x1, vh, dh, n, dt
             )
+            if scene.rezone_every:  # every member rezones at the same step: one decision
+                from .rezone import rezoned
+
+                s, n = jax.lax.cond(
+                    s.step[0] % scene.rezone_every == 0,
+                    lambda s_, n_: jax.vmap(lambda p, a, b: rezoned(scene, p, a, b))(
+                        params, s_, n_
+                    ),
+                    lambda s_, n_: (s_, n_),
+                    s,
+                    n,
+                )
             return (s, n, count + need.astype(jnp.int32)), None
 
         def record(s):
@@ -111,14 +138,15 @@ def simulate(
         def record(s):
             return observe_one(params, s)
 
+    if levels == 1:  # "steps": keep each step's carry, recompute the step
+        one_step = jax.checkpoint(one_step, prevent_cse=False)
+
     def one_record(carry, _):
-        carry, _ = jax.lax.scan(one_step, carry, None, length=record_every)
+        carry, _ = nested_scan(one_step, carry, record_every, levels)
         return carry, record(carry[0])
 
     carry = (state, nb, jnp.zeros((), jnp.int32))
-    (state, nb, count), records = jax.lax.scan(
-        one_record, carry, None, length=n_steps // record_every
-    )
+    (state, nb, count), records = nested_scan(one_record, carry, n_steps // record_every, levels)
     if batched:  # records stacked as [n_records, B, ...]: put the batch first
         records = jax.tree.map(lambda r: jnp.swapaxes(r, 0, 1), records)
     return state, nb, records, count
@@ -127,6 +155,67 @@ def simulate(
 _simulate_jit = jax.jit(
     simulate, static_argnames=("scene", "n_steps", "observe", "record_every", "batched")
 )
+
+
+@functools.partial(
+    jax.jit,
+    static_argnames=("scene", "n_steps", "observe", "record_every", "batched", "mesh", "block"),
+)
+def _simulate_members(
+    scene, params, state, nb, *, n_steps, dt, observe, record_every, batched, mesh, block
+):
+    """:func:`simulate` of a batch split over the devices of ``mesh`` (``shard_map`` over its
+    one axis: each device advances its own members, with its own rebuild decision and no
+    communication) and, on each device, into blocks of ``block`` members that are vmapped
+    together, the blocks one after another (``lax.map``) in the same program. Returns what
+    ``simulate(batched=True)`` returns, the rebuild count summed over devices and blocks.
+    Blocks of one run the unbatched step (no vmap at all: its gathers are the single-system
+    ones, and each member rebuilds only when it needs to)."""
+    assert batched
+
+    def local(params, state, nb, dt):
+        b = dt.shape[0]
+        m = block or b
+
+        def one(args):
+            p, s, n, d = args
+            kw = dict(n_steps=n_steps, observe=observe, record_every=record_every)
+            return simulate(scene, p, s, n, dt=d, batched=m > 1, **kw)
+
+        if m == 1:
+            s, n, rec, count = jax.lax.map(one, (params, state, nb, dt))
+            return s, n, rec, jnp.sum(count)[None]
+        if m == b:
+            s, n, rec, count = one((params, state, nb, dt))
+            return s, n, rec, count[None]
+        split = lambda t: jax.tree.map(lambda a: a.reshape((b // m, m) + a.shape[1:]), t)
+        join = lambda t: jax.tree.map(lambda a: a.reshape((b,) + a.shape[2:]), t)
+        s, n, rec, count = jax.lax.map(one, split((params, state, nb, dt)))
+        return join(s), join(n), join(rec), jnp.sum(count)[None]
+
+    if mesh is not None:
+        spec = jax.sharding.PartitionSpec(mesh.axis_names[0])
+        local = jax.shard_map(local, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+    s, n, rec, count = local(params, state, nb, dt)
+    return s, n, rec, jnp.sum(count)
+
+
+def _advance_fn(b, mesh, member_block):
+    """The chunk runner of :func:`run`: plain, or split over devices and member blocks."""
+    if mesh is None and member_block is None:
+        return _simulate_jit
+    if b is None:
+        raise ConfigError("mesh and member_block apply to a batch (params from stack_params)")
+    d = 1 if mesh is None else mesh.size
+    if mesh is not None and len(mesh.axis_names) != 1:
+        raise ConfigError(f"mesh must have one axis (the members), not {mesh.axis_names}")
+    m = member_block or b // d
+    if m <= 0 or b % (d * m):
+        raise ConfigError(
+            f"a batch of {b} members does not split into {d} device(s) × blocks of {m}: pad "
+            "the batch (sphjax.sweep pads with copies of its last member)"
+        )
+    return functools.partial(_simulate_members, mesh=mesh, block=member_block)
 
 
 @functools.partial(jax.jit, static_argnames=("scene", "batched"))
@@ -227,6 +316,8 @@ def run(
     resume=None,
     allow_unstable: bool = False,
     snapshot: Callable[[State, Neighbours], dict] | None = None,
+    mesh: jax.sharding.Mesh | None = None,
+    member_block: int | None = None,
 ) -> RunResult:
     """Run ``scene`` with ``params`` (one set, or a batch from :func:`stack_params`).
 
@@ -245,6 +336,11 @@ def run(
     A blow-up raises :class:`SimulationError` whose ``result`` holds the records before it.
     Scenes that cannot be stable (:func:`sphjax.checks.check_run`) are refused unless
     ``allow_unstable``.
+    ``mesh`` (a batch only): a one-axis :class:`jax.sharding.Mesh`; the members are sharded
+    over its devices (the batch size a multiple of ``mesh.size``), each device advancing its
+    own with its own rebuild decision. ``member_block``: members vmapped together on a device,
+    the blocks one after another in the same program (default: all of a device's members);
+    smaller blocks keep a large system's working set in cache.
     """
     from .checks import check_run
 
@@ -260,6 +356,7 @@ def run(
     if record_every <= 0:
         raise ConfigError(f"record_every={record_every} must be > 0")
     dt_arr = jnp.asarray(dt_np, dtype=params.dtype)
+    advance = _advance_fn(b, mesh, member_block)
 
     if state is None:
         state = (
@@ -322,7 +419,7 @@ def run(
             rec_every = record_every
         tries = 0
         while True:
-            out = _simulate_jit(
+            out = advance(
                 scene,
                 params,
                 state,

@@ -1,0 +1,521 @@
+"""Calibration: fit scalar parameters (α, μ, ω, A, c_s) to reference wave heights with Adam.
+
+A reference is a time series of the elevation η = depth − H at named probes, or the
+per-period maxima of η (the paper's statistic, §VI-B), read from CSV or HDF5 by
+:func:`load_reference` and checked before any compute. :func:`calibrate` runs Adam (optax)
+on θ = log(p / p0) for each fitted parameter p (all fittable parameters are positive; the
+log makes a step a relative change and puts every parameter on the same scale), with the
+loss normalised by the reference's mean square, so that one learning rate suits every case.
+
+Reference formats
+-----------------
+CSV, first row the column names:
+
+- series: ``t`` [s] then one column per probe of η [m]; a probe column is named by its
+  distance from the left wall in metres (``0.05``, ``x=0.05``) or mapped to one through
+  ``probes={"H": 0.05}`` (CLI ``--reference-probes H=0.05``);
+- per-period maxima: ``period`` (k = 0, 1, ...: the window (kT, (k+1)T]) then the probes.
+
+HDF5: ``t`` [T], ``elevation`` [T, P] and ``probe_x`` [P] [m], at the root or in
+``records/`` (the layout ``sphjax run`` writes, so a run can be the reference), or
+``maxima`` [K, P] and ``probe_x`` for per-period maxima.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+import os
+import time
+from collections.abc import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .config import ConfigError, Params, Scene
+
+__all__ = ["Reference", "load_reference", "FitResult", "calibrate", "write_fit", "plot_fit"]
+
+FITTABLE = ("alpha", "mu", "omega", "amplitude", "c_s")
+
+
+@dataclasses.dataclass(frozen=True)
+class Reference:
+    """Reference wave heights. kind "series": ``t`` [T] s and ``values`` [T, P] elevation [m];
+    kind "maxima": ``t`` holds the period indices [K] and ``values`` [K, P] the maxima [m].
+    ``probe_x`` [P]: probe distance from the left wall [m]."""
+
+    path: str
+    kind: str
+    t: np.ndarray
+    values: np.ndarray
+    probe_x: np.ndarray
+    columns: tuple[str, ...]
+
+    def check_scene(self, scene: Scene) -> None:
+        """Refuse probes outside the tank of ``scene``."""
+        for name, x in zip(self.columns, self.probe_x):
+            if not 0.0 <= float(x) <= scene.length:
+                raise ConfigError(
+                    f"{self.path}: probe column {name!r} at x = {x:g} m lies outside the tank "
+                    f"[0, {scene.length:g}] m; give its distance from the left wall in metres"
+                )
+
+
+def _probe_position(path, name, probes):
+    if probes and name in probes:
+        return float(probes[name])
+    s = name.strip()
+    for prefix in ("x=", "x_", "x"):
+        if s.lower().startswith(prefix):
+            s = s[len(prefix) :]
+            break
+    try:
+        return float(s)
+    except ValueError:
+        raise ConfigError(
+            f"{path}: column {name!r} is neither a probe position in metres (e.g. '0.05') nor "
+            f"in the probe map; rename it or map it (probes={{{name!r}: 0.05}}, CLI "
+            f"--reference-probes {name}=0.05)"
+        ) from None
+
+
+def _check_values(path, kind, t, values, columns):
+    axis = "t" if kind == "series" else "period"
+    if len(t) == 0:
+        raise ConfigError(f"{path}: no data rows; the file needs a header and ≥ 2 rows")
+    if kind == "series" and len(t) < 2:
+        raise ConfigError(f"{path}: one data row; a time series needs ≥ 2 rows")
+    if values.ndim != 2 or values.shape[1] == 0:
+        raise ConfigError(
+            f"{path}: no probe column; add one column of elevation [m] per probe beside {axis!r}"
+        )
+    bad = ~np.isfinite(t)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise ConfigError(f"{path}: field {axis!r} row {i + 1} is {t[i]}; give finite values")
+    bad = ~np.isfinite(values)
+    if bad.any():
+        i, j = (int(k) for k in np.argwhere(bad)[0])
+        raise ConfigError(
+            f"{path}: field {columns[j]!r} row {i + 1} is {values[i, j]}; remove the row or "
+            "fill the gap (NaN and inf are refused)"
+        )
+    if np.any(t < 0):
+        i = int(np.argmax(t < 0))
+        raise ConfigError(f"{path}: field {axis!r} row {i + 1} = {t[i]} is negative; must be ≥ 0")
+    d = np.diff(t)
+    if np.any(d <= 0):
+        i = int(np.argmax(d <= 0)) + 1
+        raise ConfigError(
+            f"{path}: field {axis!r} is not strictly increasing (row {i + 1}: {t[i]:g} after "
+            f"{t[i - 1]:g}); sort the rows and drop duplicates"
+        )
+    if kind == "maxima" and np.any(t != np.round(t)):
+        raise ConfigError(f"{path}: field 'period' must hold whole period indices 0, 1, ...")
+
+
+def _read_csv(path, probes):
+    try:
+        with open(path, newline="") as f:
+            rows = [r for r in csv.reader(f) if r and any(c.strip() for c in r)]
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a text CSV file") from None
+    if not rows:
+        raise ConfigError(f"{path}: the file is empty; it needs a header row and data rows")
+    header = [c.strip() for c in rows[0]]
+    lower = [c.lower() for c in header]
+    if "t" in lower:
+        kind, key = "series", lower.index("t")
+    elif "period" in lower:
+        kind, key = "maxima", lower.index("period")
+    else:
+        raise ConfigError(
+            f"{path}: missing column 't' (a time series) or 'period' (per-period maxima) in "
+            f"the header {header}; the first row must name the columns, e.g. 't,0.05'"
+        )
+    cols = [c for i, c in enumerate(header) if i != key]
+    data = []
+    for n, r in enumerate(rows[1:], start=2):
+        if len(r) != len(header):
+            raise ConfigError(
+                f"{path}: line {n} has {len(r)} fields, the header {len(header)}; every row "
+                "needs a value for every column"
+            )
+        try:
+            data.append([float(c) for c in r])
+        except ValueError:
+            raise ConfigError(f"{path}: line {n} holds a non-number: {r}") from None
+    data = np.asarray(data, dtype=np.float64).reshape(len(data), len(header))
+    t = data[:, key]
+    values = np.delete(data, key, axis=1)
+    _check_values(path, kind, t, values, cols)
+    px = np.asarray([_probe_position(path, c, probes) for c in cols])
+    return Reference(path, kind, t, values, px, tuple(cols))
+
+
+def _read_h5(path):
+    import h5py
+
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise ConfigError(f"{path}: not a readable HDF5 file ({e})") from None
+    with f:
+        g = f["records"] if "records" in f else f
+        if "probe_x" not in g:
+            raise ConfigError(
+                f"{path}: missing dataset 'probe_x' (probe positions [m]); the file needs "
+                "'probe_x' with 't' and 'elevation', or with 'maxima'"
+            )
+        px = np.atleast_1d(np.asarray(g["probe_x"][()], dtype=np.float64))
+        if "elevation" in g and "t" in g:
+            kind, t = "series", np.asarray(g["t"][()], np.float64)
+            values = np.asarray(g["elevation"][()], np.float64)
+        elif "maxima" in g:
+            kind, values = "maxima", np.asarray(g["maxima"][()], np.float64)
+            t = np.arange(len(values), dtype=np.float64)
+        else:
+            have = sorted(g.keys())
+            raise ConfigError(
+                f"{path}: missing dataset 't' and 'elevation' (or 'maxima'); found {have}"
+            )
+    if values.ndim == 1:
+        values = values[:, None]
+    cols = tuple(f"{x:g}" for x in px)
+    if values.ndim != 2 or values.shape[0] != len(t) or values.shape[1] != len(px):
+        raise ConfigError(
+            f"{path}: field 'elevation' has shape {values.shape}, expected ({len(t)}, "
+            f"{len(px)}) for {len(t)} times and {len(px)} probes"
+        )
+    _check_values(path, kind, t, values, cols)
+    return Reference(path, kind, t, values, px, cols)
+
+
+def load_reference(path, *, probes: dict | None = None, scene: Scene | None = None) -> Reference:
+    """Read and check a reference (CSV or HDF5, see the module docstring). ``probes`` maps
+    CSV column names to probe positions [m]; with ``scene`` the probes must lie in its tank.
+    Every problem raises :class:`ConfigError` naming the file, the field and the fix."""
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise ConfigError(f"{path}: reference file not found")
+    if os.path.getsize(path) == 0:
+        raise ConfigError(f"{path}: the file is empty; it needs a header row and data rows")
+    with open(path, "rb") as f:
+        magic = f.read(8)
+    ref = _read_h5(path) if magic == b"\x89HDF\r\n\x1a\n" else _read_csv(path, probes)
+    if scene is not None:
+        ref.check_scene(scene)
+    return ref
+
+
+# ---- the fit ---------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class FitResult:
+    """A finished fit. ``values``/``initial``: name → value; ``history``: one dict per Adam
+    iteration (``iteration``, ``loss`` and each parameter, before the update); ``t`` [R] and
+    ``fitted``/``first`` [R, P]: the simulated elevation [m] at the reference probes with the
+    fitted and the starting values; ``rms`` [m]: root-mean-square misfit of the fitted run
+    (interpolated at the reference times, or of the soft per-period maxima)."""
+
+    names: tuple[str, ...]
+    values: dict
+    initial: dict
+    history: list
+    loss: float
+    rms: float
+    reference: Reference
+    t: np.ndarray
+    fitted: np.ndarray
+    first: np.ndarray
+    period: float
+    fit_from: float
+    wall_time: float
+    dt: float
+    n_steps: int
+
+
+def _loss_fn(ref: Reference, times, depth, fit_from, period, temperature):
+    """The normalised loss of records and the misfit function (both jax)."""
+    if ref.kind == "series":
+        sel = ref.t >= fit_from
+        t_ref = jnp.asarray(ref.t[sel])
+        target = ref.values[sel]
+        tt = jnp.asarray(times)
+
+        def misfit(eta):
+            sim = jnp.stack([jnp.interp(t_ref, tt, eta[:, j]) for j in range(eta.shape[1])], axis=1)
+            return sim - jnp.asarray(target, eta.dtype)
+
+    else:
+        from .grad import period_masks, period_soft_maxima
+
+        ks = ref.t.astype(int)
+        n_avail = len(period_masks(times, period))
+        keep = ks[ks < n_avail]
+        target = ref.values[ks < n_avail]
+
+        def misfit(eta):
+            m = period_soft_maxima(times, eta, period, temperature)
+            return m[keep] - jnp.asarray(target, eta.dtype)
+
+    scale = float(np.mean(target**2)) or 1.0
+
+    def loss(records):
+        eta = records["depth"] - depth
+        return jnp.mean(misfit(eta) ** 2) / scale
+
+    return loss, misfit, scale
+
+
+def calibrate(
+    scene: Scene,
+    params: Params,
+    reference: Reference,
+    *,
+    names: Sequence[str] = ("alpha",),
+    iterations: int = 30,
+    learning_rate: float = 0.2,
+    b1: float = 0.5,
+    t_end: float | None = None,
+    fit_from: float = 0.0,
+    records_per_period: int = 100,
+    temperature: float | None = None,
+    remat="nested",
+    dt_factor: float = 0.9,
+    mode: str = "auto",
+    tol: float = 0.0,
+    log: Callable[[dict], None] | None = None,
+    allow_unstable: bool = False,
+) -> FitResult:
+    """Fit ``names`` (from α, μ, ω, A, c_s) of ``params`` to ``reference`` by Adam.
+
+    The run lasts ``t_end`` (default: the last reference time, or the last reference
+    period); records are taken ``records_per_period`` times per excitation period 2π/ω; only
+    reference times ≥ ``fit_from`` [s] enter the loss (to skip a start-up transient).
+    ``temperature`` [m] of the soft per-period maxima (default 2 % of the largest reference
+    maximum). ``mode``: "reverse" (checkpointed by ``remat``), "forward" (one jvp per
+    parameter) or "auto" (forward for up to 3 parameters, where it is cheaper).
+    ``tol``: stop when an iteration changes every log-parameter by less than this.
+    ``log(entry)`` is called after every iteration. Adam (optax) steps θ = log(p/p0) with a
+    cosine-decayed ``learning_rate`` and momentum ``b1`` = 0.5 (optax's 0.9 overshoots a
+    near-quadratic minimum by tens of percent and needs ≫ 30 iterations to settle).
+    """
+    import optax
+
+    from .grad import Objective
+    from .probes import depth_at
+
+    t0 = time.perf_counter()
+    names = tuple(names)
+    for n in names:
+        if n not in FITTABLE:
+            raise ConfigError(f"cannot fit {n!r}: choose from {', '.join(FITTABLE)}")
+    if mode not in ("auto", "reverse", "forward"):
+        raise ConfigError(f"mode={mode!r} must be 'auto', 'reverse' or 'forward'")
+    if mode == "auto":  # measured: a jvp costs ~2 forward runs, a checkpointed vjp ~8-10
+        mode = "forward" if len(names) <= 3 else "reverse"
+    if not (isinstance(iterations, int) and iterations >= 1):
+        raise ConfigError(f"iterations={iterations!r} must be an int ≥ 1")
+    if not learning_rate > 0:
+        raise ConfigError(f"learning_rate={learning_rate} must be > 0")
+    if "alpha" in names and scene.viscosity.value != "artificial":
+        raise ConfigError("fitting alpha needs scene.viscosity = Viscosity.ARTIFICIAL (--alpha)")
+    if "mu" in names and scene.viscosity.value not in ("cleary", "morris"):
+        raise ConfigError("fitting mu needs a physical viscous term (Viscosity.CLEARY)")
+    reference.check_scene(scene)
+    for n in names:
+        if not float(getattr(params, n)) > 0:
+            raise ConfigError(f"{n} = {float(getattr(params, n))} must start > 0 (log scale)")
+    omega = float(params.omega)
+    if not omega > 0:
+        raise ConfigError("the fit needs a swaying tank with omega > 0")
+    period = 2 * math.pi / omega
+    if t_end is None:
+        t_end = (
+            float(reference.t[-1])
+            if reference.kind == "series"
+            else (float(reference.t[-1]) + 1.0) * period
+        )
+    if reference.kind == "series" and float(reference.t[-1]) > t_end * (1 + 1e-9):
+        raise ConfigError(
+            f"{reference.path}: field 't' runs to {reference.t[-1]:g} s, beyond the run's "
+            f"t_end = {t_end:g} s; raise t_end or trim the reference"
+        )
+    if reference.kind == "series" and not np.any(reference.t >= fit_from):
+        raise ConfigError(f"fit_from = {fit_from} s is after the last reference time")
+    if temperature is None:
+        temperature = 0.02 * float(np.max(np.abs(reference.values))) or 1e-4
+    from .run import choose_dt
+
+    n0, dt0 = choose_dt(scene, params, t_end=t_end, dt_factor=dt_factor)
+    record_every = max(1, round(period / records_per_period / float(np.asarray(dt0))))
+    n_steps = int(math.ceil(n0 / record_every)) * record_every
+    dt = t_end / n_steps
+    probe_x = jnp.asarray(reference.probe_x, params.dtype)
+    depth = _still_depth(scene)
+
+    def observe(sc, p, s):
+        return {"depth": depth_at(sc, s.x, probe_x)}
+
+    times = (np.arange(1, n_steps // record_every + 1) * record_every) * dt
+    loss, misfit, _ = _loss_fn(reference, times, depth, fit_from, period, temperature)
+    obj = Objective(
+        scene,
+        params,
+        loss,
+        names=names,
+        n_steps=n_steps,
+        dt=dt,
+        observe=observe,
+        record_every=record_every,
+        remat=remat,
+        allow_unstable=allow_unstable,
+    )
+    p0 = np.array([float(getattr(params, n)) for n in names])
+    theta = jnp.zeros(len(names))
+    # Adam with a cosine-decayed step: full steps while far off, small ones to settle
+    # (a constant step keeps oscillating about the minimum, the momentum overshooting).
+    schedule = optax.cosine_decay_schedule(learning_rate, max(1, iterations), alpha=0.02)
+    opt = optax.adam(schedule, b1=b1)
+    state = opt.init(theta)
+    history = []
+    grad_fn = obj.value_and_grad if mode == "reverse" else obj.forward_grad
+    first = None
+    for it in range(iterations):
+        values = p0 * np.exp(np.asarray(theta, np.float64))
+        ratio = obj.check_stable(values)
+        if ratio > 1.0 and not allow_unstable:
+            raise ConfigError(
+                f"iteration {it}: {dict(zip(names, values))} makes the fixed dt {obj.dt:.3g} s "
+                f"{ratio:.2f} × the stable step; lower dt_factor (now {dt_factor})"
+            )
+        val, g = grad_fn(values)
+        if not math.isfinite(val) or not all(math.isfinite(v) for v in g.values()):
+            raise ConfigError(
+                f"iteration {it}: non-finite loss or gradient at {dict(zip(names, values))}; "
+                "lower the learning rate or start nearer"
+            )
+        if first is None:
+            first = obj.last_records["depth"] - depth
+        # d loss / d theta = d loss / d p · p
+        gth = jnp.asarray([g[n] * v for n, v in zip(names, values)])
+        entry = {"iteration": it, "loss": val, **dict(zip(names, values.tolist()))}
+        entry.update({f"grad_{n}": g[n] for n in names})
+        history.append(entry)
+        if log is not None:
+            log(entry)
+        updates, state = opt.update(gth, state)
+        theta = optax.apply_updates(theta, updates)
+        if tol > 0 and float(jnp.max(jnp.abs(updates))) < tol:
+            break
+    values = p0 * np.exp(np.asarray(theta, np.float64))
+    rec = obj.records(values)
+    eta = rec["depth"] - depth
+    final_loss = float(loss(jax.tree.map(jnp.asarray, rec)))
+    rms = float(np.sqrt(np.mean(np.asarray(misfit(jnp.asarray(eta))) ** 2)))
+    entry = {"iteration": len(history), "loss": final_loss, **dict(zip(names, values.tolist()))}
+    if log is not None:
+        log(entry)
+    history.append(entry)
+    return FitResult(
+        names=names,
+        values=dict(zip(names, values.tolist())),
+        initial=dict(zip(names, p0.tolist())),
+        history=history,
+        loss=final_loss,
+        rms=rms,
+        reference=reference,
+        t=times,
+        fitted=np.asarray(eta),
+        first=np.asarray(first),
+        period=period,
+        fit_from=fit_from,
+        wall_time=time.perf_counter() - t0,
+        dt=float(dt),
+        n_steps=n_steps,
+    )
+
+
+def _still_depth(scene: Scene) -> float:
+    """The still liquid depth [m] (the top of the highest block starting at the floor)."""
+    return max(b.y1 for b in scene.fluid if b.y0 == 0.0)
+
+
+def write_fit(path, fit: FitResult, scene: Scene, params: Params) -> None:
+    """The fit as HDF5 (atomic): fitted values, history, fitted/first/reference series."""
+    import json
+
+    from .io import _write_params, atomic_h5, scene_to_dict
+
+    fitted = params.replace(**fit.values)
+    with atomic_h5(path) as f:
+        f.attrs["kind"] = "calibration"
+        f.attrs["scene"] = json.dumps(scene_to_dict(scene))
+        meta = {
+            "names": list(fit.names),
+            "values": fit.values,
+            "initial": fit.initial,
+            "loss": fit.loss,
+            "rms": fit.rms,
+            "reference": fit.reference.path,
+            "reference_kind": fit.reference.kind,
+            "fit_from": fit.fit_from,
+            "period": fit.period,
+            "dt": fit.dt,
+            "n_steps": fit.n_steps,
+            "wall_time_s": fit.wall_time,
+        }
+        f.attrs["meta"] = json.dumps(meta)
+        _write_params(f, fitted)
+        h = f.create_group("history")
+        for k in fit.history[0]:
+            h.create_dataset(k, data=np.asarray([e.get(k, np.nan) for e in fit.history]))
+        r = f.create_group("records")
+        r.create_dataset("t", data=fit.t)
+        r.create_dataset("elevation", data=fit.fitted)
+        r.create_dataset("elevation_initial", data=fit.first)
+        r.create_dataset("probe_x", data=fit.reference.probe_x)
+        g = f.create_group("reference")
+        g.create_dataset("t", data=fit.reference.t)
+        g.create_dataset("values", data=fit.reference.values)
+
+
+def plot_fit(path, fit: FitResult) -> None:
+    """Figure: loss history (log scale) and fitted, starting and reference series."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ref = fit.reference
+    fig, (a0, a1) = plt.subplots(1, 2, figsize=(11, 3.6), gridspec_kw={"width_ratios": [1, 2]})
+    a0.semilogy([e["iteration"] for e in fit.history], [e["loss"] for e in fit.history], "o-")
+    a0.set_xlabel("Adam iteration")
+    a0.set_ylabel("normalised loss")
+    a0.set_title(", ".join(f"{n} = {v:.4g}" for n, v in fit.values.items()))
+    for j, x in enumerate(ref.probe_x):
+        if ref.kind == "series":
+            a1.plot(ref.t, ref.values[:, j] * 1e3, "k.", ms=3, label=f"reference x = {x:g} m")
+            a1.plot(fit.t, fit.first[:, j] * 1e3, ":", label="start")
+            a1.plot(fit.t, fit.fitted[:, j] * 1e3, "-", label="fitted")
+            a1.set_xlabel("t [s]")
+        else:
+            a1.plot(ref.t, ref.values[:, j] * 1e3, "ko", label=f"reference x = {x:g} m")
+            from .probes import period_maxima
+
+            for series, lab in ((fit.first, "start"), (fit.fitted, "fitted")):
+                m, _, _ = period_maxima(fit.t, series[:, j], fit.period)
+                a1.plot(np.arange(len(m)), m * 1e3, "s-", label=lab)
+            a1.set_xlabel("period")
+    if fit.fit_from > 0 and ref.kind == "series":
+        a1.axvline(fit.fit_from, color="grey", lw=0.8)
+    a1.set_ylabel("elevation [mm]")
+    a1.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,349 @@
+"""Gradients of observables through whole runs: checkpointed reverse mode and forward mode.
+
+A run is a function of the traced parameters (α, μ, ω, A, c_s, ...): the initial state
+(hydrostatic δ depends on c_s), the priming force evaluation, and the ``lax.scan`` of
+:func:`sphjax.simulate`, neighbour-list rebuilds included (the list indices are integers and
+carry no derivative; a rebuild changes which pairs are *listed*, not the kernel-weighted sum,
+since pairs beyond the support weigh zero).
+
+Memory. Reverse mode keeps what the backward pass needs. :func:`nested_scan` splits a scan
+of n iterations into L nested scans of ≈ n^(1/L) iterations whose bodies are rematerialised
+(``jax.checkpoint``), so the stored carries grow as L n^(1/L) instead of n, for ≈ L − 1 extra
+forward passes (``remat=`` of :func:`sphjax.simulate`; the default, ``"nested"``, is L = 2).
+
+Two rules a gradient run must follow, enforced by :class:`Objective`:
+
+- the step Δt is fixed (chosen once on the host from the starting parameters, with a margin
+  ``dt_factor``): the step count of a scan cannot depend on a traced value;
+- the neighbour list is allocated on the host; an overflow is data, and the objective re-runs
+  with a larger list (a new compilation) instead of returning a wrong gradient.
+
+Limits (measured, benchmarks/fd_check.py and fit_faltinsen.py): over 10³ steps of the tiny
+glycerine tank AD matches central differences (Wendland C2: ≤ 2e-6); over 10⁴ steps the
+tangent of the particle system grows ~e⁴⁸ (|∂loss/∂μ| ~ 1e21 against a finite-difference
+slope of 2e7, and reverse and forward mode no longer agree): pointwise gradients of long runs
+are not a useful descent direction. Fit over windows of ≲ 10³-10⁴ steps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .config import ConfigError, Params, Scene
+
+__all__ = [
+    "REMAT_POLICIES",
+    "remat_levels",
+    "nested_scan",
+    "soft_max",
+    "period_soft_maxima",
+    "period_masks",
+    "Objective",
+    "central_difference",
+    "value_and_grad",
+    "forward_grad",
+]
+
+REMAT_POLICIES = ("none", "steps", "nested")
+
+
+def remat_levels(remat) -> int:
+    """The nesting depth of a ``remat`` policy: "none" → 0, "steps" → 1, "nested" → 2, an
+    int L ≥ 2 → L."""
+    if isinstance(remat, str):
+        if remat not in REMAT_POLICIES:
+            raise ConfigError(
+                f"remat={remat!r} is not one of {', '.join(map(repr, REMAT_POLICIES))} "
+                "or an int ≥ 2 (nesting levels)"
+            )
+        return REMAT_POLICIES.index(remat)
+    if isinstance(remat, bool) or not isinstance(remat, int) or remat < 2:
+        raise ConfigError(f"remat={remat!r}: give 'none', 'steps', 'nested' or an int ≥ 2")
+    return int(remat)
+
+
+def _blocks(length: int, levels: int) -> int:
+    """Number of outer blocks ≈ length^(1/levels): a divisor of ``length`` within a factor 2
+    of it when there is one (no tail scan, so one copy of the body to compile), else it."""
+    target = length ** (1.0 / levels)
+    divisors = [d for d in range(2, length) if length % d == 0 and target / 2 <= d <= 2 * target]
+    if divisors:
+        return min(divisors, key=lambda d: abs(math.log(d / target)))
+    return max(2, round(target))
+
+
+def nested_scan(f, carry, length: int, levels: int):
+    """``lax.scan(f, carry, None, length)`` with nested rematerialisation.
+
+    ``levels`` < 2: a plain scan. Otherwise the scan runs as b ≈ length^(1/levels) blocks,
+    each a checkpointed ``nested_scan`` of ``levels − 1`` levels over length // b iterations
+    (plus a tail of the remainder), so reverse mode stores b carries at this level. Outputs
+    are stacked over the ``length`` iterations as by ``lax.scan``.
+    """
+    if levels < 2 or length < 4:
+        return jax.lax.scan(f, carry, None, length=length)
+    b = _blocks(length, levels)
+    m = length // b
+    r = length - b * m
+
+    def block(c, _):
+        return nested_scan(f, c, m, levels - 1)
+
+    carry, ys = jax.lax.scan(jax.checkpoint(block, prevent_cse=False), carry, None, length=b)
+    ys = jax.tree.map(lambda y: y.reshape((b * m,) + y.shape[2:]), ys)
+    if r:
+        carry, tail = nested_scan(f, carry, r, levels - 1)
+        ys = jax.tree.map(lambda a, z: jnp.concatenate([a, z], axis=0), ys, tail)
+    return carry, ys
+
+
+# ---- smooth observables --------------------------------------------------------------------
+
+
+def soft_max(x, temperature, axis=0, where=None):
+    """T · log Σ exp(x / T) along ``axis``: a smooth upper bound of max(x), within
+    T log(n) of it, whose gradient is the softmax weights (finite everywhere)."""
+    return temperature * jax.nn.logsumexp(x / temperature, axis=axis, where=where)
+
+
+def period_masks(t, period: float, n_periods: int | None = None) -> np.ndarray:
+    """Boolean masks [k, T] of the record times ``t`` (numpy) in each full period
+    (k·period, (k+1)·period], the same windows as :func:`sphjax.probes.period_maxima`."""
+    t = np.asarray(t, dtype=np.float64)
+    k_all = int(np.floor(t[-1] / period + 1e-9))
+    ks = range(k_all) if n_periods is None else range(max(0, k_all - n_periods), k_all)
+    masks = [(t > k * period) & (t <= (k + 1) * period + 1e-12) for k in ks]
+    masks = [m for m in masks if m.any()]
+    return np.asarray(masks, dtype=bool).reshape(len(masks), len(t))
+
+
+def period_soft_maxima(t, eta, period: float, temperature, n_periods: int | None = None):
+    """Smooth per-period maxima: :func:`soft_max` of ``eta`` [T(, P)] over each period window
+    of the host times ``t`` [T]. Returns [k(, P)]; → the maxima of
+    :func:`sphjax.probes.period_maxima` as ``temperature`` → 0."""
+    masks = period_masks(t, period, n_periods)
+    eta = jnp.asarray(eta)
+    extra = (1,) * (eta.ndim - 1)
+    rows = [
+        soft_max(eta, temperature, axis=0, where=jnp.asarray(m).reshape((-1,) + extra))
+        for m in masks
+    ]
+    return jnp.stack(rows) if rows else jnp.zeros((0,) + eta.shape[1:], eta.dtype)
+
+
+# ---- objectives ------------------------------------------------------------------------------
+
+
+def _check_names(params: Params, names) -> tuple[str, ...]:
+    names = tuple(names)
+    fields = [f.name for f in dataclasses.fields(params)]
+    if not names:
+        raise ConfigError("names: give at least one parameter to differentiate")
+    for n in names:
+        if n not in fields:
+            raise ConfigError(f"parameter {n!r} is not a field of Params ({', '.join(fields)})")
+        if np.ndim(getattr(params, n)) != 0:
+            raise ConfigError(f"parameter {n!r} is not a scalar; only scalars can be fitted")
+    if len(set(names)) != len(names):
+        raise ConfigError(f"names={names} lists a parameter twice")
+    return names
+
+
+@dataclasses.dataclass
+class Objective:
+    """A scalar loss of the records of one run, as a function of chosen scalar parameters.
+
+    ``loss(records) -> scalar``, where ``records`` is what :func:`sphjax.simulate` records:
+    ``"t"`` and the outputs of ``observe`` stacked over the n_steps // record_every records.
+    The duration is ``n_steps`` or ``t_end``; Δt is fixed at ``dt`` or at ``dt_factor`` of
+    the stable step of ``params`` (a parameter that lowers the stable step, c_s, μ or α going
+    up, must stay within the margin: :meth:`check_stable` says when it does not).
+
+    ``value(v)``, ``value_and_grad(v)`` (reverse mode, checkpointed by ``remat``) and
+    ``forward_grad(v)`` (forward mode, one jvp per parameter; cheaper for one or two
+    parameters and no stored trajectory) take ``v``: a dict name → value, or a sequence in the
+    order of ``names``; missing names keep their value in ``params``. ``fn`` is the pure
+    function of a vector of ``len(names)`` values returning (loss, (records, overflowed)), for
+    users who compose their own transforms (``jax.vmap``, ``jax.hessian``).
+    """
+
+    scene: Scene
+    params: Params
+    loss: Callable
+    names: Sequence[str] = ("alpha",)
+    n_steps: int | None = None
+    t_end: float | None = None
+    dt: float | None = None
+    dt_factor: float = 0.9
+    observe: Callable | None = None
+    record_every: int = 1
+    remat: str | int = "nested"
+    allow_unstable: bool = False
+
+    def __post_init__(self):
+        from .checks import check_run
+        from .run import choose_dt
+
+        self.names = _check_names(self.params, self.names)
+        remat_levels(self.remat)
+        check_run(self.scene, self.params, allow_unstable=self.allow_unstable)
+        if self.params.rho0.ndim != 0:
+            raise ConfigError("Objective takes one parameter set, not a batch (use jax.vmap)")
+        if not (isinstance(self.record_every, int) and self.record_every > 0):
+            raise ConfigError(f"record_every={self.record_every!r} must be an int > 0")
+        n, dt = choose_dt(
+            self.scene, self.params, self.t_end, self.n_steps, self.dt, self.dt_factor
+        )
+        n = int(math.ceil(n / self.record_every)) * self.record_every
+        if n <= 0:
+            raise ConfigError(f"n_steps={n} must be > 0")
+        self.n_steps, self.dt = n, float(np.asarray(dt))
+        n_rec = n // self.record_every
+        self.times = (np.arange(1, n_rec + 1) * self.record_every) * self.dt  # record t [s]
+        from .neighbours import allocate
+        from .state import initial_state
+
+        self.neighbours = allocate(self.scene, initial_state(self.scene, self.params).x)
+        self._compile()
+
+    # -- the pure function ------------------------------------------------------------------
+    def _compile(self):
+        scene, base, names, nb = self.scene, self.params, self.names, self.neighbours
+        dt = jnp.asarray(self.dt, base.dtype)
+
+        from .integrate import prime
+        from .run import simulate
+        from .state import initial_state
+
+        def fn(values):
+            p = base.replace(**{n: values[i] for i, n in enumerate(names)})
+            s = prime(scene, p, initial_state(scene, p), nb)
+            _, nb_out, records, _ = simulate(
+                scene,
+                p,
+                s,
+                nb,
+                n_steps=self.n_steps,
+                dt=dt,
+                observe=self.observe,
+                record_every=self.record_every,
+                remat=self.remat,
+            )
+            return self.loss(records), (records, nb_out.overflowed)
+
+        def fwd(values):
+            # One jvp per basis vector, vmapped: the primal does not depend on the tangent,
+            # so it is computed once (vmap leaves it unbatched).
+            basis = jnp.eye(len(names), dtype=values.dtype)
+            primal, (grads, _) = jax.vmap(
+                lambda e: jax.jvp(fn, (values,), (e,)), out_axes=(None, 0)
+            )(basis)
+            val, (records, over) = primal
+            return val, grads, over, records
+
+        self.fn = fn
+        self._value = jax.jit(fn)
+        self._vg = jax.jit(jax.value_and_grad(fn, has_aux=True))
+        self._fwd = jax.jit(fwd)
+
+    def vector(self, values=None):
+        """Parameter values as the vector ``fn`` takes (dict, sequence or None)."""
+        if values is None:
+            values = {}
+        if isinstance(values, dict):
+            unknown = set(values) - set(self.names)
+            if unknown:
+                raise ConfigError(f"values for {sorted(unknown)}, not in names={self.names}")
+            vals = [values.get(n, getattr(self.params, n)) for n in self.names]
+        else:
+            vals = list(values)
+            if len(vals) != len(self.names):
+                raise ConfigError(f"{len(vals)} values for names={self.names}")
+        return jnp.asarray(jnp.stack([jnp.asarray(v) for v in vals]), self.params.dtype)
+
+    def _retry(self, call, values):
+        from .neighbours import enlarged
+        from .state import initial_state
+
+        v = self.vector(values)
+        for _ in range(4):
+            out = call(v)
+            if not bool(out[-1]):
+                return out
+            x0 = initial_state(self.scene, self.params).x
+            self.neighbours = enlarged(self.scene, x0, self.neighbours)
+            self._compile()
+        raise RuntimeError("neighbour list still overflows after 4 enlargements")
+
+    def _plain(self, values):
+        def call(v):
+            val, (rec, over) = self._value(v)
+            return val, rec, over
+
+        return self._retry(call, values)
+
+    def records(self, values=None) -> dict:
+        """The run's records (numpy) at ``values``."""
+        return jax.tree.map(np.asarray, self._plain(values)[1])
+
+    def value(self, values=None) -> float:
+        """The loss at ``values`` (forward only)."""
+        return float(self._plain(values)[0])
+
+    def value_and_grad(self, values=None):
+        """(loss, {name: ∂loss/∂name}) by reverse mode through the checkpointed scan."""
+
+        def call(v):
+            (val, (rec, over)), g = self._vg(v)
+            return val, g, rec, over
+
+        val, g, rec, _ = self._retry(call, values)
+        self.last_records = jax.tree.map(np.asarray, rec)
+        return float(val), {n: float(g[i]) for i, n in enumerate(self.names)}
+
+    def forward_grad(self, values=None):
+        """(loss, {name: ∂loss/∂name}) by forward mode (a jvp per parameter, vmapped)."""
+
+        def call(v):
+            val, g, over, rec = self._fwd(v)
+            return val, g, rec, over
+
+        val, g, rec, _ = self._retry(call, values)
+        self.last_records = jax.tree.map(np.asarray, rec)
+        return float(val), {n: float(g[i]) for i, n in enumerate(self.names)}
+
+    def check_stable(self, values=None) -> float:
+        """The ratio Δt / stable step at ``values`` (≤ 1: the fixed Δt is still stable)."""
+        from .integrate import stable_dt
+
+        v = self.vector(values)
+        p = self.params.replace(**{n: v[i] for i, n in enumerate(self.names)})
+        return float(self.dt / float(stable_dt(self.scene, p)))
+
+
+def central_difference(f, x: float, rel_step: float = 1e-3, richardson: bool = True) -> float:
+    """df/dx at ``x`` by central differences with step h = rel_step · |x|: the 4-point
+    stencil [−f(x+2h) + 8f(x+h) − 8f(x−h) + f(x−2h)] / 12h (Richardson extrapolation of two
+    central differences, truncation O(h⁴)) or the plain (f(x+h) − f(x−h)) / 2h (O(h²))."""
+    h = rel_step * abs(x) if x != 0 else rel_step
+    if not richardson:
+        return (f(x + h) - f(x - h)) / (2.0 * h)
+    return (-f(x + 2 * h) + 8.0 * f(x + h) - 8.0 * f(x - h) + f(x - 2 * h)) / (12.0 * h)
+
+
+def value_and_grad(loss, scene: Scene, params: Params, names=("alpha",), **kwargs):
+    """(loss, {name: gradient}) of ``loss(records)`` at ``params`` by checkpointed reverse
+    mode; keyword arguments as :class:`Objective` (``n_steps`` or ``t_end``, ``observe``,
+    ``record_every``, ``remat``, ``dt``, ``dt_factor``)."""
+    return Objective(scene, params, loss, names, **kwargs).value_and_grad()
+
+
+def forward_grad(loss, scene: Scene, params: Params, names=("alpha",), **kwargs):
+    """Same as :func:`value_and_grad` by forward mode (jvp), no stored trajectory."""
+    return Objective(scene, params, loss, names, **kwargs).forward_grad()

@@ -1,0 +1,237 @@
+"""Calibration: malformed references are refused before any compute, a synthetic twin
+recovers a known α, and ``sphjax calibrate`` runs end to end.
+
+The twin and the CLI run on the smallest swaying tank (0.1 m × 0.02 m of liquid, 4 rows,
+80 particles), float32, with Monaghan's artificial viscosity: a run of ~0.1 s is a few
+hundred steps, so each Adam iteration costs well under a second after compilation.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import h5py
+import numpy as np
+import pytest
+
+import sphjax as sj
+from sphjax import scenes
+from sphjax.calibrate import Reference, calibrate, load_reference
+from sphjax.config import ConfigError, Start, Viscosity
+from sphjax.probes import depth_at
+
+FALTINSEN = "/work/shared/data/faltinsen_2000_sloshing.csv"
+
+
+def _tank(alpha=0.1):
+    scene, params = scenes.sloshing_tank(
+        length=0.1, depth=0.02, height=0.05, rows=4, amplitude=0.004, start=Start.LAB_REST
+    )
+    return scene.replace(viscosity=Viscosity.ARTIFICIAL), params.replace(alpha=alpha)
+
+
+# ---- malformed references ----------------------------------------------------------------
+
+
+def _write(tmp_path, name, text):
+    p = tmp_path / name
+    p.write_text(text)
+    return str(p)
+
+
+GOOD = "t,0.0,0.05\n0.01,0.001,0.0\n0.02,0.002,0.0005\n0.03,0.001,0.0\n"
+
+BAD_CSV = {
+    "empty": ("", ["empty"]),
+    "header only": ("t,0.05\n", ["no data rows"]),
+    "missing t": ("time,0.05\n0.1,0.0\n0.2,0.0\n", ["missing column 't'", "'t,0.05'"]),
+    "non-monotone t": ("t,0.05\n0.1,0\n0.3,0\n0.2,0\n", ["'t'", "not strictly increasing"]),
+    "duplicate t": ("t,0.05\n0.1,0\n0.1,0\n", ["'t'", "not strictly increasing"]),
+    "NaN": ("t,0.05\n0.1,0.001\n0.2,nan\n", ["'0.05'", "row 2", "NaN"]),
+    "inf in t": ("t,0.05\n0.1,0.001\ninf,0.0\n", ["'t'", "row 2"]),
+    "negative t": ("t,0.05\n-0.1,0.001\n0.2,0.0\n", ["'t'", "negative"]),
+    "probe outside": ("t,0.5\n0.1,0.0\n0.2,0.0\n", ["'0.5'", "outside the tank"]),
+    "unknown column": ("t,H\n0.1,0.0\n0.2,0.0\n", ["'H'", "--reference-probes H=0.05"]),
+    "no probe column": ("t\n0.1\n0.2\n", ["no probe column"]),
+    "ragged row": ("t,0.05\n0.1,0.0\n0.2\n", ["line 3", "every row"]),
+    "text value": ("t,0.05\n0.1,0.0\n0.2,high\n", ["line 3", "non-number"]),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_CSV))
+def test_malformed_csv_is_refused_naming_file_field_and_fix(tmp_path, case):
+    text, words = BAD_CSV[case]
+    scene, _ = _tank()
+    path = _write(tmp_path, "ref.csv", text)
+    with pytest.raises(ConfigError) as e:
+        load_reference(path, scene=scene)
+    msg = str(e.value)
+    assert path in msg, msg
+    for w in words:
+        assert w in msg, (w, msg)
+
+
+def test_missing_file_and_bad_hdf5_are_refused(tmp_path):
+    with pytest.raises(ConfigError, match="not found"):
+        load_reference(str(tmp_path / "nope.csv"))
+    p = tmp_path / "ref.h5"
+    with h5py.File(p, "w") as f:
+        f["t"] = np.array([0.1, 0.2])
+        f["elevation"] = np.zeros((2, 1))
+    with pytest.raises(ConfigError, match="probe_x") as e:
+        load_reference(str(p))
+    assert str(p) in str(e.value)
+    with h5py.File(p, "w") as f:
+        f["t"] = np.array([0.1, 0.2, 0.15])
+        f["elevation"] = np.zeros((3, 1))
+        f["probe_x"] = np.array([0.05])
+    with pytest.raises(ConfigError, match="not strictly increasing"):
+        load_reference(str(p))
+    with h5py.File(p, "w") as f:
+        f["t"] = np.array([0.1, 0.2])
+        f["elevation"] = np.zeros((3, 1))
+        f["probe_x"] = np.array([0.05])
+    with pytest.raises(ConfigError, match="shape"):
+        load_reference(str(p))
+
+
+def test_good_references_load(tmp_path):
+    scene, _ = _tank()
+    ref = load_reference(_write(tmp_path, "ok.csv", GOOD), scene=scene)
+    assert ref.kind == "series" and ref.values.shape == (3, 2)
+    np.testing.assert_array_equal(ref.probe_x, [0.0, 0.05])
+    m = load_reference(_write(tmp_path, "m.csv", "period,x=0.01\n0,0.002\n1,0.003\n"))
+    assert m.kind == "maxima" and m.probe_x.tolist() == [0.01]
+    # Faltinsen et al. (2000), J. Fluid Mech. 407, Fig. 7 (shared/data/README.md): probe
+    # 0.05 m from the wall, a column named H. Digitised from a figure, it repeats three
+    # times (steep segments): refused as it is, loaded once the repeats are merged.
+    with pytest.raises(ConfigError, match="row 34: 2.2302 after 2.2302"):
+        load_reference(FALTINSEN, probes={"H": 0.05})
+    rows = np.loadtxt(FALTINSEN, delimiter=",", skiprows=1)
+    t, i = np.unique(rows[:, 0], return_inverse=True)
+    h = np.bincount(i, rows[:, 1]) / np.bincount(i)
+    path = _write(tmp_path, "f.csv", "t,H\n" + "".join(f"{a},{b}\n" for a, b in zip(t, h)))
+    f = load_reference(path, probes={"H": 0.05})
+    assert f.kind == "series" and len(f.t) == 168 and f.probe_x.tolist() == [0.05]
+    assert 9.8 < f.t[-1] < 10.0 and 0.05 < f.values.max() < 0.2
+
+
+def test_refusals_come_before_any_compute(tmp_path, monkeypatch):
+    """calibrate refuses a parameter the scene cannot fit and a reference longer than the
+    run before it builds anything: the run functions are never called."""
+    import sphjax.grad as grad_module
+
+    def boom(*a, **k):
+        raise AssertionError("compute started")
+
+    monkeypatch.setattr(grad_module, "Objective", boom)
+    scene, params = _tank()
+    ref = load_reference(_write(tmp_path, "ok.csv", GOOD), scene=scene)
+    with pytest.raises(ConfigError, match="cannot fit 'rho0'"):
+        calibrate(scene, params, ref, names=("rho0",))
+    with pytest.raises(ConfigError, match="Viscosity.CLEARY"):
+        calibrate(scene, params, ref, names=("mu",))
+    with pytest.raises(ConfigError, match="beyond the run's t_end"):
+        calibrate(scene, params, ref, t_end=0.02)
+
+
+# ---- the synthetic twin ------------------------------------------------------------------
+
+ALPHA_TRUE = 0.3
+T_END = 0.05  # s: an eighth of the sway period 2π/ω ≈ 0.40 s; the lab-rest start hits the walls
+
+
+def _twin_reference(scene, params):
+    """The reference: the same case at α* recorded every 10 steps at the wall and mid-tank."""
+    px = np.array([0.0, 0.05])
+
+    def observe(sc, p, s):
+        return {"depth": depth_at(sc, s.x, px.astype(s.x.dtype))}
+
+    res = sj.run(
+        scene,
+        params.replace(alpha=ALPHA_TRUE),
+        t_end=T_END,
+        observe=observe,
+        record_every=10,
+        dt_factor=0.9,
+    )
+    return Reference(
+        "<twin α=0.3>", "series", res.records["t"], res.records["depth"] - 0.02, px, ("0", "0.05")
+    )
+
+
+def test_twin_recovers_alpha_within_one_percent():
+    """Reference from α* = 0.3, start at α = 0.1 (3× off): Adam on log α (the defaults:
+    learning rate 0.2, cosine decay, b1 = 0.5, loss normalised by the reference's mean
+    square; forward-mode gradients) recovers α* within 1 % in 30 iterations (measured:
+    0.2996, 0.13 % off). The twin's minimum is at α* up to the reference's own Δt and record
+    times (the loss floor, 3e-4 of the start); 1 % tests the optimiser and the gradient."""
+    scene, params = _tank(alpha=0.1)
+    ref = _twin_reference(scene, params)
+    fit = calibrate(scene, params, ref, names=("alpha",), iterations=30, records_per_period=200)
+    alpha = fit.values["alpha"]
+    assert abs(alpha / ALPHA_TRUE - 1) < 0.01, (alpha, [e["alpha"] for e in fit.history])
+    assert fit.history[-1]["loss"] < 1e-2 * fit.history[0]["loss"]
+
+
+# ---- the CLI -----------------------------------------------------------------------------
+
+
+def test_cli_calibrate_end_to_end(tmp_path, capsys):
+    """`sphjax calibrate` at tiny size against the Faltinsen-format CSV layout: writes the
+    fit file and the figure and prints a --json summary."""
+    from sphjax.cli import main
+
+    ref = _write(tmp_path, "ref.csv", "t,W\n0.02,0.0005\n0.04,0.001\n0.06,0.0015\n")
+    out = tmp_path / "fit.h5"
+    argv = [
+        "calibrate",
+        "--reference",
+        ref,
+        "--reference-probes",
+        "W=0.0",
+        "--length",
+        "0.1",
+        "--depth",
+        "0.02",
+        "--tank-height",
+        "0.05",
+        "--rows",
+        "4",
+        "--amplitude",
+        "0.004",
+        "--start",
+        "lab-rest",
+        "--alpha",
+        "0.2",
+        "--fit",
+        "alpha",
+        "--iterations",
+        "2",
+        "--t-end",
+        "0.06",
+        "--output",
+        str(out),
+        "--json",
+    ]
+    assert main(argv) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["iterations"] == 2 and summary["output"] == str(out)
+    assert math.isfinite(summary["loss"]) and summary["fitted"]["alpha"] > 0
+    assert (tmp_path / "fit.png").stat().st_size > 1000
+    with h5py.File(out) as f:
+        assert f.attrs["kind"] == "calibration"
+        assert f["history/loss"].shape == (3,)
+        assert f["records/elevation"].shape[1] == 1
+        assert float(f["params/alpha"][()]) == pytest.approx(summary["fitted"]["alpha"])
+
+
+def test_cli_refuses_malformed_reference(tmp_path, capsys):
+    from sphjax.cli import main
+
+    ref = _write(tmp_path, "bad.csv", "t,0.05\n0.1,0\n0.05,0\n")
+    assert main(["calibrate", "--reference", ref, "--alpha", "0.1"]) == 2
+    err = capsys.readouterr().err
+    assert ref in err and "not strictly increasing" in err
