@@ -1,0 +1,226 @@
+"""Sweep throughput: a batch of B members in one program against B runs one after another.
+
+    python benchmarks/bench_sweep.py            # the README table (N ≈ 150, 1350, 15000)
+    python benchmarks/bench_sweep.py --quick    # B = 1 and 8 only (4 at N = 15000)
+    python benchmarks/bench_sweep.py --quick --cpu-time   # CPU seconds: a shared machine
+
+For the swaying glycerine tank (no-slip, Gaussian kernel) at a given size, members at
+ω/ω1 spread over 0.5-2.0, each with the same Δt (the stable step of the batch), from rest:
+
+- "sequential": one member's compiled chunk, timed for members 0 and B−1 and multiplied by
+  B (the members cost the same per step; only ω differs);
+- "vmap": all B members vmapped in one program (``sphjax.run``'s batch, one rebuild decision
+  for the batch);
+- "blocks of m": the members vmapped in blocks of m, the blocks one after another inside the
+  same program (``run(member_block=m)``: each block its own rebuild decision);
+- "2 devices": the batch sharded over two host devices (``--xla_force_host_platform_
+  device_count=2``, in a child process) against the same batch on one of them.
+
+Throughput is particle-steps per wall-second (B × N × steps / time), medians of repeats after
+compilation. Memory per member is XLA's estimate for the compiled chunk (arguments, outputs
+and temporaries) divided by B. The machine is shared: compare ratios within one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+
+SIZES = {150: 3, 1350: 9, 15000: 30}  # N -> H/dx of the 1 m × 6 cm tank
+
+
+def _setup(rows, b, steps):
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import sphjax as sj
+    from sphjax import scenes
+    from sphjax.neighbours import allocate
+    from sphjax.run import _prime
+    from sphjax.state import initial_state
+    from sphjax.sweep import sweep_params
+
+    scene, params = scenes.sloshing_tank(rows=rows)
+    ratios = np.linspace(0.5, 2.0, b) if b > 1 else np.array([1.1])
+    batch = sweep_params(scene, params, ratios)
+    dt = float(np.min(np.asarray(sj.stable_dt(scene, batch))))
+    state = jax.vmap(lambda p: initial_state(scene, p))(batch)
+    nb1 = allocate(scene, state.x[0])
+    nb = jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + a.shape), nb1)
+    state, nb = _prime(scene, batch, state, nb, True)
+    return scene, batch, state, nb, nb1, jnp.full((b,), dt, batch.dtype), steps
+
+
+CLOCK = {"clock": time.perf_counter}  # wall, or this process's CPU time (--cpu-time)
+
+
+def _median(fn, repeat):
+    import jax
+
+    out = jax.block_until_ready(fn())  # compile and run once
+    clock = CLOCK["clock"]
+    ts = []
+    for _ in range(repeat):
+        t0 = clock()
+        out = jax.block_until_ready(fn())
+        ts.append(clock() - t0)
+    return statistics.median(ts), out
+
+
+def _memory(jitted, *args, **kw) -> float:
+    try:
+        m = jitted.lower(*args, **kw).compile().memory_analysis()
+        return float(m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes)
+    except Exception:  # noqa: BLE001 (not every backend reports it)
+        return float("nan")
+
+
+def single_time(scene, batch, state, nb1, dt, steps, repeat, i):
+    import jax
+
+    from sphjax.run import _prime, _simulate_jit
+
+    p = jax.tree.map(lambda a: a[i], batch)
+    s = jax.tree.map(lambda a: a[i], state)
+    s, n = _prime(scene, p, s, nb1, False)
+    kw = dict(n_steps=steps, dt=dt[i], observe=None, record_every=steps, batched=False)
+    t, out = _median(lambda: _simulate_jit(scene, p, s, n, **kw), repeat)
+    return t, int(out[3]), _memory(_simulate_jit, scene, p, s, n, **kw)
+
+
+def batch_time(scene, batch, state, nb, dt, steps, repeat, mesh=None, block=None):
+    from sphjax.run import _simulate_jit, _simulate_members
+
+    kw = dict(n_steps=steps, dt=dt, observe=None, record_every=steps, batched=True)
+    if mesh is None and block is None:
+        fn, extra = _simulate_jit, {}
+    else:
+        fn, extra = _simulate_members, dict(mesh=mesh, block=block)
+    t, out = _median(lambda: fn(scene, batch, state, nb, **kw, **extra), repeat)
+    return t, int(out[3]), _memory(fn, scene, batch, state, nb, **kw, **extra)
+
+
+def size_table(n_target, batches, steps, repeat, blocks):
+    rows = SIZES[n_target]
+    print(
+        f"\n### N = {n_target} (tank 1 m × 6 cm, H/dx = {rows}), {steps} steps, "
+        f"particle-steps/s ({'CPU' if CLOCK['clock'] is time.process_time else 'wall'})\n"
+    )
+    print(
+        "| B | sequential | vmap | vmap / sequential | "
+        + " | ".join(f"blocks of {m} | / sequential" for m in blocks)
+        + " | rebuilds seq / vmap | memory per member, seq / vmap [MB] |"
+    )
+    print("|" + "---|" * (6 + 2 * len(blocks)))
+    for b in batches:
+        scene, batch, state, nb, nb1, dt, k = _setup(rows, b, steps)
+        n = scene.n_particles
+        t0, r0, mem1 = single_time(scene, batch, state, nb1, dt, k, repeat, 0)
+        t1, r1, _ = single_time(scene, batch, state, nb1, dt, k, repeat, b - 1)
+        t_seq = b * 0.5 * (t0 + t1)
+        t_vm, r_vm, mem_b = batch_time(scene, batch, state, nb, dt, k, repeat)
+        work = b * n * k
+        thr = lambda t, w=work: w / t  # noqa: E731
+        cells = []
+        for m in blocks:
+            if b >= 4 and m < b and b % m == 0:  # blocks timed for the larger batches
+                t_m, _, _ = batch_time(scene, batch, state, nb, dt, k, repeat, block=m)
+                cells += [f"{thr(t_m):.3g}", f"{t_seq / t_m:.2f}"]
+            else:
+                cells += ["", ""]
+        print(
+            f"| {b} | {thr(t_seq):.3g} | {thr(t_vm):.3g} | {t_seq / t_vm:.2f} | "
+            + " | ".join(cells)
+            + f" | {(r0 + r1) / 2:.0f} / {r_vm} | {mem1 / 1e6:.2f} / {mem_b / b / 1e6:.2f} |",
+            flush=True,
+        )
+
+
+def sharded_child(sizes, b, steps, repeat):
+    """Run in a process with two host devices: one device against both, same batch."""
+    import jax
+
+    from sphjax.sweep import device_mesh
+
+    assert len(jax.devices()) == 2, jax.devices()
+    out = []
+    for n_target in sizes:
+        scene, batch, state, nb, _, dt, k = _setup(SIZES[n_target], b, steps)
+        n = scene.n_particles
+        t1, _, _ = batch_time(scene, batch, state, nb, dt, k, repeat)
+        t2, _, _ = batch_time(scene, batch, state, nb, dt, k, repeat, mesh=device_mesh())
+        out.append(dict(n=n, b=b, steps=k, one=b * n * k / t1, two=b * n * k / t2))
+    print("RESULT " + json.dumps(out))
+
+
+def sharded_table(sizes, b, steps, repeat):
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    cmd = [sys.executable, __file__, "--child", ",".join(map(str, sizes))]
+    cmd += ["--child-batch", str(b), "--steps", str(steps), "--repeat", str(repeat)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")]
+    if proc.returncode or not line:
+        print(proc.stderr[-2000:])
+        return
+    print(f"\n### Two host devices (2 cores), batch of {b}, particle-steps/s (always wall)\n")
+    print("| N | steps | one device | two devices | two / one |")
+    print("|---|---|---|---|---|")
+    for r in json.loads(line[0][7:]):
+        print(
+            f"| {r['n']} | {r['steps']} | {r['one']:.3g} | {r['two']:.3g} "
+            f"| {r['two'] / r['one']:.2f} |"
+        )
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="B = 1 and 8 (4 at N = 15000) only")
+    ap.add_argument("--steps", type=int, default=None, help="steps per timed chunk")
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--no-sharding", action="store_true", help="skip the two-device table")
+    ap.add_argument(
+        "--cpu-time",
+        action="store_true",
+        help="time by this process's CPU seconds (both cores count) instead of wall seconds: "
+        "steadier on a shared machine",
+    )
+    ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--child-batch", type=int, default=8, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.cpu_time:
+        CLOCK["clock"] = time.process_time
+    if args.child:
+        sizes = [int(s) for s in args.child.split(",")]
+        sharded_child(sizes, args.child_batch, args.steps, args.repeat)
+        return
+    import jax
+
+    print(f"jax {jax.__version__}, devices {jax.devices()}, {os.cpu_count()} CPUs")
+    if args.quick:
+        plan = [
+            (150, (1, 8), args.steps or 600),
+            (1350, (1, 8), args.steps or 200),
+            (15000, (1, 4), args.steps or 40),
+        ]
+        big = [150, 1350]
+    else:
+        plan = [
+            (150, (1, 2, 4, 8, 16), args.steps or 600),
+            (1350, (1, 2, 4, 8, 16), args.steps or 200),
+            (15000, (1, 4), args.steps or 60),
+        ]
+        big = [150, 1350]
+    for n_target, batches, steps in plan:
+        size_table(n_target, batches, steps, args.repeat, blocks=(1, 2))
+    if not args.no_sharding:
+        sharded_table(big, 8, 200, args.repeat)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,287 @@
+"""``sphjax sweep`` (paper Fig. 4: a frequency sweep as one vmapped program, sharded over the
+devices) and ``sphjax plot`` (figures redrawn from any result file).
+
+``sphjax sweep`` with no options is the quick default: glycerine, no-slip walls, H/dx = 3,
+ω/ω1 ∈ {0.5, 0.75, 0.9, 1.0, 1.1, 1.25, 1.5, 2.0}, 10 periods each. It takes the options of
+``sphjax run`` except ``--omega-ratio``.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+
+import numpy as np
+
+from . import __version__
+from .config import ConfigError
+from .sloshing import add_case_arguments
+from .sweep import DEFAULT_RATIOS, DURATIONS
+
+QUICK_ROWS = 3  # H/dx of the quick default (150 particles; glycerine is stable to H/dx ≈ 2.1)
+
+
+def parse_floats(text: str | None, option: str):
+    """A comma-separated list of numbers, or None when not given."""
+    if text is None:
+        return None
+    try:
+        vals = [float(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise ConfigError(f"{option} {text!r}: give numbers, comma-separated") from None
+    if not vals:
+        raise ConfigError(f"{option}: give at least one value")
+    return vals
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "sweep",
+        help="a frequency sweep (paper Fig. 4) as one vmapped program over all devices",
+        description="Run the swaying tank for a batch of excitation frequencies (and "
+        "optionally amplitudes, μ or α per member) in one compiled, vmapped program, sharded "
+        "over all visible devices; write one HDF5 file and the Fig. 4 response curves.",
+    )
+    add_case_arguments(p, omega_ratio=False, output="sphjax-out/sweep.h5")
+    # The quick default is H/dx = 3 unless --preset, --rows or --dx say otherwise.
+    p.set_defaults(periods=10.0, preset=None)
+    p.add_argument(
+        "--omega-ratios",
+        default=",".join(f"{r:g}" for r in DEFAULT_RATIOS),
+        help="ω/ω1 of the members, comma-separated (default: %(default)s)",
+    )
+    p.add_argument(
+        "--amplitudes",
+        default=None,
+        help="sway amplitude A [m] per member (one value for all, or one per ω/ω1); "
+        "default --amplitude",
+    )
+    p.add_argument(
+        "--mus",
+        default=None,
+        help="dynamic viscosity μ [Pa s] per member (one, or one per ω/ω1); default the "
+        "liquid's. Each is checked against the stability limit (eqs. 7-8)",
+    )
+    p.add_argument(
+        "--alphas",
+        default=None,
+        help="Monaghan α per member (one, or one per ω/ω1): artificial viscosity instead of μ",
+    )
+    p.add_argument(
+        "--duration",
+        choices=DURATIONS,
+        default="own",
+        help="own: each member runs --periods of its own period (default); common: all run "
+        "--periods periods of the slowest member and each member's statistic uses its last "
+        "--periods own periods",
+    )
+    p.add_argument(
+        "--records-per-period",
+        type=int,
+        default=100,
+        help="probe records per period of the fastest member",
+    )
+    p.add_argument(
+        "--devices",
+        type=int,
+        default=None,
+        help="shard the members over the first N devices (default: all visible devices; on "
+        "a CPU host XLA_FLAGS=--xla_force_host_platform_device_count=N makes N of the cores)",
+    )
+    p.add_argument(
+        "--member-block",
+        type=int,
+        default=None,
+        help="members vmapped together on a device, the blocks one after another in the same "
+        "program (default: all of a device's members; 1-2 for large tanks)",
+    )
+    p.add_argument(
+        "--distributed",
+        action="store_true",
+        help="several hosts: call jax.distributed.initialize() first (coordinator, process "
+        "count and id from JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID or the "
+        "cluster's environment) so that the mesh spans every host's devices. Untested across "
+        "hosts: see sphjax.sweep for what is missing",
+    )
+    p.set_defaults(func=cmd_sweep)
+
+    q = sub.add_parser(
+        "plot",
+        help="redraw the figures of a result file (sphjax run or sphjax sweep output)",
+    )
+    q.add_argument("result", help="an HDF5 file written by sphjax run or sphjax sweep")
+    q.add_argument(
+        "--output",
+        default=None,
+        help="figure path prefix (default: the result path without .h5); writes "
+        "PREFIX-response.png for a sweep, PREFIX-probes.png and PREFIX-vorticity.png for a run",
+    )
+    q.set_defaults(func=cmd_plot)
+
+
+def _start_devices(a) -> None:
+    """Multi-host start (before the devices are listed). To split a CPU host's cores into N
+    devices, start the command with XLA_FLAGS=--xla_force_host_platform_device_count=N
+    (importing sphjax already starts JAX, so it cannot be done from here)."""
+    import jax
+
+    if a.distributed:
+        jax.distributed.initialize()
+
+
+def cmd_sweep(a) -> int:
+    from .checks import check_run
+    from .sloshing import case_from_args, parse_probes
+    from .sweep import (
+        ProgressBar,
+        device_mesh,
+        response_figure,
+        run_sweep,
+        summary,
+        sweep_params,
+        write_sweep,
+    )
+    from .theory import omega1
+
+    ratios = parse_floats(a.omega_ratios, "--omega-ratios")
+    amps = parse_floats(a.amplitudes, "--amplitudes")
+    mus = parse_floats(a.mus, "--mus")
+    alphas = parse_floats(a.alphas, "--alphas")
+    if mus is not None and (alphas is not None or a.alpha is not None):
+        raise ConfigError("--mus sets the physical viscosity: do not combine it with α")
+    if a.devices is not None and a.devices < 1:
+        raise ConfigError(f"--devices {a.devices} must be ≥ 1")
+    if a.member_block is not None and a.member_block < 1:
+        raise ConfigError(f"--member-block {a.member_block} must be ≥ 1")
+    if a.records_per_period < 4:
+        raise ConfigError(f"--records-per-period {a.records_per_period} must be ≥ 4")
+    if not a.periods >= 1:
+        raise ConfigError(f"--periods {a.periods} must be ≥ 1 (the statistic is per period)")
+    for r in ratios:
+        if not (np.isfinite(r) and r > 0):
+            raise ConfigError(f"--omega-ratios: {r} must be finite and > 0")
+    _start_devices(a)
+    import jax
+
+    case = copy.copy(a)
+    if a.preset is None and a.rows is None and a.dx is None:
+        case.rows = QUICK_ROWS
+    if alphas is not None and a.alpha is None:
+        case.alpha = alphas[0]  # artificial viscosity; each member's α is set below
+    if mus is not None:
+        case.allow_unstable = True  # μ is the members' own: checked per member below
+    scene, params = case_from_args(case, omega_ratio=ratios[0])
+    probes = parse_probes(a.probes)
+    batch = sweep_params(scene, params, ratios, amplitudes=amps, mus=mus, alphas=alphas)
+    check_run(scene, batch, allow_unstable=a.allow_unstable)
+    devices = jax.devices()
+    if a.devices is not None:
+        if a.devices > len(devices):
+            raise ConfigError(f"--devices {a.devices}: only {len(devices)} visible")
+        devices = devices[: a.devices]
+    mesh = device_mesh(devices) if len(devices) > 1 else None
+    bar = None if a.json else ProgressBar(len(ratios))
+    sw = run_sweep(
+        scene,
+        batch,
+        probes,
+        periods=a.periods,
+        duration=a.duration,
+        records_per_period=a.records_per_period,
+        dt_factor=getattr(case, "dt_factor", None) or 1.0,
+        mesh=mesh,
+        member_block=a.member_block,
+        progress=bar,
+        allow_unstable=a.allow_unstable,
+    )
+    depth = a.depth
+    meta = {
+        "sphjax_version": __version__,
+        "liquid": a.liquid,
+        "wall": a.wall,
+        "start": scene.start.value,
+        "omega1": omega1(a.length, depth),
+        "dx": scene.dx,
+        "particles": scene.n_particles,
+        "viscosity": scene.viscosity.value,
+        "devices": [str(d) for d in devices],
+        "output": a.output,
+    }
+    if jax.process_index() == 0:
+        write_sweep(a.output, scene, sw, meta=meta)
+    fig = os.path.splitext(a.output)[0] + "-response.png"
+    if not a.no_figures and jax.process_index() == 0:
+        from .sweep import read_sweep
+
+        response_figure(read_sweep(a.output), fig)
+    out = {**meta, **summary(sw)}
+    if not a.no_figures:
+        out["figure"] = fig
+    if a.json:
+        print(json.dumps(out, indent=2))
+        return 0
+    print(
+        f"{len(ratios)} members × {sw.steps} steps on {sw.n_devices} device(s) in "
+        f"{sw.wall_time:.1f} s ({sw.run_time:.1f} s without compile; {sw.n_rebuilds} list "
+        f"rebuilds, {sw.n_retries} chunk re-runs after overflow) → {a.output}"
+    )
+    head = "  ω/ω1   " + "".join(f"{xp * 100:>5g} cm [mm]   " for xp in sw.probes)
+    print(head)
+    for i, r in enumerate(sw.omega_ratio):
+        cells = "".join(
+            f"{sw.mean[i, j] * 1e3:7.2f} ± {sw.std[i, j] * 1e3:5.2f}  "
+            for j in range(len(sw.probes))
+        )
+        print(f"  {r:5.3g}  {cells}")
+    if not a.no_figures:
+        print(f"  figure: {fig}")
+    return 0
+
+
+def cmd_plot(a) -> int:
+    from types import SimpleNamespace
+
+    from .sweep import is_sweep_file, read_sweep, response_figure
+
+    if not os.path.exists(a.result):
+        raise ConfigError(f"{a.result}: no such file")
+    base = a.output or os.path.splitext(a.result)[0]
+    try:
+        sweep = is_sweep_file(a.result)
+    except OSError as e:
+        raise ConfigError(f"{a.result}: not an HDF5 file ({e})") from None
+    try:
+        if sweep:
+            path = base + "-response.png"
+            response_figure(read_sweep(a.result), path)
+            written = [path]
+        else:
+            written = _plot_run(a.result, base, SimpleNamespace)
+    except ValueError as e:  # another format version, or not a sphjax file
+        raise ConfigError(str(e)) from None
+    for w in written:
+        print(w)
+    return 0
+
+
+def _plot_run(path, base, ns):
+    from .cli import _figures
+    from .io import read_result
+
+    res = read_result(path)
+    rec, snaps, meta, scene = res["records"], res["snapshots"], res["meta"], res["scene"]
+    if not rec or "elevation" not in rec or not snaps:
+        raise ValueError(f"{path}: no probe records or snapshots to plot (a checkpoint?)")
+    block = scene["fluid"][0]
+    args = ns(
+        liquid=meta.get("liquid", "?"),
+        wall=meta.get("wall", scene.get("wall_condition", "?")),
+        omega_ratio=meta.get("omega_ratio", "?"),
+        depth=block["y1"] - block["y0"],
+    )
+    probes = tuple(float(x) for x in rec["probe_x"])
+    _figures(
+        base + ".h5", ns(length=scene["length"]), rec["t"], rec["elevation"], probes, snaps, args
+    )
+    return [base + "-probes.png", base + "-vorticity.png"]

@@ -1,0 +1,506 @@
+"""Frequency sweeps of the swaying tank (paper Fig. 4): a batch of parameter sets advanced by
+one compiled program, the members vmapped together and sharded over the visible devices.
+
+- Every member runs its own ``periods`` excitation periods (``duration="own"``, the default)
+  in the same number of steps, each with its own Δt; or all run the same time, ``periods``
+  periods of the slowest member (``duration="common"``), and each member's statistic uses its
+  last ``periods`` own periods. New frequencies, amplitudes or viscosities never recompile.
+- The neighbour capacity is shared by the batch; a chunk in which any member overflowed is
+  re-run with larger lists (:func:`sphjax.run`), the chunks before it are kept.
+- Devices: the member axis is sharded over a one-axis :class:`jax.sharding.Mesh` of all
+  devices (``jax.shard_map``: each device advances its own members, with its own rebuild
+  decision, no communication during a chunk). The batch is padded with copies of its last
+  member to a multiple of the device count and the padding dropped afterwards. On a CPU host,
+  ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` (or ``jax_num_cpu_devices``) set
+  before JAX starts makes two devices of the cores.
+- ``member_block=m``: on each device the members are vmapped in blocks of m, the blocks one
+  after another in the same program; m = 1 runs the unbatched step under ``lax.map`` (each
+  member its own rebuilds, single-system gathers and working set).
+- Several hosts: start every process with ``jax.distributed.initialize()`` (``sphjax sweep
+  --distributed``); the mesh then spans every host's devices. Only one host has been tested,
+  and :func:`sphjax.run`'s host-side reads (records, blow-up check) assume addressable
+  arrays, so a multi-host sweep still needs those reads to gather across processes.
+- Results: :func:`write_sweep` / :func:`read_sweep` (HDF5, atomic, format-versioned) and
+  :func:`response_figure` (three panels: the mean per-period maximum with its standard
+  deviation at each probe against ω/ω1).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .config import ConfigError, Params, Scene, Viscosity
+from .run import batch_size, choose_dt, stack_params
+
+__all__ = [
+    "DEFAULT_RATIOS",
+    "SweepResult",
+    "sweep_params",
+    "device_mesh",
+    "pad_batch",
+    "run_sweep",
+    "summary",
+    "write_sweep",
+    "read_sweep",
+    "response_figure",
+    "ProgressBar",
+]
+
+# The quick default: 8 frequencies over the paper's range, denser around the first mode
+# (the glycerine response peaks near ω/ω1 ≈ 1.1, paper §VI-E). 8 members split evenly over
+# 1, 2, 4 or 8 devices.
+DEFAULT_RATIOS = (0.5, 0.75, 0.9, 1.0, 1.1, 1.25, 1.5, 2.0)
+SWEEP_KIND = "sweep"
+DURATIONS = ("own", "common")
+
+
+@dataclasses.dataclass
+class SweepResult:
+    """What :func:`run_sweep` returns (numpy, leading member axis B; padding removed).
+
+    params: the batch [B]; omega_ratio [B] (ω/ω1, ω1 from the still depth, eq. 1);
+    period [B] excitation period [s]; probes [P] distances from the left wall [m];
+    t [B, T] record times [s] (each member its own); eta [B, T, P] elevation above the still
+    level [m]; maxima [B, k, P] per-period maxima over the last k = ``periods`` periods [m];
+    mean, std [B, P] their mean and standard deviation [m]; steps (common to all members);
+    dt [B] [s]; duration ("own" or "common"); n_devices; member_block; wall_time [s] (compile
+    included); run_time [s] (after the first chunk, i.e. without compile); n_rebuilds;
+    n_retries (chunks re-run after a neighbour overflow).
+    """
+
+    params: Params
+    omega_ratio: np.ndarray
+    period: np.ndarray
+    probes: np.ndarray
+    t: np.ndarray
+    eta: np.ndarray
+    maxima: np.ndarray
+    mean: np.ndarray
+    std: np.ndarray
+    steps: int
+    dt: np.ndarray
+    periods: float
+    duration: str
+    n_devices: int
+    member_block: int | None
+    wall_time: float
+    run_time: float
+    n_rebuilds: int
+    n_retries: int
+
+
+def _as_list(name, values, n, *, positive):
+    """``values`` (None, a scalar or a sequence) as a list of n floats, refusing bad ones."""
+    if values is None:
+        return None
+    vals = [float(v) for v in np.atleast_1d(np.asarray(values, dtype=np.float64))]
+    if not vals:
+        raise ConfigError(f"{name}: give at least one value")
+    if len(vals) == 1:
+        vals = vals * n
+    if len(vals) != n:
+        raise ConfigError(
+            f"{name} has {len(vals)} values but there are {n} frequencies: give one value "
+            f"(for all members) or {n}"
+        )
+    for v in vals:
+        if not math.isfinite(v) or (v <= 0 if positive else v < 0):
+            raise ConfigError(f"{name}: {v} must be finite and {'> 0' if positive else '≥ 0'}")
+    return vals
+
+
+def sweep_params(
+    scene: Scene,
+    params: Params,
+    omega_ratios,
+    *,
+    amplitudes=None,
+    mus=None,
+    alphas=None,
+    omega1: float | None = None,
+) -> Params:
+    """The batch of a sweep: ``params`` with ω = ω/ω1 · ω1 for each of ``omega_ratios`` and,
+    member by member, the sway amplitude A [m], viscosity μ [Pa s] or artificial-viscosity α
+    from the lists given (one value for all members, or one per frequency).
+
+    ω1 defaults to the first mode of the scene's tank (eq. 1, from its length and still
+    depth). ``mus`` needs a scene with a physical viscosity, ``alphas`` one with artificial
+    viscosity (``Viscosity.ARTIFICIAL``). Refuses bad lists before any compute."""
+    from .theory import omega1 as first_mode
+
+    if batch_size(params) is not None:
+        raise ConfigError("sweep_params takes one parameter set (the batch is built here)")
+    vals = np.atleast_1d(np.asarray(omega_ratios, dtype=np.float64))
+    if vals.size == 0:
+        raise ConfigError("omega ratios: give at least one ω/ω1")
+    ratios = _as_list("omega ratios", vals, vals.size, positive=True)
+    n = len(ratios)
+    amps = _as_list("amplitudes", amplitudes, n, positive=True)
+    mu_l = _as_list("mus", mus, n, positive=True)
+    al_l = _as_list("alphas", alphas, n, positive=True)
+    if mu_l is not None and scene.viscosity not in (Viscosity.CLEARY, Viscosity.MORRIS):
+        raise ConfigError(
+            f"mus: the scene's viscosity is {scene.viscosity.value}, which does not use μ "
+            "(give alphas for artificial viscosity, or drop --alpha)"
+        )
+    if al_l is not None and scene.viscosity is not Viscosity.ARTIFICIAL:
+        raise ConfigError(
+            f"alphas: the scene's viscosity is {scene.viscosity.value}, which does not use α "
+            "(use artificial viscosity: --alpha, or viscosity=Viscosity.ARTIFICIAL)"
+        )
+    depth = float(scene.fluid[0].y1 - scene.fluid[0].y0)
+    w1 = first_mode(scene.length, depth) if omega1 is None else float(omega1)
+    members = []
+    for i, r in enumerate(ratios):
+        ch = {"omega": r * w1}
+        if amps is not None:
+            ch["amplitude"] = amps[i]
+        if mu_l is not None:
+            ch["mu"] = mu_l[i]
+        if al_l is not None:
+            ch["alpha"] = al_l[i]
+        members.append(params.replace(**ch))
+    return stack_params(members)
+
+
+def device_mesh(devices=None) -> jax.sharding.Mesh:
+    """A one-axis mesh ``("member",)`` over ``devices`` (default: all, on every host)."""
+    devices = jax.devices() if devices is None else list(devices)
+    return jax.sharding.Mesh(np.asarray(devices), ("member",))
+
+
+def pad_batch(params: Params, multiple: int) -> tuple[Params, int]:
+    """(params padded with copies of the last member to a multiple of ``multiple``, the
+    original batch size)."""
+    b = batch_size(params)
+    pad = (-b) % multiple
+    if pad:
+        params = jax.tree.map(lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, 0)]), params)
+    return params, b
+
+
+def _plan(scene, params, periods, duration, records_per_period, dt_factor, n_chunks):
+    """(n_steps, dt [B], record_every, chunk_steps): a common step count, each member's Δt
+    within ``dt_factor`` of its stable step, ``records_per_period`` records per period of the
+    fastest member, and n_steps a whole number of equal chunks (one compiled chunk)."""
+    period = 2 * np.pi / np.asarray(jax.device_get(params.omega), dtype=np.float64)
+    if duration == "own":
+        t_end = periods * period
+    else:
+        t_end = np.full_like(period, periods * period.max())
+    n_steps, _ = choose_dt(scene, params, t_end=t_end, dt_factor=dt_factor)
+    records = math.ceil(float(np.max(t_end / period)) * records_per_period)
+    record_every = max(1, n_steps // records)
+    n_records = math.ceil(n_steps / record_every)
+    per_chunk = math.ceil(n_records / max(1, min(n_chunks, n_records)))
+    chunk = per_chunk * record_every
+    n_steps = math.ceil(n_steps / chunk) * chunk  # ≥ the stable count: Δt only shrinks
+    return n_steps, t_end / n_steps, record_every, chunk
+
+
+@functools.lru_cache(maxsize=32)
+def _depth_observer(probes: tuple):
+    """The observable "depth" at ``probes`` [m], one function per probe set so that the
+    compiled chunk is reused by later sweeps (the observable is a static argument)."""
+    from .probes import depth_at
+
+    def observe(scene, params, s):
+        return {"depth": depth_at(scene, s.x, jnp.asarray(probes, s.x.dtype))}
+
+    return observe
+
+
+def _period_maxima(t, eta, period, k):
+    """Maxima of eta [T, P] in each of the last k whole periods [k, P]: the statistic of
+    :func:`sphjax.probes.period_maxima`, with the period boundaries taken to a relative 1e-6
+    of the run length so that a float32 clock ending a hair short of k periods still counts
+    the last one."""
+    tol = 1e-6 * float(t[-1])
+    n = int(math.floor((float(t[-1]) + tol) / period))
+    if n < k:
+        raise ConfigError(f"the run covers {n} periods of {period:.4g} s, fewer than {k}")
+    out = []
+    for j in range(n - k, n):
+        sel = (t > j * period + tol) & (t <= (j + 1) * period + tol)
+        out.append(np.max(eta[sel], axis=0))
+    return np.stack(out)
+
+
+class ProgressBar:
+    """A one-line progress bar with ETA for a whole batch, on stderr (or ``stream``). Call it
+    with (done, total) steps. The ETA is measured from the first call, which comes after
+    the first chunk, so compile time does not distort it."""
+
+    def __init__(self, members: int, stream=None, width: int = 30):
+        import sys
+
+        self.members, self.stream, self.width = members, stream or sys.stderr, width
+        self.t0 = time.perf_counter()
+        self.first = None
+
+    def __call__(self, done: int, total: int) -> None:
+        now = time.perf_counter()
+        if self.first is None:
+            self.first = (now, done)
+        t1, d1 = self.first
+        rate = (done - d1) / (now - t1) if now > t1 and done > d1 else None
+        eta = f"{(total - done) / rate:6.0f} s" if rate else "     ?"
+        fill = int(self.width * done / total)
+        bar = "#" * fill + "-" * (self.width - fill)
+        print(
+            f"\r  sweep of {self.members}: [{bar}] {done}/{total} steps, "
+            f"{now - self.t0:5.0f} s, ETA {eta}",
+            end="" if done < total else "\n",
+            file=self.stream,
+            flush=True,
+        )
+
+
+def run_sweep(
+    scene: Scene,
+    params: Params,
+    probes=(0.01, 0.05, 0.5),
+    *,
+    periods: float = 10.0,
+    duration: str = "own",
+    records_per_period: int = 100,
+    dt_factor: float = 1.0,
+    mesh="auto",
+    member_block: int | None = None,
+    n_chunks: int = 40,
+    progress=None,
+    allow_unstable: bool = False,
+    omega1: float | None = None,
+) -> SweepResult:
+    """Run the batch ``params`` (from :func:`sweep_params` or :func:`sphjax.stack_params`) of
+    the swaying tank ``scene``, recording the elevation at ``probes`` [m from the left wall]
+    ``records_per_period`` times per period, and return per-period maxima, mean and std.
+
+    ``mesh``: ``"auto"`` (all visible devices when there are several, else none), ``None``
+    (one device, no sharding) or a one-axis :class:`jax.sharding.Mesh`. ``member_block``:
+    members vmapped together on a device (default: all of its members), see
+    :func:`sphjax.run`. ``progress(done, total)``: called after each of the ``n_chunks``
+    chunks. Bad input is refused before any compute (:class:`ConfigError`)."""
+    from .checks import check_run
+    from .probes import check_probes
+    from .run import run
+    from .theory import omega1 as first_mode
+
+    t0 = time.perf_counter()
+    b = batch_size(params)
+    if b is None:
+        raise ConfigError("run_sweep takes a batch of parameters (sweep_params, stack_params)")
+    if duration not in DURATIONS:
+        raise ConfigError(f"duration={duration!r}: choose one of {DURATIONS}")
+    if not (periods >= 1 and math.isfinite(periods)):
+        raise ConfigError(f"periods={periods} must be ≥ 1 (the statistic is per period)")
+    if records_per_period < 4:
+        raise ConfigError(f"records_per_period={records_per_period} must be ≥ 4")
+    if member_block is not None and member_block < 1:
+        raise ConfigError(f"member_block={member_block} must be ≥ 1")
+    probes = tuple(float(p) for p in probes)
+    if not probes:
+        raise ConfigError("give at least one probe distance [m]")
+    check_probes(scene, probes)
+    check_run(scene, params, allow_unstable=allow_unstable)
+    if mesh == "auto":
+        mesh = device_mesh() if len(jax.devices()) > 1 else None
+    n_dev = 1 if mesh is None else mesh.size
+    padded, b = pad_batch(params, n_dev * (member_block or 1))
+    n_steps, dt, record_every, chunk = _plan(
+        scene, padded, periods, duration, records_per_period, dt_factor, n_chunks
+    )
+    observe = _depth_observer(probes)
+    calls = []
+
+    def on_chunk(done, total):
+        calls.append((time.perf_counter(), done))
+        if progress is not None:
+            progress(done, total)
+
+    res = run(
+        scene,
+        padded,
+        n_steps=n_steps,
+        dt=dt,
+        observe=observe,
+        record_every=record_every,
+        chunk_steps=chunk,
+        progress=on_chunk,
+        allow_unstable=allow_unstable,
+        mesh=mesh,
+        member_block=member_block,
+    )
+    depth = float(scene.fluid[0].y1 - scene.fluid[0].y0)
+    t = np.asarray(res.records["t"])[:b]
+    eta = np.asarray(res.records["depth"])[:b] - depth
+    omega = np.asarray(jax.device_get(params.omega), dtype=np.float64)
+    period = 2 * np.pi / omega
+    k = int(math.floor(periods + 1e-9))
+    maxima = np.stack([_period_maxima(t[i], eta[i], period[i], k) for i in range(b)])
+    w1 = first_mode(scene.length, depth) if omega1 is None else float(omega1)
+    run_time = calls[-1][0] - calls[0][0] if len(calls) > 1 else float("nan")
+    run_steps = calls[-1][1] - calls[0][1] if len(calls) > 1 else 0
+    return SweepResult(
+        params=params,
+        omega_ratio=omega / w1,
+        period=period,
+        probes=np.asarray(probes),
+        t=t,
+        eta=eta,
+        maxima=maxima,
+        mean=maxima.mean(axis=1),
+        std=maxima.std(axis=1),
+        steps=res.n_steps,
+        dt=np.asarray(res.dt)[:b],
+        periods=float(periods),
+        duration=duration,
+        n_devices=n_dev,
+        member_block=member_block,
+        wall_time=time.perf_counter() - t0,
+        run_time=run_time * n_steps / run_steps if run_steps else float("nan"),
+        n_rebuilds=res.n_rebuilds,
+        n_retries=res.n_retries,
+    )
+
+
+def summary(sw: SweepResult) -> dict:
+    """A JSON-ready summary: per member ω/ω1, the parameters swept, Δt, and per probe the
+    mean and std of the per-period maxima [m]."""
+    p = sw.params
+    out = []
+    for i in range(len(sw.omega_ratio)):
+        m = {
+            "omega_ratio": float(sw.omega_ratio[i]),
+            "omega": float(np.asarray(p.omega)[i]),
+            "amplitude": float(np.asarray(p.amplitude)[i]),
+            "mu": float(np.asarray(p.mu)[i]),
+            "alpha": float(np.asarray(p.alpha)[i]),
+            "period": float(sw.period[i]),
+            "dt": float(sw.dt[i]),
+            "probes": {
+                f"{xp:g}": {
+                    "per_period_max": [float(v) for v in sw.maxima[i, :, j]],
+                    "mean": float(sw.mean[i, j]),
+                    "std": float(sw.std[i, j]),
+                }
+                for j, xp in enumerate(sw.probes)
+            },
+        }
+        out.append(m)
+    return {
+        "members": out,
+        "steps": sw.steps,
+        "periods": sw.periods,
+        "duration": sw.duration,
+        "n_devices": sw.n_devices,
+        "member_block": sw.member_block,
+        "wall_time_s": sw.wall_time,
+        "run_time_s": sw.run_time,
+        "n_rebuilds": sw.n_rebuilds,
+        "n_retries": sw.n_retries,
+    }
+
+
+def write_sweep(path, scene: Scene, sw: SweepResult, meta: dict | None = None) -> None:
+    """Write a sweep (atomically, with the format and package versions): the scene (JSON),
+    every parameter per member (``params/*`` [B, ...]), ω/ω1, period, Δt, the probe series
+    (``records/t`` [B, T], ``records/elevation`` [B, T, P], ``records/probe_x`` [P]) and the
+    statistic (``stats/maxima`` [B, k, P], ``stats/mean``, ``stats/std`` [B, P])."""
+    from .io import atomic_h5, scene_to_dict
+
+    s = summary(sw)
+    info = {k: v for k, v in s.items() if k != "members"}
+    info.update(meta or {})
+    with atomic_h5(path) as f:
+        f.attrs["kind"] = SWEEP_KIND
+        f.attrs["scene"] = json.dumps(scene_to_dict(scene))
+        f.attrs["meta"] = json.dumps(info)
+        g = f.create_group("params")
+        for field in dataclasses.fields(sw.params):
+            g.create_dataset(field.name, data=np.asarray(getattr(sw.params, field.name)))
+        m = f.create_group("members")
+        for k in ("omega_ratio", "period", "dt"):
+            m.create_dataset(k, data=np.asarray(getattr(sw, k)))
+        r = f.create_group("records")
+        r.create_dataset("t", data=sw.t, compression="gzip")
+        r.create_dataset("elevation", data=sw.eta, compression="gzip")
+        r.create_dataset("probe_x", data=sw.probes)
+        st = f.create_group("stats")
+        for k in ("maxima", "mean", "std"):
+            st.create_dataset(k, data=np.asarray(getattr(sw, k)))
+
+
+def is_sweep_file(path) -> bool:
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        return f.attrs.get("kind") == SWEEP_KIND
+
+
+def read_sweep(path) -> dict:
+    """Read a file of :func:`write_sweep` (refuses other kinds and format versions): a dict
+    with sphjax_version, scene, meta, params, members, records and stats (numpy)."""
+    import h5py
+
+    from .io import FORMAT_VERSION
+
+    with h5py.File(path, "r") as f:
+        ver, kind = f.attrs.get("format_version"), f.attrs.get("kind")
+        if ver != FORMAT_VERSION or kind != SWEEP_KIND:
+            raise ValueError(
+                f"{path}: not a sphjax sweep of format version {FORMAT_VERSION} (found "
+                f"kind={kind!r}, version {ver!r})"
+            )
+        out = {
+            "sphjax_version": str(f.attrs["sphjax_version"]),
+            "scene": json.loads(f.attrs["scene"]),
+            "meta": json.loads(f.attrs["meta"]),
+        }
+        for name in ("params", "members", "records", "stats"):
+            out[name] = {k: f[name][k][()] for k in f[name]}
+        return out
+
+
+def response_figure(data: dict, path, title: str | None = None) -> None:
+    """Paper Fig. 4 from a :func:`read_sweep` dict: one panel per probe, the mean per-period
+    maximum elevation [mm] against ω/ω1 with ± one standard deviation as error bars."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ratio = np.asarray(data["members"]["omega_ratio"])
+    mean, std = np.asarray(data["stats"]["mean"]), np.asarray(data["stats"]["std"])
+    probes = np.asarray(data["records"]["probe_x"])
+    order = np.argsort(ratio)
+    fig, axes = plt.subplots(1, len(probes), figsize=(4.0 * len(probes), 3.4), squeeze=False)
+    labels = "I II III IV V VI".split()
+    for j, (ax, xp) in enumerate(zip(axes[0], probes)):
+        ax.errorbar(
+            ratio[order], mean[order, j] * 1e3, yerr=std[order, j] * 1e3, fmt="o-", capsize=3
+        )
+        tag = labels[j] if j < len(labels) else str(j + 1)
+        ax.set_title(f"({tag}) {xp * 100:g} cm from the wall")
+        ax.set_xlabel("ω/ω1")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("max wave height above still level [mm]")
+    meta = data.get("meta", {})
+    if title is None:
+        bits = [meta.get("liquid"), meta.get("wall")]
+        periods = meta.get("periods")
+        title = ", ".join(str(b) for b in bits if b)
+        if periods:
+            title += f" (per-period maxima over {periods:g} periods, mean ± std)"
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

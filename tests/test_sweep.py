@@ -1,0 +1,277 @@
+"""Frequency sweeps (issue 7): one vmapped program equals the single runs, sharded equals
+unsharded, the CLI end to end, bad input refused before compute; the glycerine response
+(paper Fig. 4) as a slow test.
+
+The fast tests share one tiny tank (L = 0.12 m, H = 0.03 m, H/dx = 3: 36 particles, a gentle
+A = 2 mm sway) and one batch of three frequencies, so the compiled chunk is reused across
+tests.
+"""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+import sphjax as sj
+from sphjax import scenes
+from sphjax.cli import main
+from sphjax.io import read_result, write_result
+from sphjax.sweep import (
+    _depth_observer,
+    pad_batch,
+    read_sweep,
+    run_sweep,
+    sweep_params,
+)
+
+TANK = dict(length=0.12, depth=0.03, height=0.1, rows=3, amplitude=0.002)
+RATIOS = (1.6, 1.8, 2.0)  # short periods: one period is ≈ 1000 steps
+PROBES = (0.01, 0.05, 0.09)
+SWEEP = dict(periods=1, records_per_period=20, mesh=None)
+CLI_TANK = ["--length", "0.12", "--depth", "0.03", "--tank-height", "0.1", "--rows", "3"]
+CLI_TANK += ["--amplitude", "0.002"]
+CLI_SWEEP = ["--omega-ratios", "1.6,1.8,2.0", "--periods", "1", "--records-per-period", "20"]
+CLI_SWEEP += ["--probes", "0.01,0.05,0.09", "--devices", "1"]
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    scene, params = scenes.sloshing_tank(**TANK)
+    batch = sweep_params(scene, params, RATIOS)
+    return scene, params, batch, run_sweep(scene, batch, PROBES, **SWEEP)
+
+
+def test_vmapped_sweep_equals_the_single_runs(tiny):
+    """Each member of the batch against the same member run alone, with the same step count
+    and Δt. The programs differ only in when the lists are rebuilt (the batch rebuilds when
+    any member needs it), which changes the order of the neighbour sums: float32 rounding,
+    ≈ 1e-7 relative per step. Over ≈ 1.4k steps of a sloshing wave the measured difference
+    is ≈ 1e-6 m (2e-4 of dx = 1 cm); we allow 2e-5 m of elevation, 0.2 % of dx and 0.1 % of
+    the ≈ 10-20 mm wave heights."""
+    scene, params, batch, sw = tiny
+    assert sw.eta.shape[0] == 3 and sw.maxima.shape == (3, 1, 3)
+    assert np.all(np.isfinite(sw.eta))
+    n_rec = sw.t.shape[1]
+    every = sw.steps // n_rec
+    depth = TANK["depth"]
+    for i, r in enumerate(RATIOS):
+        p = params.replace(omega=float(np.asarray(batch.omega)[i]))
+        one = sj.run(
+            scene,
+            p,
+            n_steps=sw.steps,
+            dt=float(sw.dt[i]),
+            observe=_depth_observer(PROBES),
+            record_every=every,
+            chunk_steps=sw.steps,
+        )
+        np.testing.assert_allclose(one.records["t"], sw.t[i], rtol=1e-6)
+        np.testing.assert_allclose(one.records["depth"] - depth, sw.eta[i], atol=2e-5)
+        assert sw.omega_ratio[i] == pytest.approx(r, rel=1e-6)
+    # Each member ran its own period in the same number of steps: Δt ∝ period.
+    np.testing.assert_allclose(sw.dt * np.asarray(RATIOS), sw.dt[0] * RATIOS[0], rtol=1e-6)
+    np.testing.assert_allclose(sw.t[:, -1], sw.period, rtol=1e-5)
+
+
+def test_common_duration_runs_the_slowest_period_for_all(tiny):
+    scene, params, batch, _ = tiny
+    two = sweep_params(scene, params, (1.6, 2.0))
+    from sphjax.sweep import _plan
+
+    n, dt, every, chunk = _plan(scene, two, 1.0, "common", 20, 1.0, 40)
+    np.testing.assert_allclose(dt, dt[0])  # one end time, one Δt
+    period = 2 * np.pi / np.asarray(two.omega)
+    assert n * dt[0] == pytest.approx(period.max(), rel=1e-6)
+    assert n % chunk == 0 and chunk % every == 0
+    assert n // every >= 20 * period.max() / period.min()  # 20 records per fastest period
+
+
+def test_padding_to_the_device_count():
+    scene, params = scenes.sloshing_tank(**TANK)
+    batch = sweep_params(scene, params, (0.9, 1.0, 1.1))
+    padded, b = pad_batch(batch, 2)
+    assert b == 3 and np.asarray(padded.omega).shape == (4,)
+    assert np.asarray(padded.omega)[3] == np.asarray(padded.omega)[2]
+
+
+SHARDED = textwrap.dedent(
+    """
+    import os, sys
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    import jax
+    import numpy as np
+    from sphjax import scenes
+    from sphjax.sweep import device_mesh, run_sweep, sweep_params
+    assert len(jax.devices()) == 2, jax.devices()
+    scene, params = scenes.sloshing_tank(**{tank})
+    batch = sweep_params(scene, params, {ratios})
+    sw = run_sweep(scene, batch, {probes}, periods=1, records_per_period=20,
+                   mesh=device_mesh())
+    np.savez(sys.argv[1], eta=sw.eta, t=sw.t, n_devices=sw.n_devices)
+    """
+)
+
+
+def test_sharded_over_two_host_devices_equals_unsharded(tiny, tmp_path):
+    """Three members over two CPU devices (padded to four, the padding dropped). Each device
+    takes its own rebuild decisions, so the neighbour order may differ from the one-device
+    run: float32 rounding only, the same 2e-5 m as the single-run comparison."""
+    _, _, _, sw = tiny
+    out = tmp_path / "sharded.npz"
+    code = SHARDED.format(tank=TANK, ratios=RATIOS, probes=PROBES)
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    proc = subprocess.run(
+        [sys.executable, "-c", code, str(out)], capture_output=True, text=True, env=env
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    got = np.load(out)
+    assert int(got["n_devices"]) == 2
+    assert got["eta"].shape == sw.eta.shape
+    np.testing.assert_allclose(got["t"], sw.t, rtol=1e-6)
+    np.testing.assert_allclose(got["eta"], sw.eta, atol=2e-5)
+
+
+def test_cli_sweep_writes_hdf5_json_and_figure_and_plot_redraws(tiny, tmp_path, capsys):
+    _, _, _, sw = tiny
+    out = tmp_path / "s.h5"
+    rc = main(["sweep", *CLI_TANK, *CLI_SWEEP, "--output", str(out), "--json"])
+    assert rc == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert [m["omega_ratio"] for m in summary["members"]] == pytest.approx(RATIOS)
+    assert summary["sphjax_version"] == sj.__version__
+    assert set(summary["members"][0]["probes"]) == {"0.01", "0.05", "0.09"}
+    data = read_sweep(out)
+    assert data["sphjax_version"] == sj.__version__
+    assert data["params"]["omega"].shape == (3,)
+    assert data["records"]["elevation"].shape == sw.eta.shape
+    np.testing.assert_allclose(data["stats"]["mean"], sw.mean, atol=2e-5)
+    np.testing.assert_allclose(data["stats"]["mean"], data["stats"]["maxima"].mean(axis=1))
+    fig = tmp_path / "s-response.png"
+    assert fig.stat().st_size > 0
+    fig.unlink()
+    assert main(["plot", str(out)]) == 0
+    assert fig.stat().st_size > 0
+
+
+def test_plot_redraws_a_run_result(tmp_path, capsys):
+    """`sphjax plot` on a `sphjax run` file (written here without compute)."""
+    scene, params = scenes.sloshing_tank(**TANK)
+    x = scene.lattice()
+    n = len(x)
+    t = np.linspace(0.01, 1.0, 50)
+    eta = 1e-3 * np.sin(6 * t)[:, None] * np.ones(3)
+    snaps = {
+        "t": np.array([0.5, 1.0]),
+        "x": np.stack([x, x]),
+        "v": np.zeros((2, n, 2)),
+        "delta": np.zeros((2, n)),
+        "vort": np.ones((2, n)),
+    }
+    path = tmp_path / "r.h5"
+    write_result(
+        path,
+        scene,
+        params,
+        records={"t": t, "elevation": eta, "probe_x": np.asarray(PROBES)},
+        snapshots=snaps,
+        meta={"liquid": "glycerine", "wall": "no-slip", "omega_ratio": 1.2},
+    )
+    assert read_result(path)["meta"]["omega_ratio"] == 1.2
+    assert main(["plot", str(path), "--output", str(tmp_path / "fig")]) == 0
+    assert (tmp_path / "fig-probes.png").stat().st_size > 0
+    assert (tmp_path / "fig-vorticity.png").stat().st_size > 0
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--omega-ratios", ""], "at least one"),
+        (["--omega-ratios=-1,1"], "must be finite and > 0"),
+        (["--omega-ratios", "0.9,x"], "give numbers"),
+        (["--omega-ratios", "0.9,1.1,1.3", "--amplitudes", "0.01,0.02"], "has 2 values"),
+        (["--omega-ratios", "0.9,1.1", "--mus", "1,1,1"], "has 3 values"),
+        (["--omega-ratios", "0.9,1.1", "--amplitudes=-0.01"], "must be finite and > 0"),
+        (["--mus", "1.0", "--alphas", "0.1"], "do not combine"),
+        (["--mus", "0.0001"], "cannot be stable"),
+        (["--periods", "0.5"], "must be ≥ 1"),
+        (["--duration", "common", "--member-block", "0"], "must be ≥ 1"),
+        (["--probes", "0.01,0.5"], "outside the tank"),
+        (["--omega-ratios", "0.9,1.1", "--alphas", "0.1,0.2,0.3"], "has 3 values"),
+    ],
+)
+def test_bad_sweep_input_is_refused_before_compute(args, message, tmp_path, capsys):
+    rc = main(["sweep", *CLI_TANK, "--output", str(tmp_path / "x.h5"), *args])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert message in err, err
+    assert not (tmp_path / "x.h5").exists()
+
+
+def test_plot_refuses_a_missing_or_foreign_file(tmp_path, capsys):
+    assert main(["plot", str(tmp_path / "none.h5")]) == 2
+    bad = tmp_path / "bad.h5"
+    bad.write_text("not hdf5")
+    assert main(["plot", str(bad)]) == 2
+    assert "not an HDF5 file" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_glycerine_response_peaks_near_the_first_mode(tmp_path):
+    """The quick default (glycerine, no-slip, H/dx = 3, 10 periods per member, 8 frequencies
+    over 0.5-2.0): the mean per-period maximum at 5 cm from the wall peaks between
+    ω/ω1 = 0.9 and 1.3 (the paper: near 1.1), and the curve is smooth (no member blew up):
+    every value finite and below 10 cm, and no interior member more than twice, or less than
+    half, both of its neighbours (an isolated spike or dip). Measured (2026-12, 2 cores):
+    peak at 1.1 (24.8 mm; 24.0 mm at 1.25), 1246 s wall, 734 s CPU, on a loaded machine."""
+    from sphjax.sweep import DEFAULT_RATIOS
+
+    scene, params = scenes.sloshing_tank(rows=3)
+    batch = sweep_params(scene, params, DEFAULT_RATIOS)
+    sw = run_sweep(scene, batch, (0.01, 0.05, 0.5), periods=10)
+    assert np.all(np.isfinite(sw.mean)) and np.all(np.isfinite(sw.std))
+    at5 = sw.mean[:, 1]
+    peak = sw.omega_ratio[int(np.argmax(at5))]
+    assert 0.9 <= peak <= 1.3, (sw.omega_ratio, at5)
+    for i in range(1, len(at5) - 1):
+        lo, hi = min(at5[i - 1], at5[i + 1]), max(at5[i - 1], at5[i + 1])
+        assert 0.5 * lo <= at5[i] <= 2.0 * hi, (i, at5)
+    assert np.all(sw.mean < 0.1)  # below 10 cm: nothing blew up into a jet
+
+
+@pytest.mark.slow
+def test_an_overflow_in_one_member_reruns_only_that_chunk(tiny):
+    """Ghost bands with exactly the initial populations (no room): they fit at the start and
+    overflow once a member's liquid runs up a wall. The chunk where any member overflows is
+    re-run for the batch with larger lists, the chunks before it are kept (the progress count
+    never goes back), and the result matches the sweep with room to spare (the same float32
+    reordering bound as above)."""
+    from sphjax.neighbours import _band_counts, allocate
+
+    scene, params, batch, sw = tiny
+    n_rec = sw.t.shape[1]
+    every = sw.steps // n_rec
+    x0 = sj.initial_state(scene, params).x
+    small = allocate(scene, x0, band_capacity=tuple(_band_counts(scene, x0)))
+    import jax
+    import jax.numpy as jnp
+
+    nb = jax.tree.map(lambda a: jnp.broadcast_to(a, (3,) + a.shape), small)
+    seen = []
+    res = sj.run(
+        scene,
+        batch,
+        n_steps=sw.steps,
+        dt=sw.dt,
+        observe=_depth_observer(PROBES),
+        record_every=every,
+        chunk_steps=4 * every,
+        neighbours=nb,
+        progress=lambda done, total: seen.append(done),
+    )
+    assert res.n_retries >= 1
+    assert seen == sorted(seen) and seen[-1] == sw.steps
+    np.testing.assert_allclose(res.records["depth"] - TANK["depth"], sw.eta, atol=2e-5)
