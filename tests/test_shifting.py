@@ -1,5 +1,6 @@
 """Particle shifting (sphjax.integrate._shift, Lind et al. 2012 / Skillen et al. 2013)."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -23,11 +24,12 @@ def test_concentration_is_one_on_the_lattice_with_ghosts_and_smaller_at_a_surfac
     scene = _channel(channel, True)
     params = sj.Params.make(c_s=10.0, gravity=(0.0, 0.0))
     s = sj.initial_state(scene, params)
-    c, g = concentration(scene, params, s.x, allocate(scene, s.x))
+    conc = jax.jit(concentration, static_argnums=0)  # (eager dispatch is slow)
+    c, g = conc(scene, params, s.x, allocate(scene, s.x))
     np.testing.assert_allclose(np.asarray(c), 1.0, atol=2e-4)
     assert float(jnp.max(jnp.abs(g))) * scene.dx < 1e-4
     open_top = scene.replace(walls=frozenset({Wall.BOTTOM}))
-    c, g = concentration(open_top, params, s.x, allocate(open_top, s.x))
+    c, g = conc(open_top, params, s.x, allocate(open_top, s.x))
     top = np.asarray(s.x[:, 1]) > open_top.height - open_top.dx
     expect = 0.5 + scene.dx / (2 * scene.h * np.sqrt(np.pi))
     np.testing.assert_allclose(np.asarray(c)[top], expect, atol=5e-3)
