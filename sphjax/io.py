@@ -87,15 +87,24 @@ def read_result(path) -> dict:
                 f"{path}: result format version {found}, this sphjax {__version__} reads "
                 f"version {FORMAT_VERSION}"
             )
-        out = {
-            "sphjax_version": str(f.attrs["sphjax_version"]),
-            "scene": json.loads(f.attrs["scene"]),
-            "meta": json.loads(f.attrs["meta"]),
-            "params": {k: f["params"][k][()] for k in f["params"]},
-        }
-        for name in ("records", "snapshots"):
-            out[name] = {k: f[name][k][()] for k in f[name]} if name in f else {}
+        out = read_header(f)
+        for name in ("params", "records", "snapshots"):
+            out[name] = read_group(f, name)
         return out
+
+
+def read_header(f) -> dict:
+    """The part every sphjax HDF5 file shares: package version, scene and metadata."""
+    return {
+        "sphjax_version": str(f.attrs["sphjax_version"]),
+        "scene": json.loads(f.attrs["scene"]),
+        "meta": json.loads(f.attrs["meta"]),
+    }
+
+
+def read_group(f, name) -> dict:
+    """The datasets of group ``name`` as a dict of numpy values ({} if it is absent)."""
+    return {k: f[name][k][()] for k in f[name]} if name in f else {}
 
 
 def _tree_to_group(g, tree: dict):

@@ -451,7 +451,7 @@ def read_sweep(path) -> dict:
     with sphjax_version, scene, meta, params, members, records and stats (numpy)."""
     import h5py
 
-    from .io import FORMAT_VERSION
+    from .io import FORMAT_VERSION, read_group, read_header
 
     with h5py.File(path, "r") as f:
         ver, kind = f.attrs.get("format_version"), f.attrs.get("kind")
@@ -460,13 +460,9 @@ def read_sweep(path) -> dict:
                 f"{path}: not a sphjax sweep of format version {FORMAT_VERSION} (found "
                 f"kind={kind!r}, version {ver!r})"
             )
-        out = {
-            "sphjax_version": str(f.attrs["sphjax_version"]),
-            "scene": json.loads(f.attrs["scene"]),
-            "meta": json.loads(f.attrs["meta"]),
-        }
+        out = read_header(f)
         for name in ("params", "members", "records", "stats"):
-            out[name] = {k: f[name][k][()] for k in f[name]}
+            out[name] = read_group(f, name)
         return out
 
 

@@ -63,6 +63,20 @@ def _glycerine(kernel, alpha=None, dtype=jnp.float64):
     return scene, params
 
 
+def _moment_objective(kernel):
+    """The first-moment loss over 1000 steps of the laminar glycerine tank, in μ and ω."""
+    scene, params = _glycerine(kernel)
+    return Objective(
+        scene,
+        params,
+        moment_loss,
+        names=("mu", "omega"),
+        n_steps=1000,
+        observe=moment,
+        record_every=10,
+    )
+
+
 def _fd_errors(ob, grads, rel_step=1e-3):
     errs = {}
     for n, g in grads.items():
@@ -103,16 +117,7 @@ def test_gaussian_gradient_bias_against_central_differences():
     measured 5e-4 (μ) and 8e-4 (ω) at both steps; bounded here by 2e-3, and the two steps
     agree with each other to 1e-4 (so the difference is a bias of AD, not FD noise)."""
     with jax.enable_x64(True):
-        scene, params = _glycerine(Kernel.GAUSSIAN)
-        ob = Objective(
-            scene,
-            params,
-            moment_loss,
-            names=("mu", "omega"),
-            n_steps=1000,
-            observe=moment,
-            record_every=10,
-        )
+        ob = _moment_objective(Kernel.GAUSSIAN)
         _, g = ob.value_and_grad()
         e1 = _fd_errors(ob, g, 1e-2)
         e2 = _fd_errors(ob, g, 3e-3)
@@ -125,16 +130,7 @@ def test_reverse_gradient_matches_central_differences_1000_steps():
     """Reverse mode (checkpointed, the default nested policy) against FD over 1000 steps in
     float64 with Wendland C2: ≤ 1e-6 for μ and ω."""
     with jax.enable_x64(True):
-        scene, params = _glycerine(Kernel.WENDLAND_C2)
-        ob = Objective(
-            scene,
-            params,
-            moment_loss,
-            names=("mu", "omega"),
-            n_steps=1000,
-            observe=moment,
-            record_every=10,
-        )
+        ob = _moment_objective(Kernel.WENDLAND_C2)
         _, g = ob.value_and_grad()
         errs = _fd_errors(ob, g)
     assert all(e <= 1e-6 for e in errs.values()), errs
