@@ -30,7 +30,7 @@ from sphjax import scenes
 from sphjax.forces import rates
 from sphjax.integrate import prime, stable_dt
 from sphjax.kernels import Kernel
-from sphjax.neighbours import allocate, rebuild
+from sphjax.neighbours import CAPACITY_MULTIPLIER, allocate, rebuild
 from sphjax.run import simulate
 from sphjax.state import initial_state
 
@@ -97,7 +97,7 @@ def force_table(sizes, dtypes):
                     )
 
 
-def full_step(n_target, kernel, t_window=1.0, dtype="float32", skin=None, capacity=1.25):
+def full_step(n_target, kernel, t_window=1.0, dtype="float32", skin=None, capacity=None):
     """Particle-steps/s of the whole dam-break step, rebuilds included, over T ∈ [0, t_window]
     (T = t √(2g/a)), with the step as used by `sphjax.run`."""
     with jax.enable_x64(dtype == "float64"):
@@ -109,7 +109,8 @@ def full_step(n_target, kernel, t_window=1.0, dtype="float32", skin=None, capaci
         dt = stable_dt(scene, params)
         n_steps = int(np.ceil(t_end / float(dt)))
         s = initial_state(scene, params)
-        nb = allocate(scene, s.x, capacity_multiplier=capacity)
+        kw = {} if capacity is None else {"capacity_multiplier": capacity}
+        nb = allocate(scene, s.x, **kw)
         s = prime(scene, params, s, nb)
         sim = jax.jit(lambda s, nb: simulate(scene, params, s, nb, n_steps=n_steps, dt=dt))
         jax.block_until_ready(sim(s, nb))  # compile and run once
@@ -117,7 +118,8 @@ def full_step(n_target, kernel, t_window=1.0, dtype="float32", skin=None, capaci
         n = scene.n_particles
         ok = not bool(out[1].overflowed)
         print(
-            f"| {n} | {kernel.value} | {dtype} | {scene.skin} | {capacity} | {nb.idx.shape[1]} "
+            f"| {n} | {kernel.value} | {dtype} | {scene.skin} "
+            f"| {capacity or CAPACITY_MULTIPLIER} | {nb.idx.shape[1]} "
             f"| {n_steps} | {int(out[3])} | {wall:.2f} | {n * n_steps / wall:.3g} "
             f"| {n * n_steps / cpu:.3g} | {ok} |"
         )
@@ -186,7 +188,7 @@ def main():
         print(head)
         for kernel in (Kernel.GAUSSIAN, Kernel.WENDLAND_C2):
             for skin in (0.25, 0.5, 1.0):
-                for capacity in (1.25, 1.05):
+                for capacity in (1.25, 1.1, 1.05):
                     full_step(sizes[min(1, len(sizes) - 1)], kernel, skin=skin, capacity=capacity)
 
 

@@ -17,8 +17,9 @@ is its own. Error measures, over the periods after the first (the first is the s
   probes, as a fraction of the period.
 
 Writes a markdown table to stdout, the rows as JSON (``--json-out``) and a Pareto figure of
-error against wall time (``--figure``); prints the observed order of convergence in dx of the
-default kernel from the rows series.
+error against CPU time (``--figure``; steadier than wall time on a shared machine); prints the
+observed order of convergence in dx of the default kernel from the rows series. ``--replot
+JSON`` redraws the figure from a JSON written before.
 """
 
 from __future__ import annotations
@@ -63,8 +64,11 @@ def one(cfg: dict) -> dict:
             wall_condition=cfg["wall"],
             dtype=cfg["dtype"],
         )
-        members.append(params.replace(c_s=cfg["cs_factor"] * math.sqrt(9.81 * depth)))
-    scene = scene.replace(skin=cfg["skin"])
+        params = params.replace(c_s=cfg["cs_factor"] * math.sqrt(9.81 * depth))
+        if cfg.get("delta_sph"):
+            params = params.replace(diffusion=cfg["delta_sph"])
+        members.append(params)
+    scene = scene.replace(skin=cfg["skin"], density_diffusion=bool(cfg.get("delta_sph")))
     t0 = time.perf_counter()
     c0 = time.process_time()
     try:
@@ -133,6 +137,7 @@ def _launch(cfg):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--one", help=argparse.SUPPRESS)
+    ap.add_argument("--replot", metavar="JSON", help="redraw --figure from a --json-out file")
     ap.add_argument("--quick", action="store_true", help="rows 3, 6 against 9, default kernel")
     ap.add_argument("--liquid", default="glycerine")
     ap.add_argument("--wall", default="no-slip")
@@ -149,11 +154,21 @@ def main(argv=None):
         help="one-at-a-time changes from the default, each at the middle resolution",
     )
     ap.add_argument("--allow-unstable", action="store_true")
+    ap.add_argument(
+        "--delta-sph",
+        type=float,
+        default=0.0,
+        help="δ-SPH density diffusion in every run (e.g. 0.1 for oil, unstable without it)",
+    )
     ap.add_argument("--json-out", default="sphjax-out/convergence.json")
     ap.add_argument("--figure", default="sphjax-out/convergence.png")
     a = ap.parse_args(argv)
     if a.one:
         print(json.dumps(one(json.loads(a.one))))
+        return 0
+    if a.replot:
+        with open(a.replot) as f:
+            _figure(json.load(f), a.figure)
         return 0
     if a.quick:
         a.rows, a.ref_rows, a.kernels, a.variants = "3,6", 9, "gaussian", "cs_factor=10"
@@ -169,6 +184,7 @@ def main(argv=None):
         dtype="float32",
         skin=1.0,
         allow_unstable=a.allow_unstable,
+        delta_sph=a.delta_sph,
     )
     rows_series = [int(r) for r in a.rows.split(",")]
     cfgs = [
@@ -245,7 +261,7 @@ def _figure(rows, path):
             if key not in r:
                 continue
             marker = "o" if r["kernel"] == "gaussian" else "s"
-            ax.loglog(r["wall_s"], max(r[key], 1e-5), marker, color="C0" if marker == "o" else "C1")
+            ax.loglog(r["cpu_s"], max(r[key], 1e-5), marker, color="C0" if marker == "o" else "C1")
             tag = f"{r['rows']}"
             if (r["cs_factor"], r["dt_factor"], r["dtype"], r["skin"]) != (
                 20.0,
@@ -256,8 +272,8 @@ def _figure(rows, path):
                 tag += (
                     f" cs{r['cs_factor']:g} dt{r['dt_factor']:g} {r['dtype'][-2:]} sk{r['skin']:g}"
                 )
-            ax.annotate(tag, (r["wall_s"], max(r[key], 1e-5)), fontsize=7)
-        ax.set_xlabel("wall time [s] (2 CPU cores)")
+            ax.annotate(tag, (r["cpu_s"], max(r[key], 1e-5)), fontsize=7)
+        ax.set_xlabel("CPU time [s] (both cores counted)")
         ax.set_ylabel(label)
         ax.grid(True, which="both", alpha=0.3)
     axes[0].set_title("○ Gaussian 3h   □ Wendland C2 (labels: H/dx)")

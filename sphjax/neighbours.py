@@ -53,6 +53,9 @@ class Neighbours(eqx.Module):
         return self.nbrs.did_buffer_overflow | self.band_overflow
 
 
+CAPACITY_MULTIPLIER = 1.1  # list slots: 1.1 × the largest neighbour count at allocation
+
+
 def _margin(scene: Scene) -> float:
     return 2.0 * scene.cutoff
 
@@ -112,18 +115,22 @@ def allocate(
     scene: Scene,
     x,
     *,
-    capacity_multiplier: float = 1.25,
+    capacity_multiplier: float = CAPACITY_MULTIPLIER,
     band_capacity: tuple[int, ...] | None = None,
 ) -> Neighbours:
     """Build a list for positions ``x`` [n, 2] on the host (not jittable: sizes are chosen).
 
-    Band capacities default to 1.5× the current band populations plus a few rows of room.
+    Capacities are tight, because every slot costs a pair evaluation whether it holds a
+    neighbour or padding, and an overflow is never silent (the driver re-runs the chunk with
+    room to spare, :func:`enlarged`): the list holds ``capacity_multiplier`` × the largest
+    neighbour count now; each ghost band 1.1× its population now plus two support widths of
+    particles (a band that is empty now, such as the lid's, gets only those).
     """
     fns = _fns(scene, float(capacity_multiplier))
     nbrs = _canonical(scene, fns.allocate(_shift(scene, jnp.asarray(x))))
     if band_capacity is None:
-        room = int(np.ceil(scene.support / scene.dx)) * 8
-        band_capacity = tuple(int(1.5 * c) + room for c in _band_counts(scene, x))
+        room = int(np.ceil(scene.support / scene.dx)) * 2
+        band_capacity = tuple(int(1.1 * c) + room for c in _band_counts(scene, x))
     return Neighbours(nbrs=nbrs, band_capacity=tuple(band_capacity), band_overflow=jnp.array(False))
 
 
@@ -131,7 +138,7 @@ def enlarged(scene: Scene, x, old: Neighbours, factor: float = 1.5) -> Neighbour
     """A fresh list for ``x`` with more room than ``old`` (after an overflow)."""
     need = _band_counts(scene, x)
     caps = tuple(max(int(factor * c), int(factor * n) + 8) for c, n in zip(old.band_capacity, need))
-    fns = _fns(scene, 1.25)
+    fns = _fns(scene, CAPACITY_MULTIPLIER)
     extra = int((factor - 1.0) * old.nbrs.max_occupancy) + 4
     nbrs = _canonical(scene, fns.allocate(_shift(scene, jnp.asarray(x)), extra_capacity=extra))
     return Neighbours(nbrs=nbrs, band_capacity=caps, band_overflow=jnp.array(False))
