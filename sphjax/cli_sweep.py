@@ -91,10 +91,10 @@ def register(sub) -> None:
     )
     p.add_argument(
         "--member-block",
-        type=int,
-        default=None,
+        default="auto",
         help="members vmapped together on a device, the blocks one after another in the same "
-        "program (default: all of a device's members; 1-2 for large tanks)",
+        "program: a number, 'all' (the whole batch vmapped) or 'auto' (the default: 1 on a "
+        "CPU, where vmap is slower than the members one after another; 'all' elsewhere)",
     )
     p.add_argument(
         "--distributed",
@@ -118,6 +118,18 @@ def register(sub) -> None:
         "PREFIX-response.png for a sweep, PREFIX-probes.png and PREFIX-vorticity.png for a run",
     )
     q.set_defaults(func=cmd_plot)
+
+
+def _member_block(text: str):
+    if text in ("auto", "all"):
+        return None if text == "all" else "auto"
+    try:
+        m = int(text)
+    except ValueError:
+        m = 0
+    if m < 1:
+        raise ConfigError(f"--member-block {text} must be ≥ 1, 'all' or 'auto'")
+    return m
 
 
 def _start_devices(a) -> None:
@@ -152,8 +164,7 @@ def cmd_sweep(a) -> int:
         raise ConfigError("--mus sets the physical viscosity: do not combine it with α")
     if a.devices is not None and a.devices < 1:
         raise ConfigError(f"--devices {a.devices} must be ≥ 1")
-    if a.member_block is not None and a.member_block < 1:
-        raise ConfigError(f"--member-block {a.member_block} must be ≥ 1")
+    a.member_block = _member_block(a.member_block)
     if a.records_per_period < 4:
         raise ConfigError(f"--records-per-period {a.records_per_period} must be ≥ 4")
     if not a.periods >= 1:

@@ -123,13 +123,14 @@ def allocate(
     Capacities are tight, because every slot costs a pair evaluation whether it holds a
     neighbour or padding, and an overflow is never silent (the driver re-runs the chunk with
     room to spare, :func:`enlarged`): the list holds ``capacity_multiplier`` × the largest
-    neighbour count now; each ghost band 1.1× its population now plus two support widths of
-    particles (a band that is empty now, such as the lid's, gets only those).
+    neighbour count now; each ghost band 1.1× its population now plus the particles of eight
+    support widths of one row (room for a wave running up a wall; a band that is empty now,
+    such as the lid's, gets only that).
     """
     fns = _fns(scene, float(capacity_multiplier))
     nbrs = _canonical(scene, fns.allocate(_shift(scene, jnp.asarray(x))))
     if band_capacity is None:
-        room = int(np.ceil(scene.support / scene.dx)) * 2
+        room = int(np.ceil(scene.support / scene.dx)) * 8
         band_capacity = tuple(int(1.1 * c) + room for c in _band_counts(scene, x))
     return Neighbours(nbrs=nbrs, band_capacity=tuple(band_capacity), band_overflow=jnp.array(False))
 

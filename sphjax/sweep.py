@@ -15,7 +15,10 @@ one compiled program, the members vmapped together and sharded over the visible 
   before JAX starts makes two devices of the cores.
 - ``member_block=m``: on each device the members are vmapped in blocks of m, the blocks one
   after another in the same program; m = 1 runs the unbatched step under ``lax.map`` (each
-  member its own rebuilds, single-system gathers and working set).
+  member its own rebuilds, single-system gathers and working set). The default, ``"auto"``,
+  is 1 on a CPU, where a vmapped step costs more per member than the members one after
+  another (measured: 0.93-1.05× sequential at 150-1350 particles and 0.50× at 15k, against
+  1.04-1.05× and 0.91× for blocks of one; README, Sweeps), and the whole batch elsewhere.
 - Several hosts: start every process with ``jax.distributed.initialize()`` (``sphjax sweep
   --distributed``); the mesh then spans every host's devices. Only one host has been tested,
   and :func:`sphjax.run`'s host-side reads (records, blow-up check) assume addressable
@@ -264,6 +267,17 @@ class ProgressBar:
         )
 
 
+def resolve_member_block(member_block):
+    """``"auto"`` → 1 on a CPU backend, None (whole batch vmapped) on others; checks numbers."""
+    if member_block == "auto":
+        return 1 if jax.default_backend() == "cpu" else None
+    if member_block is not None and (
+        isinstance(member_block, bool) or not isinstance(member_block, int) or member_block < 1
+    ):
+        raise ConfigError(f"member_block={member_block!r} must be an integer ≥ 1, None or 'auto'")
+    return member_block
+
+
 def run_sweep(
     scene: Scene,
     params: Params,
@@ -274,7 +288,7 @@ def run_sweep(
     records_per_period: int = 100,
     dt_factor: float = 1.0,
     mesh="auto",
-    member_block: int | None = None,
+    member_block: int | str | None = "auto",
     n_chunks: int = 40,
     progress=None,
     allow_unstable: bool = False,
@@ -286,9 +300,10 @@ def run_sweep(
 
     ``mesh``: ``"auto"`` (all visible devices when there are several, else none), ``None``
     (one device, no sharding) or a one-axis :class:`jax.sharding.Mesh`. ``member_block``:
-    members vmapped together on a device (default: all of its members), see
-    :func:`sphjax.run`. ``progress(done, total)``: called after each of the ``n_chunks``
-    chunks. Bad input is refused before any compute (:class:`ConfigError`)."""
+    members vmapped together on a device: ``"auto"`` (1 on a CPU, else all of a device's
+    members), ``None`` (all of a device's members) or a number, see :func:`sphjax.run`.
+    ``progress(done, total)``: called after each of the ``n_chunks`` chunks. Bad input is
+    refused before any compute (:class:`ConfigError`)."""
     from .checks import check_run
     from .probes import check_probes
     from .run import run
@@ -304,8 +319,7 @@ def run_sweep(
         raise ConfigError(f"periods={periods} must be ≥ 1 (the statistic is per period)")
     if records_per_period < 4:
         raise ConfigError(f"records_per_period={records_per_period} must be ≥ 4")
-    if member_block is not None and member_block < 1:
-        raise ConfigError(f"member_block={member_block} must be ≥ 1")
+    member_block = resolve_member_block(member_block)
     probes = tuple(float(p) for p in probes)
     if not probes:
         raise ConfigError("give at least one probe distance [m]")
