@@ -10,7 +10,13 @@ from .eos import pressure_over_rho0
 from .kernels import kernel_f, kernel_w
 from .neighbours import Neighbours
 
-__all__ = ["pressure", "vorticity", "bottom_profile", "displacement_thickness"]
+__all__ = [
+    "pressure",
+    "vorticity",
+    "bottom_profile",
+    "displacement_thickness",
+    "overhangs",
+]
 
 
 def pressure(params: Params, delta):
@@ -68,3 +74,79 @@ def displacement_thickness(heights, u, u_wall=0.0):
         return float("nan")
     deficit = 1.0 - du / ue
     return float(np.sum(0.5 * (deficit[1:] + deficit[:-1]) * np.diff(y)))
+
+
+def overhangs(x, dx, *, column=2.0, gap=3.0, min_above=3, link=2.0):
+    """Where the free surface is multi-valued in x: vertical columns with liquid, air, liquid.
+
+    The particles ``x`` [n, 2] (numpy, one snapshot) are binned in vertical columns ``column``
+    dx wide. A column overhangs where two particles consecutive in height are more than
+    ``gap`` dx apart and at least ``min_above`` particles of the column lie above that gap:
+    liquid above air above liquid, which a single-valued surface y = η(x) cannot make (the
+    lattice spacing is 1 dx; a gap of 3 dx is a hole of at least two missing rows). The
+    liquid above the gap is ``attached`` when at least ``min_above`` of those particles
+    belong to the largest connected body (particles linked within ``link`` dx): an
+    overturning crest or an entrapped air pocket. Otherwise it is detached (drops, splash).
+
+    Returns a list of (x_column [m], y_gap_bottom [m], y_gap_top [m], n_above, attached),
+    one per overhanging column (its lowest such gap); empty for a single-valued surface.
+    """
+    import numpy as np
+
+    x = np.asarray(x, dtype=np.float64)
+    n = x.shape[0]
+    width = column * dx
+    col = np.floor(x[:, 0] / width).astype(np.int64)
+    order = np.lexsort((x[:, 1], col))
+    cs, ys = col[order], x[order, 1]
+    found = []
+    starts = np.flatnonzero(np.r_[True, cs[1:] != cs[:-1]])
+    ends = np.r_[starts[1:], n]
+    for a, b in zip(starts, ends, strict=True):
+        jumps = np.flatnonzero(np.diff(ys[a:b]) > gap * dx)
+        for j in jumps:
+            if b - (a + j + 1) >= min_above:
+                found.append((a, a + j, b))
+                break
+    if not found:
+        return []
+    main = _largest_body(x, link * dx)
+    out = []
+    for a, j, b in found:
+        above = order[j + 1 : b]
+        attached = int(np.sum(main[above])) >= min_above
+        xc = (cs[a] + 0.5) * width
+        out.append((float(xc), float(ys[j]), float(ys[j + 1]), int(b - j - 1), bool(attached)))
+    return out
+
+
+def _largest_body(x, radius):
+    """Mask [n] of the particles of the largest set connected by links shorter than
+    ``radius`` (a cell-list flood fill; host-side numpy)."""
+    import numpy as np
+
+    cells = {}
+    keys = np.floor(x / radius).astype(np.int64)
+    for i, k in enumerate(map(tuple, keys)):
+        cells.setdefault(k, []).append(i)
+    label = np.full(x.shape[0], -1, dtype=np.int64)
+    sizes = []
+    r2 = radius * radius
+    for seed in range(x.shape[0]):
+        if label[seed] >= 0:
+            continue
+        lab = len(sizes)
+        label[seed] = lab
+        stack, size = [seed], 0
+        while stack:
+            i = stack.pop()
+            size += 1
+            ci, cj = keys[i]
+            for di in (-1, 0, 1):
+                for dj in (-1, 0, 1):
+                    for j in cells.get((ci + di, cj + dj), ()):
+                        if label[j] < 0 and np.sum((x[j] - x[i]) ** 2) <= r2:
+                            label[j] = lab
+                            stack.append(j)
+        sizes.append(size)
+    return label == int(np.argmax(sizes))

@@ -55,3 +55,43 @@ def test_flow_with_the_wall_has_no_layer_and_no_outer_flow_is_nan(tank):
     # interpolant still goes to 0 at the wall, over the kernel's width only.
     u0 = np.asarray(bottom_profile(scene, x, v, 0.15, ys))
     assert abs(u0[0]) < 0.2 * 0.6 and np.all(np.abs(u0[ys > 3 * scene.h] - 0.2) < 1e-3)
+
+
+def _fill(inside, dx, length=0.3, height=0.12):
+    """Cell-centre lattice points of spacing dx inside a region (a mask function)."""
+    xs = (np.arange(round(length / dx)) + 0.5) * dx
+    ys = (np.arange(round(height / dx)) + 0.5) * dx
+    gx, gy = np.meshgrid(xs, ys)
+    pts = np.stack([gx.ravel(), gy.ravel()], axis=1)
+    return pts[inside(pts[:, 0], pts[:, 1])]
+
+
+def test_overhangs_find_a_plunging_crest_and_not_a_steep_single_valued_wave():
+    """A steep but single-valued wave η = H + a sin(kx) (slope ak = 1.9) has no overhang; the
+    same layer with a crest curling over an air pocket (a lip 15 mm long, 8 mm thick, 16 mm
+    above the surface, joined to a vertical crest) overhangs along the lip and only there,
+    attached to the body; a drop above the surface overhangs, detached."""
+    from sphjax.fields import overhangs
+
+    dx, depth = 0.002, 0.04
+    k, a = 2 * np.pi / 0.1, 0.03
+    wave = _fill(lambda x, y: y < depth + a * np.sin(k * x), dx)
+    assert overhangs(wave, dx) == []
+
+    def curl(x, y):
+        layer = y < depth
+        crest = (np.abs(x - 0.15) < 0.005) & (y < depth + 0.024)
+        lip = (x > 0.15) & (x < 0.17) & (y > depth + 0.016) & (y < depth + 0.024)
+        return layer | crest | lip
+
+    found = overhangs(_fill(curl, dx), dx)
+    assert found, "the curling crest was not found"
+    xs = np.array([f[0] for f in found])
+    assert np.all((xs > 0.154) & (xs < 0.172)) and len(found) >= 3
+    for _, lo, hi, n_above, attached in found:
+        assert attached and n_above in (4, 8)  # 1 or 2 lattice columns × 4 rows
+        assert abs(lo - (depth - dx / 2)) < 1e-9 and abs(hi - (depth + 0.016 + dx / 2)) < 1e-9
+
+    drop = _fill(lambda x, y: (y < depth) | ((x - 0.05) ** 2 + (y - 0.07) ** 2 < 0.006**2), dx)
+    found = overhangs(drop, dx)
+    assert found and not any(f[4] for f in found)
