@@ -53,7 +53,7 @@ class Neighbours(eqx.Module):
         return self.nbrs.did_buffer_overflow | self.band_overflow
 
 
-CAPACITY_MULTIPLIER = 1.1  # list slots: 1.1 × the largest neighbour count at allocation
+CAPACITY_MULTIPLIER = 1.25  # list slots: 1.25 × the largest neighbour count at allocation
 
 
 def _margin(scene: Scene) -> float:
@@ -120,12 +120,13 @@ def allocate(
 ) -> Neighbours:
     """Build a list for positions ``x`` [n, 2] on the host (not jittable: sizes are chosen).
 
-    Capacities are tight, because every slot costs a pair evaluation whether it holds a
-    neighbour or padding, and an overflow is never silent (the driver re-runs the chunk with
-    room to spare, :func:`enlarged`): the list holds ``capacity_multiplier`` × the largest
-    neighbour count now; each ghost band 1.1× its population now plus the particles of eight
-    support widths of one row (room for a wave running up a wall; a band that is empty now,
-    such as the lid's, gets only that).
+    Every slot costs a pair evaluation whether it holds a neighbour or padding, and an
+    overflow is never silent (the driver re-runs the chunk with room to spare,
+    :func:`enlarged`, at the cost of a recompile): the list holds ``capacity_multiplier`` ×
+    the largest neighbour count now (with 1.1, most sloshing test runs overflowed once and
+    recompiled); each ghost band 1.1× its population now plus the particles of eight support
+    widths of one row (room for a wave running up a wall; a band that is empty now, such as
+    the lid's, gets only that).
     """
     fns = _fns(scene, float(capacity_multiplier))
     nbrs = _canonical(scene, fns.allocate(_shift(scene, jnp.asarray(x))))

@@ -5,6 +5,7 @@ Laplacian of a density wave, and a tank at rest that stays at rest with it."""
 import dataclasses
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -32,7 +33,8 @@ def test_rate_of_a_density_wave_is_the_kernel_laplacian(channel):
     eps = 1e-3
     delta = eps * jnp.cos(k * s.x[:, 0])
     nb = allocate(scene, s.x)
-    _, dd, overflow = rates(scene, params, s.x, jnp.zeros_like(s.v), delta, s.t, nb)
+    rates_jit = jax.jit(rates, static_argnums=0)  # (eager dispatch is slow)
+    _, dd, overflow = rates_jit(scene, params, s.x, jnp.zeros_like(s.v), delta, s.t, nb)
     assert not bool(overflow)
     h = scene.h
     lap = -(4 / h**2) * (1 - math.exp(-((k * h) ** 2) / 4)) / (1 - 10 * math.exp(-9))
@@ -40,7 +42,7 @@ def test_rate_of_a_density_wave_is_the_kernel_laplacian(channel):
     np.testing.assert_allclose(np.asarray(dd), expect, atol=3e-3 * np.abs(expect).max())
     # Without the term there is no rate at all (fluid at rest).
     off = dataclasses.replace(scene, density_diffusion=False)
-    _, dd0, _ = rates(off, params, s.x, jnp.zeros_like(s.v), delta, s.t, allocate(off, s.x))
+    _, dd0, _ = rates_jit(off, params, s.x, jnp.zeros_like(s.v), delta, s.t, allocate(off, s.x))
     assert float(jnp.max(jnp.abs(dd0))) < 1e-6 * np.abs(expect).max()
 
 

@@ -1,14 +1,20 @@
 """Rezoning onto the lattice (sphjax.rezone): exact on a lattice at rest, volume kept
 exactly, the free surface and the momentum kept to the interpolation's accuracy."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import sphjax as sj
 from sphjax import scenes
+from sphjax.neighbours import _band_counts, allocate
 from sphjax.probes import depth_at
-from sphjax.rezone import rezone
+from sphjax.rezone import rezone as _rezone
+
+# Jitted (eager dispatch of the rezoning and the probes is slow); scene static.
+rezone = jax.jit(_rezone, static_argnums=0)
+depth_at = jax.jit(depth_at, static_argnums=0)
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +55,13 @@ def test_a_sloshing_state_keeps_volume_surface_and_momentum(tank, wall):
     the paper rezones only every 0.1 s."""
     scene, params = tank
     scene = scene.replace(wall_condition=wall)
-    res = sj.run(scene, params, t_end=0.5 * 2 * np.pi / float(params.omega))
+    # A list with room to spare: the default (tight) one overflows as the wave runs up a
+    # wall, and the enlargement would compile the run a second time.
+    x0 = sj.initial_state(scene, params).x
+    caps = tuple(2 * c + 8 for c in _band_counts(scene, x0))
+    nb = allocate(scene, x0, capacity_multiplier=2.0, band_capacity=caps)
+    res = sj.run(scene, params, t_end=0.5 * 2 * np.pi / float(params.omega), neighbours=nb)
+    assert res.n_retries == 0
     s = res.state
     x, v, d = rezone(scene, params, s.x, s.v, s.delta, s.t)
     assert x.shape == s.x.shape and len(_key(x, scene.dx)) == s.x.shape[0]

@@ -1,4 +1,8 @@
-"""The host driver: overflow re-runs, time-step choice and refusal, blow-up detection."""
+"""The host driver: overflow re-runs, time-step choice and refusal, blow-up detection.
+
+Compilation dominates this file: every list capacity and every chunk length is a new
+program, so the overflow test's reference run reuses the list capacities of the re-run.
+"""
 
 import re
 
@@ -8,7 +12,7 @@ import pytest
 
 import sphjax as sj
 from sphjax import scenes
-from sphjax.neighbours import allocate
+from sphjax.neighbours import allocate, rebuild
 
 
 @pytest.fixture(scope="module")
@@ -17,14 +21,21 @@ def tank():
 
 
 def test_overflowed_chunk_is_rerun_with_larger_capacity(tank):
+    """Ghost bands of capacity 1 overflow at once: the chunk is re-run with enlarged lists and
+    ends where a run that had room from the start ends. The reference run gets lists of the
+    enlarged capacities (rebuilt for the initial lattice), so it needs no retry and reuses
+    the re-run's compiled programs."""
     scene, params = tank
-    ref = sj.run(scene, params, n_steps=60, chunk_steps=20)
-    assert ref.n_retries == 0
     x0 = sj.initial_state(scene, params).x
     small = allocate(scene, x0, band_capacity=(1,) * len(allocate(scene, x0).band_capacity))
     res = sj.run(scene, params, n_steps=60, chunk_steps=20, neighbours=small)
     assert res.n_retries >= 1
     assert not bool(res.neighbours.overflowed)
+    assert all(c > 1 for c in res.neighbours.band_capacity)
+    ref = sj.run(
+        scene, params, n_steps=60, chunk_steps=20, neighbours=rebuild(scene, x0, res.neighbours)
+    )
+    assert ref.n_retries == 0
     np.testing.assert_allclose(np.asarray(res.state.x), np.asarray(ref.state.x), atol=1e-6)
 
 

@@ -52,8 +52,10 @@ def test_shifting_restores_a_disordered_lattice_in_uniform_flow(channel, jittere
     x0 = x0.at[:, 1].set(jnp.clip(x0[:, 1], 0.1 * scene.dx, scene.height - 0.1 * scene.dx))
     s0 = sj.State(**{**{f: getattr(s0, f) for f in s0.__dataclass_fields__}, "x": x0})
 
+    conc = jax.jit(concentration, static_argnums=0)  # (eager dispatch is slow)
+
     def disorder(x):
-        _, g = concentration(scene, params, x, allocate(scene, x))
+        _, g = conc(scene, params, x, allocate(scene, x))
         return float(jnp.sqrt(jnp.mean(jnp.sum(g * g, axis=-1)))) * scene.h
 
     res = sj.run(scene, params, state=s0, n_steps=2000)

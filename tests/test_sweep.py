@@ -31,7 +31,7 @@ from sphjax.sweep import (
 TANK = dict(length=0.12, depth=0.03, height=0.1, rows=3, amplitude=0.002)
 RATIOS = (1.6, 1.8, 2.0)  # short periods: one period is ≈ 1000 steps
 PROBES = (0.01, 0.05, 0.09)
-SWEEP = dict(periods=1, records_per_period=20, mesh=None)
+SWEEP = dict(periods=1, records_per_period=20, mesh=None, member_block=None)  # None: vmapped
 CLI_TANK = ["--length", "0.12", "--depth", "0.03", "--tank-height", "0.1", "--rows", "3"]
 CLI_TANK += ["--amplitude", "0.002"]
 CLI_SWEEP = ["--omega-ratios", "1.6,1.8,2.0", "--periods", "1", "--records-per-period", "20"]
@@ -58,6 +58,13 @@ def test_vmapped_sweep_equals_the_single_runs(tiny):
     n_rec = sw.t.shape[1]
     every = sw.steps // n_rec
     depth = TANK["depth"]
+    # One list with room to spare for the three runs: the default (tight) one overflows as
+    # the wave runs up a wall, and every enlargement, like every fresh list, is a recompile.
+    from sphjax.neighbours import _band_counts, allocate
+
+    x0 = sj.initial_state(scene, params).x
+    caps = tuple(2 * c + 8 for c in _band_counts(scene, x0))
+    roomy = allocate(scene, x0, capacity_multiplier=2.0, band_capacity=caps)
     for i, r in enumerate(RATIOS):
         p = params.replace(omega=float(np.asarray(batch.omega)[i]))
         one = sj.run(
@@ -68,7 +75,9 @@ def test_vmapped_sweep_equals_the_single_runs(tiny):
             observe=_depth_observer(PROBES),
             record_every=every,
             chunk_steps=sw.steps,
+            neighbours=roomy,
         )
+        assert one.n_retries == 0
         np.testing.assert_allclose(one.records["t"], sw.t[i], rtol=1e-6)
         np.testing.assert_allclose(one.records["depth"] - depth, sw.eta[i], atol=2e-5)
         assert sw.omega_ratio[i] == pytest.approx(r, rel=1e-6)
