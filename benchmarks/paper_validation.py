@@ -95,9 +95,10 @@ def _parser():
 
 def _scene(a, liq_name, wall):
     from sphjax import scenes
+    from sphjax.checks import check_run
     from sphjax.config import ConfigError
     from sphjax.kernels import Kernel
-    from sphjax.theory import liquid, max_stable_dx, max_stable_reynolds, reynolds
+    from sphjax.theory import liquid, max_stable_reynolds, reynolds
 
     liq = liquid(liq_name)
     rows = a.oil_rows if liq_name == "oil" else a.glycerine_rows
@@ -113,15 +114,13 @@ def _scene(a, liq_name, wall):
         kernel=Kernel(a.kernel),
     )
     forced = []
-    re, re_max = reynolds(DEPTH, liq.nu), max_stable_reynolds(DEPTH, scene.dx)
-    if re > re_max:
+    try:  # eq. 7: the library's own refusal, with the dx it needs
+        check_run(scene, params)
+    except ConfigError:
         if not a.allow_unstable:
-            raise ConfigError(
-                f"{liq_name} (Re = {re:.0f}) at H/dx = {rows} exceeds the Re ≈ {re_max:.0f} that "
-                f"eq. 7 allows: use H/dx ≥ {math.ceil(DEPTH / max_stable_dx(DEPTH, re))} or "
-                "--allow-unstable"
-            )
-        forced.append(f"allow-unstable (Re {re:.0f} > {re_max:.0f})")
+            raise
+        re = reynolds(DEPTH, liq.nu)
+        forced.append(f"allow-unstable (Re {re:.0f} > {max_stable_reynolds(DEPTH, scene.dx):.0f})")
     delta = a.oil_delta_sph if liq_name == "oil" else a.glycerine_delta_sph
     if delta is not None:
         scene, params = scene.replace(density_diffusion=True), params.replace(diffusion=delta)
