@@ -30,7 +30,7 @@ from sphjax import scenes
 from sphjax.forces import rates
 from sphjax.integrate import prime, stable_dt
 from sphjax.kernels import Kernel
-from sphjax.neighbours import CAPACITY_MULTIPLIER, allocate, rebuild
+from sphjax.neighbours import CAPACITY_MULTIPLIER, allocate, enlarged, rebuild
 from sphjax.run import simulate
 from sphjax.state import initial_state
 
@@ -67,14 +67,34 @@ def _interacting_pairs(scene, x, idx):
     return int(jnp.sum((r2 < scene.support**2) & (idx < n)))
 
 
+def _jaxmd_rebuild(scene, x):
+    """Median time of a forced rebuild of jax-md's Dense list (cell list + distance prune)
+    for the same scene and radius: the builder sphjax used before its own."""
+    from jax_md import partition, space
+
+    m = 2.0 * scene.cutoff
+    box = np.array([scene.length + 2 * m, scene.height + 2 * m])
+    fns = partition.neighbor_list(
+        space.free()[0],
+        box,
+        r_cutoff=scene.cutoff,
+        dr_threshold=0.0,
+        capacity_multiplier=CAPACITY_MULTIPLIER,
+        format=partition.NeighborListFormat.Dense,
+    )
+    nbrs = fns.allocate(x + m)
+    return _median_time(jax.jit(lambda y, nb: nb.update(y).idx), x + m + 1e-6, nbrs, repeat=3)
+
+
 def force_table(sizes, dtypes):
     cores = len(os.sched_getaffinity(0))
     print(f"\n## One force evaluation ({cores} cores)\n")
     print(
         "| N | kernel | dtype | neighbours/particle | list width K | force eval [ms] "
-        "| particle-evals/s | pair-interactions/s | rebuild [ms] | rebuild / eval |"
+        "| particle-evals/s | pair-interactions/s | rebuild [ms] | rebuild / eval "
+        "| jax-md rebuild [ms] |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for n_target in sizes:
         for kernel in (Kernel.GAUSSIAN, Kernel.WENDLAND_C2):
             for dtype in dtypes:
@@ -86,14 +106,15 @@ def force_table(sizes, dtypes):
                         lambda x, v, d, nb, sc=scene, p=params: rates(sc, p, x, v, d, 0.0, nb)[:2]
                     )
                     t_f = _median_time(f, s.x, s.v, s.delta, nb)
-                    g = jax.jit(lambda x, nb, sc=scene: rebuild(sc, x, nb).nbrs.idx)
+                    g = jax.jit(lambda x, nb, sc=scene: rebuild(sc, x, nb).idx)
                     t_r = _median_time(g, s.x + 1e-6, nb, repeat=3)
                     pairs = _interacting_pairs(scene, s.x, nb.idx)
                     n = scene.n_particles
                     print(
                         f"| {n} | {kernel.value} | {dtype} | {pairs / n:.1f} | {nb.idx.shape[1]} "
                         f"| {t_f * 1e3:.2f} | {n / t_f:.3g} | {pairs / t_f:.3g} "
-                        f"| {t_r * 1e3:.1f} | {t_r / t_f:.1f} |"
+                        f"| {t_r * 1e3:.1f} | {t_r / t_f:.1f} "
+                        f"| {_jaxmd_rebuild(scene, s.x) * 1e3:.1f} |"
                     )
 
 
@@ -113,15 +134,19 @@ def full_step(n_target, kernel, t_window=1.0, dtype="float32", skin=None, capaci
         nb = allocate(scene, s.x, **kw)
         s = prime(scene, params, s, nb)
         sim = jax.jit(lambda s, nb: simulate(scene, params, s, nb, n_steps=n_steps, dt=dt))
-        jax.block_until_ready(sim(s, nb))  # compile and run once
+        k0, resized = nb.width, 0
+        # The column's collapse packs particles closer than the lattice: as the run driver
+        # does, a run whose list overflowed is repeated with a larger one (and the time of a
+        # run that did not overflow is reported).
+        while bool((out := jax.block_until_ready(sim(s, nb)))[1].overflowed):  # compile, run
+            nb, resized = enlarged(scene, s.x, out[1]), resized + 1
         out, wall, cpu = _timed(sim, s, nb)
         n = scene.n_particles
-        ok = not bool(out[1].overflowed)
         print(
             f"| {n} | {kernel.value} | {dtype} | {scene.skin} "
-            f"| {capacity or CAPACITY_MULTIPLIER} | {nb.idx.shape[1]} "
+            f"| {capacity or CAPACITY_MULTIPLIER} | {k0} → {nb.width} ({resized}) "
             f"| {n_steps} | {int(out[3])} | {wall:.2f} | {n * n_steps / wall:.3g} "
-            f"| {n * n_steps / cpu:.3g} | {ok} |"
+            f"| {n * n_steps / cpu:.3g} |"
         )
 
 
@@ -176,9 +201,9 @@ def main():
         "skin/2)\n"
     )
     head = (
-        "| N | kernel | dtype | skin [dx] | capacity × | K | steps | rebuilds | wall [s] "
-        "| particle-steps/s | per CPU-second | no overflow |\n"
-        "|---|---|---|---|---|---|---|---|---|---|---|---|"
+        "| N | kernel | dtype | skin [dx] | capacity × | K at start → run (re-runs) | steps "
+        "| rebuilds | wall [s] | particle-steps/s | per CPU-second |\n"
+        "|---|---|---|---|---|---|---|---|---|---|---|"
     )
     print(head)
     for kernel in (Kernel.GAUSSIAN, Kernel.WENDLAND_C2):
@@ -186,10 +211,10 @@ def main():
     if args.skins:
         print("\n## Rebuild policy: skin and list capacity (dam break, T ∈ [0, 1])\n")
         print(head)
-        for kernel in (Kernel.GAUSSIAN, Kernel.WENDLAND_C2):
-            for skin in (0.25, 0.5, 1.0):
-                for capacity in (1.25, 1.1, 1.05):
-                    full_step(sizes[min(1, len(sizes) - 1)], kernel, skin=skin, capacity=capacity)
+        for n_target in sizes[1:] or sizes:
+            for kernel in (Kernel.GAUSSIAN, Kernel.WENDLAND_C2):
+                for skin in (0.3, 0.5, 0.75, 1.0):
+                    full_step(n_target, kernel, skin=skin)
 
 
 if __name__ == "__main__":

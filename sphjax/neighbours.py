@@ -1,114 +1,209 @@
-"""Neighbour lists: a jax-md Dense list over the fluid, and the ghost bands' capacities.
+"""Neighbour lists: strips of cells sorted in x, and the ghost bands' capacities.
 
-Layout and policy (measured, see ``benchmarks/`` and ``shared/notes``):
+Layout and policy (measured: ``benchmarks/bench_engine.py``, ``shared/notes``):
 
-- jax-md ``Dense`` format, [n, K] neighbour indices, padded with n. The force pass gathers
-  each particle field as its own [n, K] array, 3× faster than gathering [n, K, 2] vectors.
-- The list is built with radius support + skin. We decide on rebuilding ourselves: a rebuild
-  is due when some particle has moved more than skin/2 since the last one. jax-md's own
-  ``update`` wraps that check in a ``lax.cond`` that under ``jax.vmap`` becomes a select
-  running the rebuild for every member at every step; our batched driver takes the decision
-  once for the whole batch, outside the vmap, and the jax-md functions we build always rebuild
-  when called (``dr_threshold = 0``).
-- Overflow (list or cell capacity, or a ghost band) is data: ``Neighbours.overflowed``. The run
-  driver checks it between chunks and re-runs an overflowed chunk with larger capacities.
+- A Dense list, [n, K] neighbour indices padded with n. The force pass gathers each particle
+  field as its own [n, K] array, 3× faster than gathering [n, K, 2] vectors.
+- The list holds, for each particle, every particle of the cutoff circle (support + skin)
+  and a few just beyond it, found without a distance test: the domain is cut into
+  horizontal strips (``STRIPS_PER_CUTOFF`` per cutoff) and the particles are sorted by
+  (strip, x). In a strip whose nearest edge lies dy away, the circle covers
+  |x − x_a| < sqrt(r_c² − dy²): one contiguous run of the sorted order, whose ends are found
+  by bisection inside a column cell (cells of r_c/2 in x, so a few steps). The list is the
+  concatenation of these runs, with the particle itself replaced by the pad. No pair
+  distance, prefix sum or scatter is computed, which is what made jax-md's cell-list build
+  cost 20-24 force evaluations here; the price is ~13 % more slots than the circle holds
+  (the strips' corners), paid by each force evaluation.
+- jax-md's Dense neighbour list (``jax_md.partition``) is the reference the tests and the
+  benchmark compare with; the library does not need it.
+- The list is built with radius support + skin. A rebuild is due when some particle has moved
+  more than skin/2 since the last one; under ``jax.vmap`` the batched driver takes that
+  decision once for the whole batch, outside the vmap.
+- Overflow (list width, a cell's bisection depth, or a ghost band) is data:
+  ``Neighbours.overflowed``. The run driver checks it between chunks and re-runs an
+  overflowed chunk with larger capacities.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import functools
+import math
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax_md import partition, space
 
 from .config import Scene
 from .walls import band_mask, images
 
 __all__ = ["Neighbours", "allocate", "needs_rebuild", "rebuild", "brute_force_pairs"]
 
+CAPACITY_MULTIPLIER = 1.25  # list slots: 1.25 × the longest list at allocation
+STRIPS_PER_CUTOFF = 6  # strip height r_c / 6: slots ≈ 1.13 × the circle's (measured)
+
 
 class Neighbours(eqx.Module):
     """The fluid neighbour list and the capacities of the ghost bands.
 
-    nbrs: jax-md ``NeighborList`` ([n, K] indices, reference positions, overflow bits).
+    idx: [n, K] neighbour indices, padded with n.
+    reference_position: [n, 2] positions at the last build (for the skin test).
+    longest, fullest: int scalars, the longest list and the fullest column cell of every
+        build since allocation: the list overflowed if a list needed more than K slots or a
+        cell held more particles than ``cell_depth`` bisection steps resolve, and
+        :func:`enlarged` sizes a new list from them.
+    band_overflow: bool scalar, set once any ghost band had more members than its capacity.
+    cell_depth: static bisection steps within a cell (cells of up to 2**cell_depth − 1).
     band_capacity: static capacity of each ghost family of ``walls.images(scene)``.
-    band_overflow: bool scalar, set once any band had more members than its capacity.
     """
 
-    nbrs: partition.NeighborList
-    band_capacity: tuple[int, ...] = eqx.field(static=True)
+    idx: jax.Array
+    reference_position: jax.Array
+    longest: jax.Array
+    fullest: jax.Array
     band_overflow: jax.Array
+    cell_depth: int = eqx.field(static=True)
+    band_capacity: tuple[int, ...] = eqx.field(static=True)
 
     @property
-    def idx(self):
-        return self.nbrs.idx
+    def width(self) -> int:
+        return self.idx.shape[-1]
+
+    @property
+    def list_overflow(self):
+        """True when a list or a cell ran out of room."""
+        return (self.longest > self.width) | (self.fullest >= 2**self.cell_depth)
 
     @property
     def overflowed(self):
-        """True when the list, its cell list or a ghost band ran out of room."""
-        return self.nbrs.did_buffer_overflow | self.band_overflow
+        """True when the list, a cell or a ghost band ran out of room."""
+        return self.list_overflow | self.band_overflow
 
 
-CAPACITY_MULTIPLIER = 1.25  # list slots: 1.25 × the largest neighbour count at allocation
+class _Grid:
+    """Strips and column cells of a scene (all static)."""
+
+    def __init__(self, scene: Scene):
+        rc = scene.cutoff
+        self.rc = rc
+        self.sy = STRIPS_PER_CUTOFF
+        self.hs = rc / self.sy
+        self.periodic = scene.periodic_x
+        m = 2.0 * rc  # room for particles that cross a wall before they are reflected
+        self.y0 = -m
+        self.ns = int(math.ceil((scene.height + 2 * m) / self.hs))
+        if self.periodic:
+            self.x0, self.lx = 0.0, scene.length
+            self.ncx = max(1, int(scene.length // (0.5 * rc)))
+        else:
+            self.x0, self.lx = -m, scene.length + 2 * m
+            self.ncx = int(math.ceil(self.lx / (0.5 * rc)))
+        self.cw = self.lx / self.ncx
+
+    def sort(self, x):
+        """(x, y from the grid's origin [n], strip [n], on_grid [n], sort order [n], sorted x
+        [n], cell starts [ns·ncx + 1]) of positions x."""
+        # A particle outside the grid (two cutoffs beyond a wall, or not finite: a blow-up,
+        # which the driver reports) goes to a bucket after the last cell, where no search
+        # looks, and lists nothing.
+        px, py = x[:, 0] - self.x0, x[:, 1] - self.y0
+        if self.periodic:
+            px = jnp.mod(px, self.lx)
+        on_grid = (py >= 0) & (py < self.ns * self.hs) & (px >= 0) & (px < self.lx)
+        px, py = jnp.where(on_grid, px, 0.0), jnp.where(on_grid, py, 0.0)
+        strip = jnp.clip(jnp.floor(py / self.hs).astype(jnp.int32), 0, self.ns - 1)
+        col = jnp.clip(jnp.floor(px / self.cw).astype(jnp.int32), 0, self.ncx - 1)
+        key = jnp.where(on_grid, strip * self.ncx + col, self.ns * self.ncx)
+        n = x.shape[0]
+        key, sx, order = jax.lax.sort((key, px, jnp.arange(n, dtype=jnp.int32)), num_keys=2)
+        starts = jnp.searchsorted(key, jnp.arange(self.ns * self.ncx + 1, dtype=jnp.int32))
+        return px, py, strip, on_grid, order, sx, starts.astype(jnp.int32)
 
 
-def _margin(scene: Scene) -> float:
-    return 2.0 * scene.cutoff
+def _lower_bound(grid: _Grid, sx, starts, r, q, depth):
+    """First sorted index in strip r with x ≥ q (arrays of one shape), by bisection inside
+    q's column cell."""
+    c = jnp.clip(jnp.floor(q / grid.cw).astype(jnp.int32), 0, grid.ncx - 1)
+    lo = starts[r * grid.ncx + c]
+    hi = starts[r * grid.ncx + c + 1]
+    last = sx.shape[0] - 1
+    for _ in range(depth):
+        mid = (lo + hi) // 2
+        active = lo < hi
+        go = sx[jnp.minimum(mid, last)] < q
+        lo = jnp.where(active & go, mid + 1, lo)
+        hi = jnp.where(active & ~go, mid, hi)
+    return lo
 
 
-def _fns(scene: Scene, capacity_multiplier: float):
-    """jax-md functions for a scene, cached per precision mode (jax-md keeps the box as an
-    array of the mode it was built in)."""
-    return _fns_cached(scene, capacity_multiplier, bool(jax.config.jax_enable_x64))
-
-
-# jax-md's allocate builds new cell-list closures on every call, and a NeighborList keeps them
-# as static fields: two lists of one scene would never share a treedef and every jit taking a
-# fresh list would recompile. The closures depend only on the box and the cell size, so the
-# first one built for a scene serves all its lists.
-_CELL_LIST_FNS: dict = {}
-
-
-def _canonical(scene: Scene, nbrs):
-    key = (scene, bool(jax.config.jax_enable_x64))
-    if nbrs.cell_list_fn is None:
-        return nbrs
-    fn = _CELL_LIST_FNS.setdefault(key, nbrs.cell_list_fn)
-    return dataclasses.replace(nbrs, cell_list_fn=fn)
-
-
-@functools.lru_cache(maxsize=64)
-def _fns_cached(scene: Scene, capacity_multiplier: float, x64: bool):
-    m = _margin(scene)
-    if scene.periodic_x:
-        box = np.array([scene.length, scene.height + 2 * m])
-        displacement, _ = space.periodic(box)
+def _build(scene: Scene, x, width: int, depth: int):
+    """(idx [n, width], longest list, fullest cell) for positions x."""
+    grid = _Grid(scene)
+    x = jax.lax.stop_gradient(x)
+    n = x.shape[0]
+    px, py, strip, on_grid, order, sx, starts = grid.sort(x)
+    o = jnp.arange(-grid.sy, grid.sy + 1, dtype=jnp.int32)[None, :]
+    r = strip[:, None] + o  # [n, S] the strips within reach
+    inside = (r >= 0) & (r < grid.ns)
+    r = jnp.clip(r, 0, grid.ns - 1)
+    edge = r.astype(x.dtype) * grid.hs
+    yq = py[:, None]
+    dy = jnp.where(o > 0, edge - yq, jnp.where(o < 0, yq - edge - grid.hs, 0.0))
+    dy = jnp.maximum(dy, 0.0)
+    inside = inside & (dy < grid.rc) & on_grid[:, None]
+    # Half-width of the circle at the strip's nearest edge, widened by a few ulps so that
+    # rounding never drops a pair at the cutoff.
+    eps = 8 * float(jnp.finfo(x.dtype).eps)
+    w = jnp.sqrt(jnp.maximum(grid.rc**2 - dy * dy, 0.0)) * (1 + eps) + eps * grid.rc
+    xq = px[:, None]
+    if grid.periodic:  # the run [x − w, x + w) modulo L: the part inside [0, L) and the rest
+        left, right = xq - w, xq + w
+        # The wrapped part never overlaps the first when 2w reaches L (a length of two
+        # cutoffs, the least the scene allows): it is clipped at the first's far end.
+        wrap_lo = jnp.where(left < 0, jnp.maximum(left + grid.lx, right), 0.0)
+        wrap_hi = jnp.where(
+            left < 0, grid.lx, jnp.where(right > grid.lx, jnp.minimum(right - grid.lx, left), 0.0)
+        )
+        ends = [jnp.maximum(left, 0.0), wrap_lo, jnp.minimum(right, grid.lx), wrap_hi]
+        inside = jnp.concatenate([inside, inside], axis=1)
     else:
-        box = np.array([scene.length + 2 * m, scene.height + 2 * m])
-        displacement, _ = space.free()
-    return partition.neighbor_list(
-        displacement,
-        box,
-        r_cutoff=scene.cutoff,
-        dr_threshold=0.0,  # always rebuild when asked: the skin check is ours
-        capacity_multiplier=capacity_multiplier,
-        format=partition.NeighborListFormat.Dense,
-    )
-
-
-def _shift(scene: Scene, x):
-    m = _margin(scene)
-    if scene.periodic_x:
-        return x + jnp.asarray([0.0, m], x.dtype)
-    return x + m
+        ends = [xq - w, xq + w]
+    lb = lambda q: _lower_bound(grid, sx, starts, r, q, depth)
+    half = len(ends) // 2
+    lo = jnp.concatenate([lb(q) for q in ends[:half]], axis=1)
+    hi = jnp.concatenate([lb(q) for q in ends[half:]], axis=1)
+    count = jnp.where(inside, hi - lo, 0)
+    end = jnp.cumsum(count, axis=1)
+    total = end[:, -1]
+    # Slot t of a row lies in the run k with end[k-1] ≤ t < end[k]; its sorted index is
+    # lo[k] − end[k-1] + t: a sum of steps over the runs (no pair distance, no compaction).
+    base = lo - (end - count)
+    t = jnp.arange(width, dtype=jnp.int32)[None, :]
+    js = base[:, :1] + t
+    for k in range(1, base.shape[1]):
+        js = js + jnp.where(t >= end[:, k - 1 : k], base[:, k : k + 1] - base[:, k - 1 : k], 0)
+    valid = t < total[:, None]
+    j = order[jnp.clip(js, 0, n - 1)]
+    me = jnp.arange(n, dtype=jnp.int32)[:, None]
+    idx = jnp.where(valid & (j != me), j, n)
+    fullest = jnp.max(starts[1:] - starts[:-1])
+    return idx, jnp.max(total).astype(jnp.int32), fullest.astype(jnp.int32)
 
 
 def _band_counts(scene: Scene, x) -> list[int]:
     return [int(jnp.sum(band_mask(scene, im, x[:, 0], x[:, 1]))) for im in images(scene)]
+
+
+def _lattice_cell(scene: Scene) -> int:
+    """The most lattice sites a column cell can hold: the bisection depth of a scene's lists
+    then depends on the scene alone for any start near the lattice (one compiled program)."""
+    g = _Grid(scene)
+    return (int(g.cw // scene.dx) + 1) * (int(g.hs // scene.dx) + 1)
+
+
+def _depth_for(cell_population: int) -> int:
+    """Bisection steps for cells of up to twice ``cell_population`` + 2 particles."""
+    return max(1, int(math.ceil(math.log2(2 * cell_population + 3))))
 
 
 def allocate(
@@ -117,33 +212,86 @@ def allocate(
     *,
     capacity_multiplier: float = CAPACITY_MULTIPLIER,
     band_capacity: tuple[int, ...] | None = None,
+    width: int | None = None,
+    cell_depth: int | None = None,
 ) -> Neighbours:
     """Build a list for positions ``x`` [n, 2] on the host (not jittable: sizes are chosen).
 
     Every slot costs a pair evaluation whether it holds a neighbour or padding, and an
     overflow is never silent (the driver re-runs the chunk with room to spare,
     :func:`enlarged`, at the cost of a recompile): the list holds ``capacity_multiplier`` ×
-    the largest neighbour count now (with 1.1, most sloshing test runs overflowed once and
-    recompiled); each ghost band 1.1× its population now plus the particles of eight support
-    widths of one row (room for a wave running up a wall; a band that is empty now, such as
-    the lid's, gets only that).
+    the longest list now (with 1.1, most sloshing test runs overflowed once and recompiled);
+    each ghost band 1.1× its population now plus the particles of eight support widths of
+    one row (room for a wave running up a wall; a band that is empty now, such as the
+    lid's, gets only that). ``width`` and ``cell_depth`` override the list's sizes.
     """
-    fns = _fns(scene, float(capacity_multiplier))
-    nbrs = _canonical(scene, fns.allocate(_shift(scene, jnp.asarray(x))))
+    x = jnp.asarray(x)
+    longest, fullest = _sizes(scene, x)
+    if width is None:
+        width = max(1, int(math.ceil(capacity_multiplier * longest)))
+    if cell_depth is None:
+        cell_depth = _depth_for(max(fullest, _lattice_cell(scene)))
+    return _assemble(scene, x, width, cell_depth, band_capacity)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _fullest(scene: Scene, x):
+    starts = _Grid(scene).sort(jax.lax.stop_gradient(x))[-1]
+    return jnp.max(starts[1:] - starts[:-1])
+
+
+def _sizes(scene: Scene, x) -> tuple[int, int]:
+    """(longest list, fullest cell) of positions ``x``, on the host: the cells first, then
+    the lists with a bisection just deep enough for them (a deeper one compiles slowly)."""
+    fullest = int(_fullest(scene, x))
+    _, longest, _ = _jit_build(scene, x, 1, _depth_for(fullest))
+    return int(longest), fullest
+
+
+def _assemble(scene, x, width, cell_depth, band_capacity):
     if band_capacity is None:
         room = int(np.ceil(scene.support / scene.dx)) * 8
         band_capacity = tuple(int(1.1 * c) + room for c in _band_counts(scene, x))
-    return Neighbours(nbrs=nbrs, band_capacity=tuple(band_capacity), band_overflow=jnp.array(False))
+    idx, longest, fullest = _jit_build(scene, x, width, cell_depth)
+    return Neighbours(
+        idx=idx,
+        reference_position=x,
+        longest=longest,
+        fullest=fullest,
+        band_overflow=jnp.array(False),
+        cell_depth=cell_depth,
+        band_capacity=tuple(band_capacity),
+    )
+
+
+_jit_build = jax.jit(_build, static_argnums=(0, 2, 3))
+
+
+GROWTH = 1.15  # an enlarged list: 1.15 × the longest list the overflowed run needed
 
 
 def enlarged(scene: Scene, x, old: Neighbours, factor: float = 1.5) -> Neighbours:
-    """A fresh list for ``x`` with more room than ``old`` (after an overflow)."""
+    """A fresh list for ``x`` with more room than ``old`` after an overflow. ``old`` is best
+    the list the overflowed run returned (members of a batch included), which knows what it
+    needed: the width becomes ``GROWTH`` × the longest list any build needed, rounded up to a
+    multiple of 8 (fewer distinct shapes, more compiled programs reused), and the cells as
+    deep as the fullest one needs. A list that does not know why it overflowed (neither its
+    lists nor its bands ran out of room: the run's own list was lost) grows everything by
+    ``factor`` (width) or one bisection step. Ghost bands grow to ``factor`` × their
+    capacity or their population now."""
+    x = jnp.asarray(x)
     need = _band_counts(scene, x)
     caps = tuple(max(int(factor * c), int(factor * n) + 8) for c, n in zip(old.band_capacity, need))
-    fns = _fns(scene, CAPACITY_MULTIPLIER)
-    extra = int((factor - 1.0) * old.nbrs.max_occupancy) + 4
-    nbrs = _canonical(scene, fns.allocate(_shift(scene, jnp.asarray(x)), extra_capacity=extra))
-    return Neighbours(nbrs=nbrs, band_capacity=caps, band_overflow=jnp.array(False))
+    longest, fullest = _sizes(scene, x)
+    seen = max(int(jnp.max(old.longest)), longest)
+    full = max(int(jnp.max(old.fullest)), fullest)
+    width, depth = old.width, max(old.cell_depth, _depth_for(full))
+    if seen > old.width:
+        width = GROWTH * seen
+    elif not (bool(jnp.any(old.list_overflow)) or bool(jnp.any(old.band_overflow))):
+        width, depth = factor * old.width, depth + 1
+    width = 8 * int(math.ceil(width / 8))
+    return _assemble(scene, x, width, depth, caps)
 
 
 def _wrap_dx(scene: Scene, d):
@@ -155,14 +303,19 @@ def _wrap_dx(scene: Scene, d):
 
 def needs_rebuild(scene: Scene, x, nb: Neighbours):
     """True when some particle moved more than skin/2 since the list was built."""
-    d = _wrap_dx(scene, _shift(scene, x) - nb.nbrs.reference_position)
+    d = _wrap_dx(scene, x - nb.reference_position)
     half_skin = 0.5 * scene.skin * scene.dx
     return jnp.max(jnp.sum(d * d, axis=-1)) > half_skin * half_skin
 
 
 def rebuild(scene: Scene, x, nb: Neighbours) -> Neighbours:
     """Rebuild the list for ``x`` at its current capacity (jittable; overflow is recorded)."""
-    return eqx.tree_at(lambda n: n.nbrs, nb, nb.nbrs.update(_shift(scene, x)))
+    idx, longest, fullest = _build(scene, x, nb.width, nb.cell_depth)
+    return eqx.tree_at(
+        lambda m: (m.idx, m.reference_position, m.longest, m.fullest),
+        nb,
+        (idx, x, jnp.maximum(nb.longest, longest), jnp.maximum(nb.fullest, fullest)),
+    )
 
 
 def brute_force_pairs(scene: Scene, x) -> set[tuple[int, int]]:

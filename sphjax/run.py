@@ -5,7 +5,8 @@ Two layers:
 - :func:`simulate` is pure (no host checks): jittable, differentiable, and usable under
   ``jax.vmap``. With ``batched=True`` it advances a batch of systems (leading axis on params,
   state, neighbours and dt) and takes the neighbour-rebuild decision once for the batch,
-  outside the vmap (jax-md's own per-member check becomes a rebuild-every-step select there).
+  outside the vmap (a per-member decision under vmap becomes a select that rebuilds every
+  member at every step).
 - :func:`run` is the host driver: it chooses Δt, builds the lists, runs the scan in chunks,
   checks overflow between chunks (an overflowed chunk is re-run with larger lists, never
   continued), checks for blow-up, and returns numpy records.
@@ -379,7 +380,7 @@ def run(
             if not bool(jnp.any(checked.overflowed)):
                 return s, nb
             enlargements[0] += 1
-            nb = broadcast(enlarged(scene, _first(state.x, b), _first(nb, b)))
+            nb = broadcast(enlarged(scene, _first(state.x, b), checked))
 
     records, snaps, done, rebuilds = [], [], 0, 0
     if resume is not None:
@@ -442,7 +443,8 @@ def run(
                     result(),
                 )
             enlargements[0] += 1
-            nb = broadcast(enlarged(scene, _first(state.x, b), _first(nb, b)))
+            # Sized from what the overflowed run needed (its lists' longest and fullest).
+            nb = broadcast(enlarged(scene, _first(state.x, b), new_nb))
             state, nb = primed(state, nb)
         problem = _diagnose(scene, new_state, f"between steps {done} and {done + k}", b)
         if problem:
@@ -487,8 +489,10 @@ def _save_checkpoint(
     arrays = {
         "state": {f.name: np.asarray(getattr(state, f.name)) for f in dataclasses.fields(state)},
         "nbrs": {
-            "idx": np.asarray(nb.nbrs.idx),
-            "reference_position": np.asarray(nb.nbrs.reference_position),
+            "idx": np.asarray(nb.idx),
+            "reference_position": np.asarray(nb.reference_position),
+            "longest": np.asarray(nb.longest),
+            "fullest": np.asarray(nb.fullest),
         },
         "records": recs,
         "snapshots": _concat(snaps, None),
@@ -499,10 +503,7 @@ def _save_checkpoint(
         "record_every": record_every,
         "rebuilds": rebuilds,
         "band_capacity": list(nb.band_capacity),
-        "max_occupancy": nb.nbrs.max_occupancy,
-        "cell_list_capacity": None
-        if nb.nbrs.cell_list_capacity is None
-        else int(nb.nbrs.cell_list_capacity),
+        "cell_depth": nb.cell_depth,
         "batch": b,
     }
     write_checkpoint(path, scene, params, arrays, meta)
@@ -524,23 +525,22 @@ def _load_checkpoint(path, scene, params, n_steps, record_every, b):
             f"{meta['record_every']}, batch={meta['batch']}; this run has {n_steps}, "
             f"{record_every}, {b}"
         )
+    if "cell_depth" not in meta:
+        raise ConfigError(
+            f"{path}: checkpoint from sphjax {ck['sphjax_version']}, whose neighbour lists this "
+            "version does not read; rerun from the start"
+        )
     a = ck["arrays"]
     state = State(**{k: jnp.asarray(v) for k, v in a["state"].items()})
     ref = jnp.asarray(a["nbrs"]["reference_position"])
-    fresh = allocate(scene, _first(state.x, b), band_capacity=tuple(meta["band_capacity"]))
-    nbrs = dataclasses.replace(
-        fresh.nbrs,
+    nb = Neighbours(
         idx=jnp.asarray(a["nbrs"]["idx"]),
         reference_position=ref,
-        error=jax.tree.map(
-            lambda e: jnp.broadcast_to(e, ref.shape[:-2] + e.shape), fresh.nbrs.error
-        ),
-        max_occupancy=meta["max_occupancy"],
-        cell_list_capacity=meta["cell_list_capacity"],
-    )
-    band_overflow = jnp.zeros(ref.shape[:-2], bool)
-    nb = Neighbours(
-        nbrs=nbrs, band_capacity=tuple(meta["band_capacity"]), band_overflow=band_overflow
+        longest=jnp.asarray(a["nbrs"]["longest"]),
+        fullest=jnp.asarray(a["nbrs"]["fullest"]),
+        band_overflow=jnp.zeros(ref.shape[:-2], bool),
+        cell_depth=int(meta["cell_depth"]),
+        band_capacity=tuple(meta["band_capacity"]),
     )
     snaps = a.get("snapshots") or None
     return state, nb, meta["done"], meta["rebuilds"], a["records"] or None, snaps

@@ -1,7 +1,9 @@
-"""The jax-md neighbour list and the ghost bands against brute force.
+"""The neighbour list and the ghost bands against brute force and against jax-md's list.
 
 Completeness is what matters for the physics: every pair closer than the kernel support must
-be in the list (pairs between support and cutoff, the skin, are allowed and harmless).
+be in the list (pairs beyond the support, in the skin or in the strips' corners, are allowed
+and harmless: the kernel is zero there). A pair listed twice, or a particle listed as its own
+neighbour, would count twice or add a self term: neither may happen.
 """
 
 from __future__ import annotations
@@ -53,13 +55,18 @@ def _listed(nb, n):
 
 
 def _assert_complete(scene, x, nb):
-    """Every brute-force pair within the support appears in the list."""
+    """Every brute-force pair within the support appears in the list, once, and no particle
+    lists itself."""
     n = x.shape[0]
     pairs = brute_force_pairs(scene, x)
     assert pairs, "a test with no pairs proves nothing"
     listed = _listed(nb, n)
     missing = [(a, b) for a, b in pairs if not listed[a, b]]
     assert not missing, f"{len(missing)} of {len(pairs)} pairs missing, e.g. {missing[:5]}"
+    idx = np.sort(np.asarray(nb.idx), axis=1)
+    twice = (idx[:, 1:] == idx[:, :-1]) & (idx[:, 1:] < n)
+    assert not twice.any(), f"rows {np.nonzero(twice.any(axis=1))[0][:5]} list a particle twice"
+    assert not np.any(idx == np.arange(n)[:, None]), "a particle lists itself"
 
 
 def test_allocate_closed_tank_jittered(jittered):
@@ -86,7 +93,7 @@ def test_allocate_periodic_channel_at_seam(jittered):
 
 @pytest.mark.parametrize("case", ["tank", "channel"])
 def test_rebuild_inside_jit_after_moving(case, jittered):
-    """Move every particle by up to 1 dx per axis (twice the skin) and rebuild inside jit."""
+    """Move every particle by up to 1 dx per axis (more than the skin) and rebuild inside jit."""
     if case == "tank":
         scene, _ = _tank()
         x0 = jittered(scene, 0.3, seed=3)
@@ -211,17 +218,93 @@ def test_periodic_list_survives_an_x64_context():
     scene, _ = scenes.poiseuille(rows=3, columns=13)
     with jax.enable_x64(True):
         nb64 = allocate(scene, jnp.asarray(scene.lattice(), jnp.float64))
-        assert nb64.nbrs.reference_position.dtype == jnp.float64
+        assert nb64.reference_position.dtype == jnp.float64
     nb32 = allocate(scene, jnp.asarray(scene.lattice(), jnp.float32))
-    assert nb32.nbrs.reference_position.dtype == jnp.float32
+    assert nb32.reference_position.dtype == jnp.float32
     _assert_complete(scene, scene.lattice(), nb32)
 
 
 def test_lists_of_one_scene_share_a_treedef():
-    """The claim of neighbours._fns: lists allocated for one scene share a treedef, so a
-    compiled function taking a list does not recompile for a freshly allocated one."""
+    """Lists allocated for one scene share a treedef (no per-allocation closures among their
+    static fields), so a compiled function taking a list does not recompile for a freshly
+    allocated one."""
     scene, _ = _tank()
     x = jnp.asarray(scene.lattice(), jnp.float32)
     a, b = allocate(scene, x), allocate(scene, x)
     assert a.band_capacity == b.band_capacity and a.idx.shape == b.idx.shape
     assert jax.tree.structure(a) == jax.tree.structure(b)
+
+
+def _jax_md_pairs(scene, x):
+    """Pairs within the support in jax-md's Dense list (the builder sphjax used before its
+    own), built in the same shifted frame: the reference the new list must contain."""
+    from jax_md import partition, space
+
+    m = 2.0 * scene.cutoff
+    box = np.array([scene.length + 2 * m, scene.height + 2 * m])
+    fns = partition.neighbor_list(
+        space.free()[0], box, r_cutoff=scene.cutoff, format=partition.NeighborListFormat.Dense
+    )
+    idx = np.asarray(fns.allocate(jnp.asarray(x + m, jnp.float32)).idx)
+    n = x.shape[0]
+    a = np.repeat(np.arange(n), idx.shape[1])
+    b = idx.ravel()
+    keep = b < n
+    a, b = a[keep], b[keep]
+    r2 = np.sum((x[a] - x[b]) ** 2, axis=-1)
+    inside = r2 < scene.support**2
+    return set(zip(a[inside].tolist(), b[inside].tolist()))
+
+
+def test_list_contains_jax_md_list_and_few_extra_slots(jittered):
+    """On a dam-break column (2 × 30 × 60 particles, jittered), the list holds every pair of
+    jax-md's Dense list within the support (and jax-md's equals brute force), and its slots
+    beyond the cutoff circle stay below 25 % of those inside: the strips' corners (measured
+    13-14 %, module docstring; a wrong strip height or a run ended at the wrong cell would
+    show as more)."""
+    scene, _ = scenes.dam_break(rows=60)
+    x = jittered(scene, 0.3, seed=21)
+    nb = allocate(scene, jnp.asarray(x))
+    ref = _jax_md_pairs(scene, x)
+    assert ref == brute_force_pairs(scene, x)
+    _assert_complete(scene, x, nb)
+    idx = np.asarray(nb.idx)
+    n = x.shape[0]
+    rows, cols = np.nonzero(idx < n)
+    r2 = np.sum((x[rows] - x[idx[rows, cols]]) ** 2, axis=-1)
+    within, beyond = np.sum(r2 < scene.cutoff**2), np.sum(r2 >= scene.cutoff**2)
+    assert 0 < beyond < 0.25 * within, (beyond, within)
+
+
+def test_particles_off_the_grid_list_nothing_and_are_listed_by_none(jittered):
+    """A particle with a non-finite position, or far outside the tank (a blow-up, which the
+    driver reports), neither lists nor is listed, and does not overflow the list; the rest
+    of the list is still complete."""
+    scene, _ = _tank()
+    x = jittered(scene, 0.3, seed=22)
+    nb = allocate(scene, jnp.asarray(x))
+    bad = x.copy()
+    bad[3] = [np.nan, 0.01]
+    bad[40] = [0.5 * scene.length, 50.0]
+    bad[41] = [0.5 * scene.length, 50.0]  # two together: they must not list each other
+    nb1 = jax.jit(lambda y, m: rebuild(scene, y, m))(jnp.asarray(bad, jnp.float32), nb)
+    assert not bool(nb1.overflowed)
+    idx = np.asarray(nb1.idx)
+    n = x.shape[0]
+    for i in (3, 40, 41):
+        assert np.all(idx[i] == n), f"particle {i} lists neighbours"
+        assert not np.any(idx == i), f"particle {i} is listed"
+    good = np.setdiff1d(np.arange(n), [3, 40, 41])
+    pairs = {(a, b) for a, b in brute_force_pairs(scene, x[good])}
+    listed = _listed(nb1, n)[np.ix_(good, good)]
+    assert all(listed[a, b] for a, b in pairs)
+
+
+def test_cell_overflow_is_data(jittered):
+    """A list whose bisection resolves cells of one particle only overflows (reported), and
+    the default depth does not, at the same positions."""
+    scene, _ = _tank()
+    x = jnp.asarray(jittered(scene, 0.3, seed=23))
+    assert not bool(allocate(scene, x).overflowed)
+    shallow = allocate(scene, x, cell_depth=1)
+    assert shallow.cell_depth == 1 and bool(shallow.overflowed)

@@ -222,10 +222,9 @@ def _channel(dtype):
 
 
 def _channel_x64(dtype):
-    """Like :func:`_channel` but 3 × 11 particles: a scene used only with x64 on. The jax-md
-    functions of a periodic scene are cached per scene and keep the box in the float width
-    of the x64 mode they were built in, so a scene built under x64 must not be reused without
-    it (test_neighbours.py::test_periodic_list_survives_an_x64_context marks that bug)."""
+    """Like :func:`_channel` but 3 × 11 particles: a scene used only with x64 on (a cache
+    keyed by the scene alone once kept float widths across x64 modes:
+    test_neighbours.py::test_periodic_list_survives_an_x64_context marks that bug)."""
     return scenes.poiseuille(rows=3, columns=11, dtype=dtype)
 
 
@@ -310,8 +309,7 @@ def test_driver_reuses_its_compiled_scan_with_a_reused_list(single_runs):
 @pytest.mark.slow  # two compilations; the cheap root-cause check is in test_neighbours.py
 def test_driver_does_not_recompile_for_new_params():
     """sphjax.run called twice with different parameter values (and no list passed in) must
-    reuse its compiled scan. A channel of 14 columns: long enough for jax-md to use a cell
-    list (a periodic length under three cutoffs has none, and no cell-list closures)."""
+    reuse its compiled scan (a periodic channel of 14 columns)."""
     scene, params = scenes.poiseuille(rows=4, columns=14)
     cache = run_module._simulate_jit
     sphjax.run(scene, params, n_steps=2)
