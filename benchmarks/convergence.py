@@ -150,7 +150,7 @@ def main(argv=None):
     ap.add_argument("--kernels", default="gaussian,wendland-c2")
     ap.add_argument(
         "--variants",
-        default="cs_factor=10,dt_factor=0.5,dtype=float64,skin=0.5",
+        default="cs_factor=10,dt_factor=0.5,dtype=float64,skin=1.0",
         help="one-at-a-time changes from the default, each at the middle resolution",
     )
     ap.add_argument("--allow-unstable", action="store_true")
@@ -182,7 +182,7 @@ def main(argv=None):
         cs_factor=20.0,
         dt_factor=1.0,
         dtype="float32",
-        skin=1.0,
+        skin=0.5,  # the scene default (neighbour lists only: the physics does not see it)
         allow_unstable=a.allow_unstable,
         delta_sph=a.delta_sph,
     )
@@ -230,7 +230,7 @@ def main(argv=None):
     series = [
         r
         for r in series
-        if (r["cs_factor"], r["dt_factor"], r["dtype"], r["skin"]) == (20.0, 1.0, "float32", 1.0)
+        if (r["cs_factor"], r["dt_factor"], r["dtype"], r["skin"]) == (20.0, 1.0, "float32", 0.5)
     ]
     if len(series) >= 2:
         dx = np.array([0.06 / r["rows"] for r in series])

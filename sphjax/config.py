@@ -135,7 +135,7 @@ class Scene:
     viscosity: Viscosity = Viscosity.CLEARY
     ghost_pressure: GhostPressure = GhostPressure.HYDROSTATIC
     sway: bool = False  # the tank-frame body force includes A ω² sin(ωt) in x
-    skin: float = 1.0  # neighbour-list skin, in units of dx (chosen by benchmarks/bench_engine.py)
+    skin: float = 0.5  # neighbour-list skin, in units of dx (chosen by benchmarks/bench_engine.py)
     start: Start = Start.TANK_REST  # how a swaying run starts (needs ``sway`` unless TANK_REST)
     ramp_periods: float = 2.0  # with Start.RAMP: ramp duration in excitation periods 2π/ω
     density_diffusion: bool = False  # δ-SPH term in the continuity equation (params.diffusion)
