@@ -8,6 +8,7 @@ is :func:`run_case`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -276,8 +277,7 @@ def run_case(
     lattice this often (:mod:`sphjax.rezone`). ``checkpoint``/``resume``: as
     :func:`sphjax.run` (a checkpoint after every snapshot). A blow-up raises
     :class:`sphjax.SimulationError` with ``.case``, the :class:`CaseRun` up to it."""
-    from .fields import bottom_profile, vorticity
-    from .probes import check_probes, depth_at
+    from .probes import check_probes
     from .run import SimulationError, batch_size, run
 
     probes = tuple(float(p) for p in probes)
@@ -291,19 +291,9 @@ def run_case(
         scene = scene.replace(rezone_every=max(1, round(rezone_interval / float(np.min(dt)))))
     n_records = n_steps // record_every
     seg = math.ceil(n_records / snapshots) * record_every
-    probe_x = jnp.asarray(probes)
     b = batch_size(params)
-
-    def observe(scene_, params_, s):
-        return {"depth": depth_at(scene_, s.x, probe_x)}
-
-    heights = profile_heights(scene)
-
-    def fields(s, nb):
-        u = bottom_profile(scene, s.x, s.v, 0.5 * scene.length, heights)
-        return vorticity(scene, s.x, s.v, nb), u
-
-    fields_fn = jax.jit(jax.vmap(fields) if b else fields)
+    observe = _Depths(probes)
+    fields_fn = _fields_fn(scene, b is not None)
 
     def snapshot(s, nb):
         w, u = fields_fn(s, nb)
@@ -333,6 +323,35 @@ def profile_heights(scene: Scene):
     points from dx/4 to half the still depth."""
     depth = float(scene.fluid[0].y1 - scene.fluid[0].y0)
     return np.linspace(0.25 * scene.dx, 0.5 * depth, 40)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Depths:
+    """The observable of :func:`run_case`: the column depth at the probes. A value (hashable,
+    equal for equal probes), so that the driver's compiled scan, keyed by its observable,
+    serves every run of a scene with these probes."""
+
+    probes: tuple[float, ...]
+
+    def __call__(self, scene, params, s):
+        from .probes import depth_at
+
+        return {"depth": depth_at(scene, s.x, jnp.asarray(self.probes, s.x.dtype))}
+
+
+@functools.lru_cache(maxsize=32)
+def _fields_fn(scene: Scene, batched: bool):
+    """Compiled snapshot fields of a scene (vorticity, mid-tank bottom velocity profile),
+    one per scene and batching."""
+    from .fields import bottom_profile, vorticity
+
+    heights = profile_heights(scene)
+
+    def fields(s, nb):
+        u = bottom_profile(scene, s.x, s.v, 0.5 * scene.length, heights)
+        return vorticity(scene, s.x, s.v, nb), u
+
+    return jax.jit(jax.vmap(fields) if batched else fields)
 
 
 def _case(scene, params, probes, res) -> CaseRun:
