@@ -2,8 +2,17 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
+
+if os.environ.get("PYTEST_XDIST_WORKER") and "XLA_FLAGS" not in os.environ:
+    # One XLA thread per pytest-xdist worker (set before JAX starts its backend): two workers
+    # each with XLA's own pool oversubscribe two cores, and on this machine a second XLA
+    # thread bought nothing on the 16.5k dam break (benchmarks/bench_engine.py: 34.8 s one
+    # thread against 34-49 s with two, at twice the CPU time).
+    os.environ["XLA_FLAGS"] = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 
 
 @pytest.fixture
