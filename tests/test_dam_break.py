@@ -42,11 +42,13 @@ What was measured (T ≤ 2.5; errors (Z_sim − Z_exp)/Z_exp; 40 rows unless sta
   value fitted here (the best single shift for the M&M points is 0.17-0.25 depending on the
   front definition and resolution), and the same shift for every data set:
   Z_sim(T − ΔT) against Z_exp(T).
-- With ΔT = 0.175, Martin & Moyce: layer front within 4.9 % (both columns; worst points
-  T = 1.21 and 2.0), leading particle within 7.6 %. At 60 rows: 7.1 % and 9.2 %; at 20 rows
-  6.0 %. So ≤ 5 % is met only marginally, at one resolution, for one front definition: the
-  tests use 6 % (layer front) and 9 % (leading particle).
-- Koshizuka & Oka with the same ΔT: within 8.0 % (their earliest points, T = 0.38-0.77, lie
+- With ΔT = 0.175, Martin & Moyce: layer front within 3.8 % (a = 1.125 in; 2.8 % for
+  2.25 in), leading particle within 8.4 %: the tests use the issue's 5 % (layer front) and
+  9 % (leading particle). With jax-md's neighbour lists and skin 1 dx (same physics, another
+  summation order) the layer front was within 4.9 %, the leading particle 7.6 %; at 60 rows
+  7.1 % and 9.2 %, at 20 rows 6.0 %. So ≤ 5 % holds at this resolution and for this front
+  definition, with about 1 % to spare: the front at a given T moves by ~1 % with rounding.
+- Koshizuka & Oka with the same ΔT: within 7.6 % (their earliest points, T = 0.38-0.77, lie
   above the shifted SPH front: a faster release, or another time origin), tested at 9 %.
 - Walls: the ghost walls alone exert no force that keeps a particle above y = 0 (the
   pressure pair force with a particle's own image, ∝ F(r²) r with r = 2y, vanishes at the
@@ -82,9 +84,9 @@ RELEASE_DELAY = 0.175  # ΔT, gate-release delay of the experiments (see module 
 N_RECORDS = 52
 T_END = 2.6  # ≥ T_MAX − ΔT, with margin
 
-MM_TOLERANCE = 0.06  # layer front, measured 4.9 % (see the module docstring)
-MM_LEAD_TOLERANCE = 0.09  # leading particle, measured 7.6 %
-KO_TOLERANCE = 0.09  # layer front, measured 8.0 %
+MM_TOLERANCE = 0.05  # layer front, measured 3.8 % (see the module docstring): the issue's 5 %
+MM_LEAD_TOLERANCE = 0.09  # leading particle, measured 8.4 %
+KO_TOLERANCE = 0.09  # layer front, measured 7.6 %
 
 
 def load(name: str) -> np.ndarray:
@@ -153,7 +155,7 @@ def rel_errors(front, data, shift, which="layer"):
 @pytest.mark.parametrize("column", list(MM_FILES))
 def test_surge_front_martin_moyce(front, column):
     """Martin & Moyce (1952), n² = 2, layer front with the gate-release delay ΔT = 0.175:
-    within 6 % up to T = 2.5 (measured ≤ 4.9 % at 40 rows; 5 % is not met robustly)."""
+    within 5 % up to T = 2.5 (measured ≤ 3.8 % at 40 rows)."""
     err = rel_errors(front, load(MM_FILES[column]), RELEASE_DELAY)
     assert np.max(np.abs(err)) <= MM_TOLERANCE, np.round(100 * err, 1)
 
@@ -161,7 +163,7 @@ def test_surge_front_martin_moyce(front, column):
 @pytest.mark.parametrize("column", list(MM_FILES))
 def test_leading_particle_martin_moyce(front, column):
     """The leading particle (the one-particle film at the tip included), same ΔT: within 9 %
-    (measured ≤ 7.6 %); it is ahead of the layer front, never behind."""
+    (measured ≤ 8.4 %); it is ahead of the layer front, never behind."""
     data = load(MM_FILES[column])
     err = rel_errors(front, data, RELEASE_DELAY, which="lead")
     assert np.max(np.abs(err)) <= MM_LEAD_TOLERANCE, np.round(100 * err, 1)
@@ -178,7 +180,7 @@ def test_unshifted_front_leads_martin_moyce(front, column):
 
 def test_surge_front_koshizuka_oka(front):
     """Koshizuka & Oka (1996) experiment, layer front, same ΔT = 0.175: within 9 % up to
-    T = 2.5 (measured 8.0 %; 5 % is not reached, see the module docstring)."""
+    T = 2.5 (measured 7.6 %; 5 % is not reached, see the module docstring)."""
     err = rel_errors(front, load(KO_FILE), RELEASE_DELAY)
     assert np.max(np.abs(err)) <= KO_TOLERANCE, np.round(100 * err, 1)
 
