@@ -11,9 +11,10 @@ Layout and policy (measured: ``benchmarks/bench_engine.py``, ``shared/notes``):
   |x − x_a| < sqrt(r_c² − dy²): one contiguous run of the sorted order, whose ends are found
   by bisection inside a column cell (cells of r_c/2 in x, so a few steps). The list is the
   concatenation of these runs, with the particle itself replaced by the pad. No pair
-  distance, prefix sum or scatter is computed, which is what made jax-md's cell-list build
-  cost 20-24 force evaluations here; the price is ~13 % more slots than the circle holds
-  (the strips' corners), paid by each force evaluation.
+  distance is computed and nothing is compacted (no prefix sum over candidates, no
+  scatter), which is what made jax-md's cell-list build cost 4-23 force evaluations here
+  against 0.3-2; the price is ~13 % more slots than the circle holds (the strips' corners),
+  paid by each force evaluation.
 - jax-md's Dense neighbour list (``jax_md.partition``) is the reference the tests and the
   benchmark compare with; the library does not need it.
 - The list is built with radius support + skin. A rebuild is due when some particle has moved
