@@ -187,7 +187,7 @@ def _build(scene: Scene, x, width: int, depth: int):
     j = order[jnp.clip(js, 0, n - 1)]
     me = jnp.arange(n, dtype=jnp.int32)[:, None]
     idx = jnp.where(valid & (j != me), j, n)
-    fullest = jnp.max(starts[1:] - starts[:-1])
+    fullest = _cell_max(starts)
     return idx, jnp.max(total).astype(jnp.int32), fullest.astype(jnp.int32)
 
 
@@ -235,10 +235,14 @@ def allocate(
     return _assemble(scene, x, width, cell_depth, band_capacity)
 
 
+def _cell_max(starts):
+    """The population of the fullest column cell, from the cell starts of :meth:`_Grid.sort`."""
+    return jnp.max(starts[1:] - starts[:-1])
+
+
 @functools.partial(jax.jit, static_argnums=0)
 def _fullest(scene: Scene, x):
-    starts = _Grid(scene).sort(jax.lax.stop_gradient(x))[-1]
-    return jnp.max(starts[1:] - starts[:-1])
+    return _cell_max(_Grid(scene).sort(jax.lax.stop_gradient(x))[-1])
 
 
 def _sizes(scene: Scene, x) -> tuple[int, int]:
