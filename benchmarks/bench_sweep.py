@@ -118,12 +118,14 @@ def size_table(n_target, batches, steps, repeat, blocks):
         + " | rebuilds seq / vmap | memory per member, seq / vmap [MB] |"
     )
     print("|" + "---|" * (6 + 2 * len(blocks)))
+    per_step = None
     for b in batches:
         scene, batch, state, nb, nb1, dt, k = _setup(rows, b, steps)
         n = scene.n_particles
         t0, r0, mem1 = single_time(scene, batch, state, nb1, dt, k, repeat, 0)
         t1, r1, _ = single_time(scene, batch, state, nb1, dt, k, repeat, b - 1)
         t_seq = b * 0.5 * (t0 + t1)
+        per_step = per_step or 0.5 * (t0 + t1) / k
         t_vm, r_vm, mem_b = batch_time(scene, batch, state, nb, dt, k, repeat)
         work = b * n * k
         thr = lambda t, w=work: w / t  # noqa: E731
@@ -140,10 +142,34 @@ def size_table(n_target, batches, steps, repeat, blocks):
             + f" | {(r0 + r1) / 2:.0f} / {r_vm} | {mem1 / 1e6:.2f} / {mem_b / b / 1e6:.2f} |",
             flush=True,
         )
+    return n, per_step
+
+
+def overhead_line(points):
+    """What a batch could share at best: the fixed cost per step (a + b N fitted to one
+    member's step time at each size). A batch of B saves at most (B − 1) a per B steps."""
+    import numpy as np
+
+    if len(points) < 2:
+        return
+    n, t = np.array(points, dtype=float).T
+    slope, fixed = np.polyfit(n, t, 1)
+    print(
+        "\none member's step, fitted as a + b N over N = "
+        + ", ".join(f"{int(v)}" for v in n)
+        + f": a = {fixed * 1e6:.0f} µs per step, b = {slope * 1e9:.0f} ns per particle-step"
+    )
+    for ni, ti in points:
+        bound = ti / (fixed / 8 + slope * ni)  # 8 members sharing a, nothing else
+        print(
+            f"  N = {ni}: a is {100 * fixed / ti:.0f} % of a step; a batch of 8 at best "
+            f"{bound:.2f}× sequential"
+        )
 
 
 def sharded_child(sizes, b, steps, repeat):
-    """Run in a process with two host devices: one device against both, same batch."""
+    """Run in a process with two host devices: one device against both, same batch, in the
+    CPU default layout (blocks of one member) and vmapped."""
     import jax
 
     from sphjax.sweep import device_mesh
@@ -153,9 +179,13 @@ def sharded_child(sizes, b, steps, repeat):
     for n_target in sizes:
         scene, batch, state, nb, _, dt, k = _setup(SIZES[n_target], b, steps)
         n = scene.n_particles
-        t1, _, _ = batch_time(scene, batch, state, nb, dt, k, repeat)
-        t2, _, _ = batch_time(scene, batch, state, nb, dt, k, repeat, mesh=device_mesh())
-        out.append(dict(n=n, b=b, steps=k, one=b * n * k / t1, two=b * n * k / t2))
+        for block, layout in ((1, "blocks of 1"), (None, "vmap")):
+            t1, _, _ = batch_time(scene, batch, state, nb, dt, k, repeat, block=block)
+            t2, _, _ = batch_time(
+                scene, batch, state, nb, dt, k, repeat, mesh=device_mesh(), block=block
+            )
+            work = b * n * k
+            out.append(dict(n=n, b=b, steps=k, layout=layout, one=work / t1, two=work / t2))
     print("RESULT " + json.dumps(out))
 
 
@@ -169,11 +199,11 @@ def sharded_table(sizes, b, steps, repeat):
         print(proc.stderr[-2000:])
         return
     print(f"\n### Two host devices (2 cores), batch of {b}, particle-steps/s (always wall)\n")
-    print("| N | steps | one device | two devices | two / one |")
-    print("|---|---|---|---|---|")
+    print("| N | steps | layout | one device | two devices | two / one |")
+    print("|---|---|---|---|---|---|")
     for r in json.loads(line[0][7:]):
         print(
-            f"| {r['n']} | {r['steps']} | {r['one']:.3g} | {r['two']:.3g} "
+            f"| {r['n']} | {r['steps']} | {r['layout']} | {r['one']:.3g} | {r['two']:.3g} "
             f"| {r['two'] / r['one']:.2f} |"
         )
 
@@ -216,8 +246,10 @@ def main():
             (15000, (1, 4), args.steps or 60),
         ]
         big = [150, 1350]
+    points = []
     for n_target, batches, steps in plan:
-        size_table(n_target, batches, steps, args.repeat, blocks=(1, 2))
+        points.append(size_table(n_target, batches, steps, args.repeat, blocks=(1, 2)))
+    overhead_line(points)
     if not args.no_sharding:
         sharded_table(big, 8, 200, args.repeat)
 

@@ -183,6 +183,7 @@ def cmd_sweep(a) -> int:
     if mus is not None:
         case.allow_unstable = True  # μ is the members' own: checked per member below
     scene, params = case_from_args(case, omega_ratio=ratios[0])
+    a.output = case.output  # resolved (a directory → DIR/sweep.h5) and checked
     probes = parse_probes(a.probes)
     batch = sweep_params(scene, params, ratios, amplitudes=amps, mus=mus, alphas=alphas)
     check_run(scene, batch, allow_unstable=a.allow_unstable)

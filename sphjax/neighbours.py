@@ -277,23 +277,33 @@ GROWTH = 1.15  # an enlarged list: 1.15 × the longest list the overflowed run n
 
 def enlarged(scene: Scene, x, old: Neighbours, factor: float = 1.5) -> Neighbours:
     """A fresh list for ``x`` with more room than ``old`` after an overflow. ``old`` is best
-    the list the overflowed run returned (members of a batch included), which knows what it
-    needed: the width becomes ``GROWTH`` × the longest list any build needed, rounded up to a
-    multiple of 8 (fewer distinct shapes, more compiled programs reused), and the cells as
-    deep as the fullest one needs. A list that does not know why it overflowed (neither its
-    lists nor its bands ran out of room: the run's own list was lost) grows everything by
-    ``factor`` (width) or one bisection step. Ghost bands grow to ``factor`` × their
-    capacity or their population now."""
+    the list the overflowed run returned (members of a batch included), which knows what ran
+    out of room, and only that grows: the width becomes ``GROWTH`` × the longest list any
+    build needed, rounded up to a multiple of 8 (fewer distinct shapes, more compiled
+    programs reused), the cells as deep as the fullest one needs, and the ghost bands, when
+    one of them overflowed, ``factor`` × their capacity or their population now. A list that
+    does not know why it overflowed (the run's own list was lost) grows everything: width by
+    ``factor``, cells by one bisection step, bands as above. Every slot costs a pair
+    evaluation in every later step, so room that was not needed is not given (growing the
+    bands after a list overflow made the quick-default sweep's steps 2× dearer)."""
     x = jnp.asarray(x)
     need = _band_counts(scene, x)
-    caps = tuple(max(int(factor * c), int(factor * n) + 8) for c, n in zip(old.band_capacity, need))
+    lists_full = bool(jnp.any(old.list_overflow))
+    bands_full = bool(jnp.any(old.band_overflow))
+    unknown = not (lists_full or bands_full)
+    if bands_full or unknown:
+        caps = tuple(
+            max(int(factor * c), int(factor * n) + 8) for c, n in zip(old.band_capacity, need)
+        )
+    else:  # room for the bands' population now, which the new list starts from
+        caps = tuple(max(c, int(1.1 * n) + 8) for c, n in zip(old.band_capacity, need))
     longest, fullest = _sizes(scene, x)
     seen = max(int(jnp.max(old.longest)), longest)
     full = max(int(jnp.max(old.fullest)), fullest)
     width, depth = old.width, max(old.cell_depth, _depth_for(full))
     if seen > old.width:
         width = GROWTH * seen
-    elif not (bool(jnp.any(old.list_overflow)) or bool(jnp.any(old.band_overflow))):
+    elif unknown:
         width, depth = factor * old.width, depth + 1
     width = 8 * int(math.ceil(width / 8))
     return _assemble(scene, x, width, depth, caps)

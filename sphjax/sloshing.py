@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import os
 
 import jax
 import jax.numpy as jnp
@@ -125,9 +126,33 @@ def add_case_arguments(p, *, omega_ratio: bool = True, output: str = "sphjax-out
         action="store_true",
         help="run even if the resolution cannot be stable for this liquid",
     )
-    p.add_argument("--output", default=output, help="HDF5 result file")
+    p.add_argument(
+        "--output",
+        default=output,
+        help=f"HDF5 result file (a directory: DIR/{os.path.basename(output)})",
+    )
+    p.set_defaults(output_name=os.path.basename(output))
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--json", action="store_true", help="print a machine-readable summary")
+
+
+def check_output(a) -> None:
+    """Resolve ``--output`` before any compute: a directory (existing, or written with a
+    trailing slash) gets the command's file name inside it; a path that cannot be written is
+    refused."""
+    path = a.output
+    if path.endswith(os.sep) or os.path.isdir(path):
+        path = os.path.join(path, getattr(a, "output_name", "run.h5"))
+    if os.path.isdir(path):
+        raise ConfigError(f"--output {path} is a directory: give a file path")
+    parent = os.path.dirname(os.path.abspath(path))
+    while not os.path.exists(parent):  # created when the result is written
+        parent = os.path.dirname(parent)
+    if not os.path.isdir(parent):
+        raise ConfigError(f"--output {path}: {parent} is a file, not a directory")
+    if not os.access(parent, os.W_OK):
+        raise ConfigError(f"--output {path}: {parent} is not writable")
+    a.output = path
 
 
 def parse_probes(text: str) -> tuple[float, ...]:
@@ -146,6 +171,8 @@ def case_from_args(a, omega_ratio: float | None = None) -> tuple[Scene, Params]:
     ``--allow-unstable`` or ``--alpha``."""
     from . import scenes
 
+    if getattr(a, "output", None) is not None:
+        check_output(a)
     for key, value in PRESETS[getattr(a, "preset", None) or "balanced"].items():
         if getattr(a, key, None) is None:
             setattr(a, key, value)

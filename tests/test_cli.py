@@ -147,3 +147,22 @@ def test_presets_set_resolution_and_kernel_and_explicit_options_win():
     assert (scene.dx, scene.kernel.value) == (pytest.approx(0.02), "gaussian")
     default, _ = case_from_args(_parser().parse_args(["run"]))
     assert default.dx == pytest.approx(0.06 / PRESETS["balanced"]["rows"])
+
+
+def test_output_directory_gets_the_file_name_and_a_file_parent_is_refused(tmp_path, capsys):
+    """`--output DIR` writes DIR/run.h5 (a user's natural guess); a path under a file is
+    refused before any compute."""
+    from sphjax.cli import _parser
+    from sphjax.sloshing import check_output
+
+    a = _parser().parse_args(["run", "--output", str(tmp_path)])
+    check_output(a)
+    assert a.output == str(tmp_path / "run.h5")
+    a = _parser().parse_args(["sweep", "--output", str(tmp_path / "new") + "/"])
+    check_output(a)
+    assert a.output == str(tmp_path / "new" / "sweep.h5")
+    assert not (tmp_path / "new").exists()  # nothing is created before the run
+    (tmp_path / "f").write_text("")
+    rc = main(["run", "--rows", "3", "--output", str(tmp_path / "f" / "x.h5")])
+    assert rc == 2
+    assert "is a file, not a directory" in capsys.readouterr().err
