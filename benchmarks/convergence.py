@@ -25,6 +25,7 @@ JSON`` redraws the figure from a JSON written before.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import itertools
 import json
 import math
@@ -126,12 +127,28 @@ def errors(row, ref):
     return float(dh), float(np.max(np.abs(dp)))
 
 
+CACHE = {"dir": None}  # --cache DIR: one JSON per configuration, reused by later studies
+
+
 def _launch(cfg):
+    path = None
+    if CACHE["dir"]:
+        key = hashlib.sha1(json.dumps(cfg, sort_keys=True).encode()).hexdigest()[:16]
+        path = os.path.join(CACHE["dir"], f"{key}.json")
+        if os.path.exists(path):
+            with open(path) as f:
+                return json.load(f)
     cmd = [sys.executable, __file__, "--one", json.dumps(cfg)]
     out = subprocess.run(cmd, capture_output=True, text=True)
     if out.returncode != 0:
         raise RuntimeError(f"configuration {cfg} failed:\n{out.stderr[-3000:]}")
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    row = json.loads(out.stdout.strip().splitlines()[-1])
+    if path:
+        os.makedirs(CACHE["dir"], exist_ok=True)
+        with open(path + ".tmp", "w") as f:
+            json.dump(row, f)
+        os.replace(path + ".tmp", path)  # never half-written
+    return row
 
 
 def main(argv=None):
@@ -160,6 +177,13 @@ def main(argv=None):
         default=0.0,
         help="δ-SPH density diffusion in every run (e.g. 0.1 for oil, unstable without it)",
     )
+    ap.add_argument(
+        "--cache",
+        default=None,
+        metavar="DIR",
+        help="keep each configuration's run in DIR and reuse it (a later study with a finer "
+        "reference re-runs only the reference); timings are those of the first run",
+    )
     ap.add_argument("--json-out", default="sphjax-out/convergence.json")
     ap.add_argument("--figure", default="sphjax-out/convergence.png")
     a = ap.parse_args(argv)
@@ -170,6 +194,7 @@ def main(argv=None):
         with open(a.replot) as f:
             _figure(json.load(f), a.figure)
         return 0
+    CACHE["dir"] = a.cache
     if a.quick:
         a.rows, a.ref_rows, a.kernels, a.variants = "3,6", 9, "gaussian", "cs_factor=10"
     base = dict(

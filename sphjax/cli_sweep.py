@@ -99,11 +99,15 @@ def register(sub) -> None:
     p.add_argument(
         "--distributed",
         action="store_true",
-        help="several hosts: call jax.distributed.initialize() first (coordinator, process "
-        "count and id from JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID or the "
-        "cluster's environment) so that the mesh spans every host's devices. Untested across "
-        "hosts: see sphjax.sweep for what is missing",
+        help="several processes (hosts): call jax.distributed.initialize() first, so that the "
+        "mesh spans every process's devices; each process gathers every chunk's outputs and "
+        "process 0 writes the results. Give --coordinator, --num-processes and --process-id "
+        "(or JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID), or leave them to "
+        "JAX's cluster detection (SLURM, Open MPI, ...)",
     )
+    p.add_argument("--coordinator", default=None, help="HOST:PORT of process 0 (--distributed)")
+    p.add_argument("--num-processes", type=int, default=None, help="(--distributed)")
+    p.add_argument("--process-id", type=int, default=None, help="(--distributed)")
     p.set_defaults(func=cmd_sweep)
 
     q = sub.add_parser(
@@ -133,13 +137,26 @@ def _member_block(text: str):
 
 
 def _start_devices(a) -> None:
-    """Multi-host start (before the devices are listed). To split a CPU host's cores into N
-    devices, start the command with XLA_FLAGS=--xla_force_host_platform_device_count=N
+    """Multi-process start (before the devices are listed). To split a CPU host's cores into
+    N devices, start the command with XLA_FLAGS=--xla_force_host_platform_device_count=N
     (importing sphjax already starts JAX, so it cannot be done from here)."""
     import jax
 
-    if a.distributed:
-        jax.distributed.initialize()
+    given = [a.coordinator, a.num_processes, a.process_id]
+    if not a.distributed:
+        if any(v is not None for v in given):
+            raise ConfigError("--coordinator, --num-processes and --process-id need --distributed")
+        return
+    env = ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID")
+    for i, name in enumerate(env):
+        if given[i] is None and os.environ.get(name):
+            given[i] = os.environ[name] if i == 0 else int(os.environ[name])
+    coordinator, n, pid = given
+    if n is not None and (n < 1 or pid is None or not 0 <= pid < n):
+        raise ConfigError(f"--process-id {pid} must be in 0..{n - 1} (--num-processes {n})")
+    # CPU processes exchange the gathered outputs over gloo (XLA's CPU collectives).
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(coordinator, num_processes=n, process_id=pid)
 
 
 def cmd_sweep(a) -> int:
@@ -193,7 +210,8 @@ def cmd_sweep(a) -> int:
             raise ConfigError(f"--devices {a.devices}: only {len(devices)} visible")
         devices = devices[: a.devices]
     mesh = device_mesh(devices) if len(devices) > 1 else None
-    bar = None if a.json else ProgressBar(len(ratios))
+    lead = jax.process_index() == 0  # several processes: process 0 reports and writes
+    bar = None if a.json or not lead else ProgressBar(len(ratios))
     sw = run_sweep(
         scene,
         batch,
@@ -220,10 +238,11 @@ def cmd_sweep(a) -> int:
         "devices": [str(d) for d in devices],
         "output": a.output,
     }
-    if jax.process_index() == 0:
-        write_sweep(a.output, scene, sw, meta=meta)
+    if not lead:
+        return 0
+    write_sweep(a.output, scene, sw, meta=meta)
     fig = os.path.splitext(a.output)[0] + "-response.png"
-    if not a.no_figures and jax.process_index() == 0:
+    if not a.no_figures:
         from .sweep import read_sweep
 
         response_figure(read_sweep(a.output), fig)

@@ -431,7 +431,7 @@ def run(
                 record_every=rec_every,
                 batched=b is not None,
             )
-            new_state, new_nb, rec, count = out
+            new_state, new_nb, rec, count = _gathered(out)
             if not bool(jnp.any(new_nb.overflowed)):
                 break
             tries += 1
@@ -460,7 +460,8 @@ def run(
         rebuilds += int(count)
         done += k
         n_chunks += 1
-        if checkpoint is not None and (n_chunks % checkpoint_every == 0 or done == n_steps):
+        due = checkpoint is not None and (n_chunks % checkpoint_every == 0 or done == n_steps)
+        if due and jax.process_index() == 0:  # one writer when several processes run
             _save_checkpoint(
                 checkpoint,
                 scene,
@@ -544,6 +545,25 @@ def _load_checkpoint(path, scene, params, n_steps, record_every, b):
     )
     snaps = a.get("snapshots") or None
     return state, nb, meta["done"], meta["rebuilds"], a["records"] or None, snaps
+
+
+def _gathered(tree):
+    """Outputs of a program that spans several processes' devices (``jax.distributed``),
+    gathered whole on every process as numpy: the driver's reads (overflow, blow-up, records)
+    and the next chunk's inputs are then the same on every process. In one process, or for
+    arrays a process holds whole, nothing is copied."""
+    if jax.process_count() == 1:
+        return tree
+    from jax.experimental import multihost_utils
+
+    def one(a):
+        if not isinstance(a, jax.Array) or a.is_fully_addressable:
+            return a
+        if a.is_fully_replicated:
+            return np.asarray(a.addressable_data(0))
+        return np.asarray(multihost_utils.process_allgather(a, tiled=True))
+
+    return jax.tree.map(one, tree)
 
 
 def _concat(records, b) -> dict:

@@ -20,9 +20,10 @@ one compiled program, the members vmapped together and sharded over the visible 
   another (measured: 0.93-1.05× sequential at 150-1350 particles and 0.50× at 15k, against
   1.04-1.05× and 0.91× for blocks of one; README, Sweeps), and the whole batch elsewhere.
 - Several hosts: start every process with ``jax.distributed.initialize()`` (``sphjax sweep
-  --distributed``); the mesh then spans every host's devices. Only one host has been tested,
-  and :func:`sphjax.run`'s host-side reads (records, blow-up check) assume addressable
-  arrays, so a multi-host sweep still needs those reads to gather across processes.
+  --distributed``); the mesh then spans every process's devices, every process gathers each
+  chunk's outputs (:func:`sphjax.run` reads the same records and overflow flags on all of
+  them) and the CLI's process 0 writes the results. Tested as two processes on one host
+  (CPU collectives over gloo); not yet on several machines.
 - Results: :func:`write_sweep` / :func:`read_sweep` (HDF5, atomic, format-versioned) and
   :func:`response_figure` (three panels: the mean per-period maximum with its standard
   deviation at each probe against ω/ω1).

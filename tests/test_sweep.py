@@ -144,6 +144,45 @@ def test_sharded_over_two_host_devices_equals_unsharded(tiny, tmp_path):
     np.testing.assert_allclose(got["eta"], sw.eta, atol=2e-5)
 
 
+def test_sweep_over_two_processes_equals_unsharded(tiny, tmp_path):
+    """Several hosts, as two processes on this one (``sphjax sweep --distributed``: CPU
+    collectives over gloo, one device each): the mesh spans both processes, every process
+    gathers each chunk's outputs, process 0 writes, and the result equals the one-device run
+    to float32 rounding."""
+    import socket
+
+    _, _, _, sw = tiny
+    with socket.socket() as sock:
+        sock.bind(("localhost", 0))
+        address = f"localhost:{sock.getsockname()[1]}"
+    out = tmp_path / "two-processes.h5"
+    args = ["sweep", *CLI_TANK, *CLI_SWEEP[:-2], "--output", str(out), "--no-figures"]
+    args += ["--json", "--distributed", "--coordinator", address, "--num-processes", "2"]
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    code = "import sys; from sphjax.cli import main; sys.exit(main(sys.argv[1:]))"
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", code, *args, "--process-id", str(i)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
+        for i in range(2)
+    ]
+    outs = [p.communicate(timeout=600) for p in procs]
+    for p, (_, err) in zip(procs, outs):
+        assert p.returncode == 0, err[-3000:]
+    # gloo prints a line of its own on stdout; process 1 prints no summary and writes nothing
+    assert "{" not in outs[1][0]
+    summary = json.loads(outs[0][0][outs[0][0].index("{") :])
+    assert len(summary["devices"]) == 2
+    got = read_sweep(out)["records"]
+    assert got["elevation"].shape == sw.eta.shape
+    np.testing.assert_allclose(got["t"], sw.t, rtol=1e-6)
+    np.testing.assert_allclose(got["elevation"], sw.eta, atol=2e-5)
+
+
 def test_cli_sweep_writes_hdf5_json_and_figure_and_plot_redraws(tiny, tmp_path, capsys):
     _, _, _, sw = tiny
     out = tmp_path / "s.h5"
