@@ -271,6 +271,15 @@ def main(argv=None):
     return 0
 
 
+# Parameters named in a point's label when they differ from the study's base configuration.
+LABELLED = (
+    ("cs_factor", "cs", 20.0),
+    ("dt_factor", "dt", 1.0),
+    ("dtype", "", "float32"),
+    ("skin", "skin", 0.5),
+)
+
+
 def _figure(rows, path):
     import matplotlib
 
@@ -287,18 +296,13 @@ def _figure(rows, path):
                 continue
             marker = "o" if r["kernel"] == "gaussian" else "s"
             ax.loglog(r["cpu_s"], max(r[key], 1e-5), marker, color="C0" if marker == "o" else "C1")
-            tag = f"{r['rows']}"
-            if (r["cs_factor"], r["dt_factor"], r["dtype"], r["skin"]) != (
-                20.0,
-                1.0,
-                "float32",
-                1.0,
-            ):
-                tag += (
-                    f" cs{r['cs_factor']:g} dt{r['dt_factor']:g} {r['dtype'][-2:]} sk{r['skin']:g}"
-                )
+            tag = f"{r['rows']}" + "".join(
+                f" {name}{r[key]:g}" if key != "dtype" else f" {r[key]}"
+                for key, name, default in LABELLED
+                if r[key] != default
+            )
             ax.annotate(tag, (r["cpu_s"], max(r[key], 1e-5)), fontsize=7)
-        ax.set_xlabel("CPU time [s] (both cores counted)")
+        ax.set_xlabel("CPU time [s]")
         ax.set_ylabel(label)
         ax.grid(True, which="both", alpha=0.3)
     axes[0].set_title("○ Gaussian 3h   □ Wendland C2 (labels: H/dx)")
