@@ -226,11 +226,11 @@ def _bl_profiles(scene, xs, vs, station):
     return out
 
 
-def _thicknesses(ys, u):
+def _thicknesses(ys, u, slip=False):
     from sphjax.fields import displacement_thickness
 
     ue = u[-1]
-    d_star = displacement_thickness(ys, u)
+    d_star = displacement_thickness(ys, u, slip=slip)
     if not np.isfinite(ue) or abs(ue) < 1e-6:
         return ue, float("nan"), float("nan")
     above = np.flatnonzero(u / ue >= 0.99)
@@ -281,6 +281,7 @@ def analyse(a, case: str) -> dict | None:
     """Measurements of a saved case (None if it was not run)."""
     import jax.numpy as jnp
 
+    from sphjax.config import WallCondition
     from sphjax.fields import overhangs
     from sphjax.probes import depth_at
     from sphjax.sloshing import probe_summary
@@ -351,7 +352,8 @@ def analyse(a, case: str) -> dict | None:
     profiles = {}
     for station in (4 * DEPTH, 0.5 * LENGTH, LENGTH - 4 * DEPTH):
         prof = _bl_profiles(scene, sx, sv, station)
-        th = np.array([_thicknesses(ys, u) for ys, u in prof])
+        slip = scene.wall_condition is WallCondition.FREE_SLIP  # even images, slip at the wall
+        th = np.array([_thicknesses(ys, u, slip) for ys, u in prof])
         ue = th[:, 0]
         ok = late & np.isfinite(ue)
         if not np.any(ok):

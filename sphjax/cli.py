@@ -16,7 +16,7 @@ import sys
 import numpy as np
 
 from . import __version__
-from .config import ConfigError, Start
+from .config import ConfigError, Start, WallCondition
 from .run import SimulationError
 from .sloshing import add_case_arguments
 from .theory import LIQUIDS, max_stable_dx, omega1, reynolds
@@ -110,8 +110,9 @@ def cmd_run(a) -> int:
         print(file=sys.stderr)
     t, eta, snaps = case.t, case.eta, dict(case.snapshots)
     snaps["profile_y"] = profile_heights(scene)
+    slip = scene.wall_condition is WallCondition.FREE_SLIP
     snaps["displacement_thickness"] = np.asarray(
-        [displacement_thickness(snaps["profile_y"], u) for u in snaps["profile_u"]]
+        [displacement_thickness(snaps["profile_y"], u, slip=slip) for u in snaps["profile_u"]]
     )
     summary = {
         "sphjax_version": __version__,

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from .config import Params, Scene
+from .config import Params, Scene, WallCondition
 from .eos import pressure_over_rho0
 from .kernels import kernel_f, kernel_w
 from .neighbours import Neighbours
@@ -41,34 +41,45 @@ def vorticity(scene: Scene, x, v, nb: Neighbours):
     return scene.volume * (dvdx - dudy)
 
 
-def bottom_profile(scene: Scene, x, v, station: float, heights, u_wall=0.0):
+def bottom_profile(scene: Scene, x, v, station: float, heights, u_wall=0.0, extension=None):
     """Tangential velocity u(y) [m/s] above the bottom wall at x = ``station`` [m], at the
     distances ``heights`` [m] from the wall: a Shepard (normalised kernel) interpolation
     u(p) = Σ_b W(p − x_b) u_b / Σ_b W(p − x_b) over the particles and their images across
-    the wall carrying 2 U_w − u_b (the odd extension about the wall velocity ``u_wall``,
-    0 in the tank frame), so that the interpolant meets the no-slip value at the wall
-    without a one-sided bias. NaN where no particle is within the support. Smooth in the
-    particle positions. Every particle is visited (for snapshots, not for every step)."""
+    the wall. ``extension`` is what the images carry: ``"odd"``, 2 U_w − u_b (the odd
+    extension about the wall velocity ``u_wall``, 0 in the tank frame), so that the
+    interpolant meets the no-slip value at the wall without a one-sided bias; ``"even"``,
+    u_b, for a free-slip wall (no layer is imposed: a uniform stream reads uniform down to
+    the wall). Default: even for a free-slip scene, odd otherwise. NaN where no particle is
+    within the support. Smooth in the particle positions. Every particle is visited (for
+    snapshots, not for every step)."""
+    if extension is None:
+        extension = "even" if scene.wall_condition is WallCondition.FREE_SLIP else "odd"
+    if extension not in ("odd", "even"):
+        raise ValueError(f"extension={extension!r}: 'odd' (no-slip) or 'even' (free-slip)")
     py = jnp.asarray(heights, x.dtype)[:, None]
     dxp = station - x[None, :, 0]
     w = kernel_w(scene.kernel, dxp * dxp + (py - x[None, :, 1]) ** 2, scene.h)
     wi = kernel_w(scene.kernel, dxp * dxp + (py + x[None, :, 1]) ** 2, scene.h)
     total = jnp.sum(w + wi, axis=-1)
     ub = v[None, :, 0]
-    u = jnp.sum(w * ub + wi * (2.0 * u_wall - ub), axis=-1) / jnp.where(total > 0, total, 1.0)
+    image = ub if extension == "even" else 2.0 * u_wall - ub
+    u = jnp.sum(w * ub + wi * image, axis=-1) / jnp.where(total > 0, total, 1.0)
     return jnp.where(total > 0, u, jnp.nan)
 
 
-def displacement_thickness(heights, u, u_wall=0.0):
+def displacement_thickness(heights, u, u_wall=0.0, slip=False):
     """Boundary-layer displacement thickness δ* = ∫_0^{y_e} (1 − (u − U_w)/(U_e − U_w)) dy
-    [m] of a profile u at ``heights`` from the wall (trapezoidal rule from the wall, where
-    u = U_w, to the last height y_e, whose u is taken as the outer velocity U_e). NaN when
-    the outer velocity is within 1e-6 m/s of the wall's (no outer flow to measure against).
-    For u = U_e (1 − e^(−y/δ)) it is δ (1 − e^(−y_e/δ))."""
+    [m] of a profile u at ``heights`` from the wall (trapezoidal rule from the wall to the
+    last height y_e, whose u is taken as the outer velocity U_e). At the wall u = U_w
+    (no-slip), or with ``slip`` the first height's u (a free-slip wall: zero shear there, so
+    a flat profile has δ* = 0). NaN when the outer velocity is within 1e-6 m/s of the
+    wall's (no outer flow to measure against). For u = U_e (1 − e^(−y/δ)) it is
+    δ (1 − e^(−y_e/δ))."""
     import numpy as np
 
+    du = np.asarray(u, dtype=np.float64) - u_wall
     y = np.concatenate([[0.0], np.asarray(heights, dtype=np.float64)])
-    du = np.concatenate([[0.0], np.asarray(u, dtype=np.float64) - u_wall])
+    du = np.concatenate([[du[0] if slip else 0.0], du])
     ue = du[-1]
     if not np.isfinite(ue) or abs(ue) < 1e-6:
         return float("nan")

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from sphjax import scenes
+from sphjax.config import WallCondition
 from sphjax.fields import bottom_profile, displacement_thickness
 
 
@@ -55,6 +56,24 @@ def test_flow_with_the_wall_has_no_layer_and_no_outer_flow_is_nan(tank):
     # interpolant still goes to 0 at the wall, over the kernel's width only.
     u0 = np.asarray(bottom_profile(scene, x, v, 0.15, ys))
     assert abs(u0[0]) < 0.2 * 0.6 and np.all(np.abs(u0[ys > 3 * scene.h] - 0.2) < 1e-3)
+
+
+def test_a_free_slip_profile_has_no_layer(tank):
+    """Over a free-slip wall the images carry the particles' own velocity (the solver's
+    free-slip ghosts): a uniform stream reads uniform down to the wall (the normalised
+    interpolant of a constant) and its displacement thickness, with the slip wall value, is
+    zero; the odd extension would read a spurious layer one kernel wide."""
+    scene, x = tank
+    free = scene.replace(wall_condition=WallCondition.FREE_SLIP)
+    ys = np.linspace(0.25 * scene.dx, 0.03, 15)
+    v = jnp.stack([jnp.full_like(x[:, 0], 0.2), jnp.zeros_like(x[:, 0])], axis=-1)
+    u = np.asarray(bottom_profile(free, x, v, 0.15, ys))
+    np.testing.assert_allclose(u, 0.2, rtol=1e-5)
+    assert abs(displacement_thickness(ys, u, slip=True)) < 1e-9
+    odd = np.asarray(bottom_profile(free, x, v, 0.15, ys, extension="odd"))
+    assert displacement_thickness(ys, odd) > 0.5 * scene.h
+    with pytest.raises(ValueError, match="extension"):
+        bottom_profile(free, x, v, 0.15, ys, extension="mirror")
 
 
 def _fill(inside, dx, length=0.3, height=0.12):
