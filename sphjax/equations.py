@@ -55,6 +55,15 @@ class Fields(NamedTuple):
     delta: object
 
 
+def _row_dot(x, y):
+    """Σ_k x y over the last axis, as a contraction (``dot_general``). The same sum written
+    ``jnp.sum(x * y, axis=-1)`` runs ≈ 10× slower in XLA's CPU backend whenever the arrays
+    have a size-one axis, as every per-member array of a vmapped batch of one does (measured
+    at 1350 particles: the vmapped pair sums of one member 1.9-5.9 ms against 0.55 ms)."""
+    x, y = jnp.broadcast_arrays(x, y)
+    return jnp.einsum("...k,...k->...", x, y)
+
+
 def pair_sums(scene: Scene, params: Params, a: Fields, b: Fields, f_body=None):
     """Σ_b of the momentum and continuity terms: returns (dv_x/dt, dv_y/dt, dδ/dt), each [M].
     ``f_body`` [2] (the body force) is needed with density diffusion."""
@@ -77,16 +86,16 @@ def pair_sums(scene: Scene, params: Params, a: Fields, b: Fields, f_body=None):
         raise ValueError(f"unknown viscosity model {scene.viscosity!r}")
     g = f * s
     v0 = scene.volume
-    ax = -v0 * jnp.sum(g * rx, axis=-1)
-    ay = -v0 * jnp.sum(g * ry, axis=-1)
+    ax = -v0 * _row_dot(g, rx)
+    ay = -v0 * _row_dot(g, ry)
     if scene.viscosity is Viscosity.MORRIS:
         nu = params.mu / params.rho0
         k = f * a.inv * b.inv * r2 / (r2 + params.eps * scene.h**2)
-        ax = ax + (2.0 * nu * v0) * jnp.sum(k * (a.u - b.u), axis=-1)
-        ay = ay + (2.0 * nu * v0) * jnp.sum(k * (a.v - b.v), axis=-1)
-    dd = v0 * jnp.sum(f * vr, axis=-1)  # (eq. 3)
+        ax = ax + (2.0 * nu * v0) * _row_dot(k, a.u - b.u)
+        ay = ay + (2.0 * nu * v0) * _row_dot(k, a.v - b.v)
+    dd = v0 * _row_dot(f, vr)  # (eq. 3)
     if scene.density_diffusion:  # δ-SPH, hydrostatic part removed
         dyn = (a.delta - b.delta) - (f_body[0] * rx + f_body[1] * ry) / params.c_s**2
         coef = 2.0 * params.diffusion * scene.h * params.c_s * v0
-        dd = dd + coef * jnp.sum(f * dyn, axis=-1)
+        dd = dd + coef * _row_dot(f, dyn)
     return ax, ay, dd
