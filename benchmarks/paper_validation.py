@@ -281,8 +281,7 @@ def analyse(a, case: str) -> dict | None:
     """Measurements of a saved case (None if it was not run)."""
     import jax.numpy as jnp
 
-    from sphjax.config import WallCondition
-    from sphjax.fields import overhangs
+    from sphjax.fields import overhangs, slips
     from sphjax.probes import depth_at
     from sphjax.sloshing import probe_summary
     from sphjax.theory import blasius_thickness, liquid, reynolds
@@ -352,8 +351,7 @@ def analyse(a, case: str) -> dict | None:
     profiles = {}
     for station in (4 * DEPTH, 0.5 * LENGTH, LENGTH - 4 * DEPTH):
         prof = _bl_profiles(scene, sx, sv, station)
-        slip = scene.wall_condition is WallCondition.FREE_SLIP  # even images, slip at the wall
-        th = np.array([_thicknesses(ys, u, slip) for ys, u in prof])
+        th = np.array([_thicknesses(ys, u, slips(scene)) for ys, u in prof])
         ue = th[:, 0]
         ok = late & np.isfinite(ue)
         if not np.any(ok):

@@ -16,7 +16,7 @@ import sys
 import numpy as np
 
 from . import __version__
-from .config import ConfigError, Start, WallCondition
+from .config import ConfigError, Start
 from .run import SimulationError
 from .sloshing import add_case_arguments
 from .theory import LIQUIDS, max_stable_dx, omega1, reynolds
@@ -60,7 +60,7 @@ def checkpoint_path(a) -> str:
 
 
 def cmd_run(a) -> int:
-    from .fields import displacement_thickness
+    from .fields import displacement_thickness, slips
     from .io import write_result
     from .sloshing import case_from_args, parse_probes, probe_summary, profile_heights, run_case
 
@@ -110,7 +110,7 @@ def cmd_run(a) -> int:
         print(file=sys.stderr)
     t, eta, snaps = case.t, case.eta, dict(case.snapshots)
     snaps["profile_y"] = profile_heights(scene)
-    slip = scene.wall_condition is WallCondition.FREE_SLIP
+    slip = slips(scene)
     snaps["displacement_thickness"] = np.asarray(
         [displacement_thickness(snaps["profile_y"], u, slip=slip) for u in snaps["profile_u"]]
     )

@@ -14,6 +14,7 @@ __all__ = [
     "pressure",
     "vorticity",
     "bottom_profile",
+    "slips",
     "displacement_thickness",
     "overhangs",
 ]
@@ -41,6 +42,12 @@ def vorticity(scene: Scene, x, v, nb: Neighbours):
     return scene.volume * (dvdx - dudy)
 
 
+def slips(scene: Scene) -> bool:
+    """True when the scene's walls are free-slip: its profiles mirror even and its
+    displacement thickness takes the slip value at the wall."""
+    return scene.wall_condition is WallCondition.FREE_SLIP
+
+
 def bottom_profile(scene: Scene, x, v, station: float, heights, u_wall=0.0, extension=None):
     """Tangential velocity u(y) [m/s] above the bottom wall at x = ``station`` [m], at the
     distances ``heights`` [m] from the wall: a Shepard (normalised kernel) interpolation
@@ -53,7 +60,7 @@ def bottom_profile(scene: Scene, x, v, station: float, heights, u_wall=0.0, exte
     within the support. Smooth in the particle positions. Every particle is visited (for
     snapshots, not for every step)."""
     if extension is None:
-        extension = "even" if scene.wall_condition is WallCondition.FREE_SLIP else "odd"
+        extension = "even" if slips(scene) else "odd"
     if extension not in ("odd", "even"):
         raise ValueError(f"extension={extension!r}: 'odd' (no-slip) or 'even' (free-slip)")
     py = jnp.asarray(heights, x.dtype)[:, None]
