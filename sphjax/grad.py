@@ -8,8 +8,13 @@ since pairs beyond the support weigh zero).
 
 Memory. Reverse mode keeps what the backward pass needs. :func:`nested_scan` splits a scan
 of n iterations into L nested scans of ≈ n^(1/L) iterations whose bodies are rematerialised
-(``jax.checkpoint``), so the stored carries grow as L n^(1/L) instead of n, for ≈ L − 1 extra
-forward passes (``remat=`` of :func:`sphjax.simulate`; the default, ``"nested"``, is L = 2).
+(``jax.checkpoint``), so the stored carries grow as L n^(1/L) instead of n; every step is
+itself checkpointed (its backward pass recomputes it from its carry, which measured cheaper
+than storing a block's intermediates), for L extra forward passes in all (``remat=`` of
+:func:`sphjax.simulate`; the default, ``"nested"``, is L = 2).
+
+Speed. The fluid pair sums, half of a force evaluation, have a hand-written reverse rule
+that needs no scatter (:mod:`sphjax.adjoint`), used by :meth:`Objective.value_and_grad`.
 
 Two rules a gradient run must follow, enforced by :class:`Objective`:
 
@@ -68,37 +73,43 @@ def remat_levels(remat) -> int:
     return int(remat)
 
 
-def _blocks(length: int, levels: int) -> int:
-    """Number of outer blocks ≈ length^(1/levels): a divisor of ``length`` within a factor 2
-    of it when there is one (no tail scan, so one copy of the body to compile), else it."""
-    target = length ** (1.0 / levels)
-    divisors = [d for d in range(2, length) if length % d == 0 and target / 2 <= d <= 2 * target]
+def _blocks(length: int, levels: int, unit: int = 1) -> int:
+    """Number of outer blocks of a scan of ``length`` iterations of ``unit`` steps each:
+    ≈ (length · unit)^(1/levels), so that each level stores about as many carries as the
+    innermost block holds steps; a divisor of ``length`` within a factor 2 of it when there
+    is one (no tail scan, so one copy of the body to compile), else it; within [2, length]."""
+    target = min(float(length), max(2.0, (length * unit) ** (1.0 / levels)))
+    divisors = [
+        d for d in range(2, length + 1) if length % d == 0 and target / 2 <= d <= 2 * target
+    ]
     if divisors:
         return min(divisors, key=lambda d: abs(math.log(d / target)))
-    return max(2, round(target))
+    return max(2, min(length, round(target)))
 
 
-def nested_scan(f, carry, length: int, levels: int):
+def nested_scan(f, carry, length: int, levels: int, unit: int = 1):
     """``lax.scan(f, carry, None, length)`` with nested rematerialisation.
 
-    ``levels`` < 2: a plain scan. Otherwise the scan runs as b ≈ length^(1/levels) blocks,
-    each a checkpointed ``nested_scan`` of ``levels − 1`` levels over length // b iterations
-    (plus a tail of the remainder), so reverse mode stores b carries at this level. Outputs
-    are stacked over the ``length`` iterations as by ``lax.scan``.
+    ``levels`` < 2: a plain scan. Otherwise the scan runs as b blocks, each a checkpointed
+    ``nested_scan`` of ``levels − 1`` levels over length // b iterations (plus a tail of the
+    remainder), so reverse mode stores b carries at this level. ``unit`` is the number of
+    steps one iteration of ``f`` stores in its own backward pass (the steps of a record):
+    b ≈ (length · unit)^(1/levels), which balances the carries stored at every level.
+    Outputs are stacked over the ``length`` iterations as by ``lax.scan``.
     """
     if levels < 2 or length < 4:
         return jax.lax.scan(f, carry, None, length=length)
-    b = _blocks(length, levels)
+    b = _blocks(length, levels, unit)
     m = length // b
     r = length - b * m
 
     def block(c, _):
-        return nested_scan(f, c, m, levels - 1)
+        return nested_scan(f, c, m, levels - 1, unit)
 
     carry, ys = jax.lax.scan(jax.checkpoint(block, prevent_cse=False), carry, None, length=b)
     ys = jax.tree.map(lambda y: y.reshape((b * m,) + y.shape[2:]), ys)
     if r:
-        carry, tail = nested_scan(f, carry, r, levels - 1)
+        carry, tail = nested_scan(f, carry, r, levels - 1, unit)
         ys = jax.tree.map(lambda a, z: jnp.concatenate([a, z], axis=0), ys, tail)
     return carry, ys
 
@@ -170,7 +181,10 @@ class Objective:
     parameters and no stored trajectory) take ``v``: a dict name → value, or a sequence in the
     order of ``names``; missing names keep their value in ``params``. ``fn`` is the pure
     function of a vector of ``len(names)`` values returning (loss, (records, overflowed)), for
-    users who compose their own transforms (``jax.vmap``, ``jax.hessian``).
+    users who compose their own transforms (``jax.vmap``, ``jax.hessian``). ``reverse_fn`` is
+    the same function with the fluid pair sums' scatter-free reverse rule
+    (:mod:`sphjax.adjoint`), which ``value_and_grad`` uses: for ``jax.grad``/``jax.vjp`` and
+    ``jax.vmap`` of them, not for forward mode.
     """
 
     scene: Scene
@@ -221,7 +235,13 @@ class Objective:
         from .run import simulate
         from .state import initial_state
 
-        def fn(values):
+        def make(nb):
+            def fn(values):
+                return run(values, nb)
+
+            return fn
+
+        def run(values, nb):
             p = base.replace(**{n: values[i] for i, n in enumerate(names)})
             s = prime(scene, p, initial_state(scene, p), nb)
             _, nb_out, records, _ = simulate(
@@ -247,9 +267,11 @@ class Objective:
             val, (records, over) = primal
             return val, grads, over, records
 
+        fn = make(dataclasses.replace(nb, symmetric_adjoint=False))
         self.fn = fn
+        self.reverse_fn = make(dataclasses.replace(nb, symmetric_adjoint=True))
         self._value = jax.jit(fn)
-        self._vg = jax.jit(jax.value_and_grad(fn, has_aux=True))
+        self._vg = jax.jit(jax.value_and_grad(self.reverse_fn, has_aux=True))
         self._fwd = jax.jit(fwd)
 
     def vector(self, values=None):

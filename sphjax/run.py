@@ -54,6 +54,13 @@ def stack_params(params_list) -> Params:
     return jax.tree.map(lambda *a: jnp.stack(a), *params_list)
 
 
+# A record of up to this many balanced blocks (n_steps^(1/L) steps) is kept whole in the
+# innermost block of reverse mode (its steps' carries stored: the CLI case's 10 periods at
+# 1350 particles, 100 records of 1680 steps, ≈ 0.9 GB) rather than nested within itself
+# (one forward pass more: measured 6.8× against 5.9× the forward time).
+RECORD_GROUPING = 8
+
+
 def simulate(
     scene: Scene,
     params: Params,
@@ -79,11 +86,13 @@ def simulate(
 
     - ``"none"``: every step's intermediates are kept (memory ∝ n_steps × a step's residuals);
     - ``"steps"``: only the carry of each step is kept, a step is recomputed in the backward
-      pass (memory ∝ n_steps × the carry);
-    - ``"nested"`` (default, = 2) or an int L ≥ 2: the steps between two records and the
-      records are each split into L nested, rematerialised scans of ≈ n^(1/L) iterations
-      (:func:`sphjax.grad.nested_scan`): memory ∝ L (n_records^(1/L) + record_every^(1/L))
-      carries, for about L − 1 extra forward passes.
+      pass (memory ∝ n_steps × the carry; one extra forward pass);
+    - ``"nested"`` (default, = 2) or an int L ≥ 2: the run is split into L nested,
+      rematerialised scans of ≈ n_steps^(1/L) steps (:func:`sphjax.grad.nested_scan`),
+      the innermost block keeping the carry of each of its steps as ``"steps"`` does: memory
+      ∝ L n_steps^(1/L) carries, for L extra forward passes. Records are grouped into the
+      blocks; a record longer than ``RECORD_GROUPING`` blocks is itself nested (memory
+      then ∝ n_records + L record_every^(1/L), for L + 1 extra passes).
     """
     if n_steps % record_every:
         raise ValueError(f"n_steps={n_steps} is not a multiple of record_every={record_every}")
@@ -139,15 +148,25 @@ def simulate(
         def record(s):
             return observe_one(params, s)
 
-    if levels == 1:  # "steps": keep each step's carry, recompute the step
+    if levels >= 1:  # keep a step's carry, not its intermediates: recompute the step
         one_step = jax.checkpoint(one_step, prevent_cse=False)
+    n_records = n_steps // record_every
+    # Records up to RECORD_GROUPING × the balanced block length n^(1/L) are grouped into the
+    # blocks (the innermost block, one record at least, stores the carry of each of its
+    # steps); longer ones are nested within themselves, for one more forward pass.
+    balanced = n_steps ** (1.0 / levels) if levels >= 2 else n_steps
+    inner = 1 if record_every <= RECORD_GROUPING * balanced else levels
 
     def one_record(carry, _):
-        carry, _ = nested_scan(one_step, carry, record_every, levels)
+        carry, _ = nested_scan(one_step, carry, record_every, inner)
         return carry, record(carry[0])
 
     carry = (state, nb, jnp.zeros((), jnp.int32))
-    (state, nb, count), records = nested_scan(one_record, carry, n_steps // record_every, levels)
+    if inner > 1:  # keep each record's carry (fewer than n^(1 − 1/L) / RECORD_GROUPING)
+        outer = jax.lax.scan(jax.checkpoint(one_record, prevent_cse=False), carry, None, n_records)
+    else:
+        outer = nested_scan(one_record, carry, n_records, levels, unit=record_every)
+    (state, nb, count), records = outer
     if batched:  # records stacked as [n_records, B, ...]: put the batch first
         records = jax.tree.map(lambda r: jnp.swapaxes(r, 0, 1), records)
     return state, nb, records, count

@@ -198,7 +198,7 @@ def test_vmap_of_grad_equals_grad_of_vmap(short_objective):
     scene, params = short_objective
     with jax.enable_x64(True):
         ob = _objective(scene, params, "nested", names=("omega",))
-        f = lambda v: ob.fn(v)[0]  # noqa: E731
+        f = lambda v: ob.reverse_fn(v)[0]  # noqa: E731
         batch = jnp.asarray([[9.0], [10.9], [12.0]])
         g1 = jax.jit(jax.vmap(jax.grad(f)))(batch)
         g2 = jax.jit(jax.grad(lambda b: jnp.sum(jax.vmap(f)(b))))(batch)
@@ -254,7 +254,8 @@ def test_extremes_give_finite_gradients():
 
 def test_nested_scan_equals_scan_and_its_gradient():
     """nested_scan gives lax.scan's carry and stacked outputs for any length (divisible or
-    with a tail) and level, and the same gradient."""
+    with a tail), level and unit (steps per iteration, which sets the block count), and the
+    same gradient."""
 
     def f(c, _):
         c = jnp.sin(c) * 1.1 + 0.1
@@ -262,11 +263,13 @@ def test_nested_scan_equals_scan_and_its_gradient():
 
     for length in (1, 7, 12, 97, 100):
         ref_c, ref_y = jax.lax.scan(f, 0.3, None, length=length)
-        for levels in (2, 3):
-            c, y = nested_scan(f, 0.3, length, levels)
+        for levels, unit in ((2, 1), (3, 1), (2, 30), (3, 30)):
+            c, y = nested_scan(f, 0.3, length, levels, unit)
             np.testing.assert_allclose(c, ref_c, rtol=1e-6)
             np.testing.assert_allclose(y, ref_y, rtol=1e-6)
-            g = jax.grad(lambda c0, L=levels, n=length: jnp.sum(nested_scan(f, c0, n, L)[1]))
+            g = jax.grad(
+                lambda c0, L=levels, n=length, u=unit: jnp.sum(nested_scan(f, c0, n, L, u)[1])
+            )
             g_ref = jax.grad(lambda c0, n=length: jnp.sum(jax.lax.scan(f, c0, None, n)[1]))
             np.testing.assert_allclose(g(0.3), g_ref(0.3), rtol=1e-5)
 
@@ -303,3 +306,37 @@ def test_objective_refuses_bad_names():
     ):
         with pytest.raises(ConfigError, match=msg):
             Objective(scene, params, moment_loss, names=names, n_steps=10)
+
+
+
+def test_checkpoint_policies_give_the_same_gradient():
+    """Every checkpoint policy of reverse mode computes the gradient of no checkpoints
+    (float64, 100 steps of the small tank, 1e-9 relative), records grouped into the nested
+    blocks (a record every 5 steps) or a record nested within itself (one record of 100
+    steps, longer than RECORD_GROUPING blocks of √100 steps). The loss reads the last record,
+    the same in both."""
+    from sphjax.run import RECORD_GROUPING
+
+    assert 100 > RECORD_GROUPING * 100**0.5  # the one-record case takes the other branch
+    with jax.enable_x64(True):
+        scene, params = scenes.sloshing_tank(
+            length=0.1, depth=0.02, height=0.05, rows=4, amplitude=0.003, dtype=jnp.float64
+        )
+        out = {}
+        for remat, every in (("none", 5), ("steps", 5), ("nested", 5), ("nested", 100)):
+            ob = Objective(
+                scene,
+                params,
+                lambda r: r["m"][-1] ** 2,
+                names=("mu",),
+                n_steps=100,
+                observe=moment,
+                record_every=every,
+                remat=remat,
+            )
+            out[remat, every] = ob.value_and_grad()
+    ref_val, ref_g = out["none", 5]
+    assert abs(ref_g["mu"]) > 0
+    for key, (val, g) in out.items():
+        assert val == pytest.approx(ref_val, rel=1e-12), key
+        assert g["mu"] == pytest.approx(ref_g["mu"], rel=1e-9), key
