@@ -64,17 +64,9 @@ def _row_dot(x, y):
     return jnp.einsum("...k,...k->...", x, y)
 
 
-def pair_sums(scene: Scene, params: Params, a: Fields, b: Fields, f_body=None, weights=None):
+def pair_sums(scene: Scene, params: Params, a: Fields, b: Fields, f_body=None):
     """Σ_b of the momentum and continuity terms: returns (dv_x/dt, dv_y/dt, dδ/dt), each [M].
-    ``f_body`` [2] (the body force) is needed with density diffusion.
-
-    ``weights`` (four arrays shaped like the neighbour fields) weigh each pair's term in the
-    sums of dv_x/dt, dv_y/dt, the continuity part and the diffusion part of dδ/dt (the two
-    parts of dδ/dt have opposite parities under a ↔ b); used by :mod:`sphjax.adjoint`."""
-
-    def dot(k, x, y):
-        return _row_dot(x, y if weights is None else y * weights[k])
-
+    ``f_body`` [2] (the body force) is needed with density diffusion."""
     rx = a.x - b.x
     if scene.periodic_x:
         rx = rx - scene.length * jnp.round(rx / scene.length)
@@ -94,16 +86,16 @@ def pair_sums(scene: Scene, params: Params, a: Fields, b: Fields, f_body=None, w
         raise ValueError(f"unknown viscosity model {scene.viscosity!r}")
     g = f * s
     v0 = scene.volume
-    ax = -v0 * dot(0, g, rx)
-    ay = -v0 * dot(1, g, ry)
+    ax = -v0 * _row_dot(g, rx)
+    ay = -v0 * _row_dot(g, ry)
     if scene.viscosity is Viscosity.MORRIS:
         nu = params.mu / params.rho0
         k = f * a.inv * b.inv * r2 / (r2 + params.eps * scene.h**2)
-        ax = ax + (2.0 * nu * v0) * dot(0, k, a.u - b.u)
-        ay = ay + (2.0 * nu * v0) * dot(1, k, a.v - b.v)
-    dd = v0 * dot(2, f, vr)  # (eq. 3)
+        ax = ax + (2.0 * nu * v0) * _row_dot(k, a.u - b.u)
+        ay = ay + (2.0 * nu * v0) * _row_dot(k, a.v - b.v)
+    dd = v0 * _row_dot(f, vr)  # (eq. 3)
     if scene.density_diffusion:  # δ-SPH, hydrostatic part removed
         dyn = (a.delta - b.delta) - (f_body[0] * rx + f_body[1] * ry) / params.c_s**2
         coef = 2.0 * params.diffusion * scene.h * params.c_s * v0
-        dd = dd + coef * dot(3, f, dyn)
+        dd = dd + coef * _row_dot(f, dyn)
     return ax, ay, dd

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from .adjoint import fluid_pair_sums, plain_fluid_pair_sums
 from .config import GhostPressure, Params, Scene
 from .eos import pressure_over_rho0
 from .equations import Fields, pair_sums
@@ -90,16 +89,17 @@ def concentration(scene: Scene, params: Params, x, nb: Neighbours):
 def rates(scene: Scene, params: Params, x, v, delta, t, nb: Neighbours):
     """(dv/dt [n, 2], dδ/dt [n], band_overflow) at positions x [n, 2], velocities v [n, 2],
     relative densities δ [n] and time t, with neighbour list ``nb`` valid for ``x``."""
+    n = x.shape[0]
     p = pressure_over_rho0(delta, params.c_s)
     inv = 1.0 / (1.0 + delta)
     pterm = p * inv * inv
     fp = _padded(x, v, delta, pterm, inv)
     f_body = body_force(scene, params, t)
 
-    # Fluid-fluid pairs: the [n, K] Dense list, each field gathered on its own (reverse mode
-    # by the list's symmetry when the list asks for it: sphjax.adjoint).
-    fluid = fluid_pair_sums if nb.symmetric_adjoint else plain_fluid_pair_sums
-    ax, ay, dd = fluid(scene, params, fp, nb.idx, f_body)
+    # Fluid-fluid pairs: the [n, K] Dense list, each field gathered on its own.
+    idx = nb.idx
+    a = Fields(*(f[:n, None] for f in fp))
+    ax, ay, dd = pair_sums(scene, params, a, _take(fp, idx), f_body)
 
     overflow = jnp.array(False)
     if images(scene):

@@ -13,9 +13,6 @@ itself checkpointed (its backward pass recomputes it from its carry, which measu
 than storing a block's intermediates), for L extra forward passes in all (``remat=`` of
 :func:`sphjax.simulate`; the default, ``"nested"``, is L = 2).
 
-Speed. The fluid pair sums, half of a force evaluation, have a hand-written reverse rule
-that needs no scatter (:mod:`sphjax.adjoint`), used by :meth:`Objective.value_and_grad`.
-
 Two rules a gradient run must follow, enforced by :class:`Objective`:
 
 - the step Δt is fixed (chosen once on the host from the starting parameters, with a margin
@@ -181,10 +178,7 @@ class Objective:
     parameters and no stored trajectory) take ``v``: a dict name → value, or a sequence in the
     order of ``names``; missing names keep their value in ``params``. ``fn`` is the pure
     function of a vector of ``len(names)`` values returning (loss, (records, overflowed)), for
-    users who compose their own transforms (``jax.vmap``, ``jax.hessian``). ``reverse_fn`` is
-    the same function with the fluid pair sums' scatter-free reverse rule
-    (:mod:`sphjax.adjoint`), which ``value_and_grad`` uses: for ``jax.grad``/``jax.vjp`` and
-    ``jax.vmap`` of them, not for forward mode.
+    users who compose their own transforms (``jax.vmap``, ``jax.hessian``).
     """
 
     scene: Scene
@@ -235,13 +229,7 @@ class Objective:
         from .run import simulate
         from .state import initial_state
 
-        def make(nb):
-            def fn(values):
-                return run(values, nb)
-
-            return fn
-
-        def run(values, nb):
+        def fn(values):
             p = base.replace(**{n: values[i] for i, n in enumerate(names)})
             s = prime(scene, p, initial_state(scene, p), nb)
             _, nb_out, records, _ = simulate(
@@ -267,11 +255,9 @@ class Objective:
             val, (records, over) = primal
             return val, grads, over, records
 
-        fn = make(dataclasses.replace(nb, symmetric_adjoint=False))
         self.fn = fn
-        self.reverse_fn = make(dataclasses.replace(nb, symmetric_adjoint=True))
         self._value = jax.jit(fn)
-        self._vg = jax.jit(jax.value_and_grad(self.reverse_fn, has_aux=True))
+        self._vg = jax.jit(jax.value_and_grad(fn, has_aux=True))
         self._fwd = jax.jit(fwd)
 
     def vector(self, values=None):

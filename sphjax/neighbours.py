@@ -56,9 +56,6 @@ class Neighbours(eqx.Module):
     band_overflow: bool scalar, set once any ghost band had more members than its capacity.
     cell_depth: static bisection steps within a cell (cells of up to 2**cell_depth − 1).
     band_capacity: static capacity of each ghost family of ``walls.images(scene)``.
-    symmetric_adjoint: static; True makes reverse mode differentiate the fluid pair sums by
-        the list's symmetry (:mod:`sphjax.adjoint`, no scatters) instead of autodiff, at the
-        price of forward mode (a jvp through such a list raises).
     """
 
     idx: jax.Array
@@ -68,7 +65,6 @@ class Neighbours(eqx.Module):
     band_overflow: jax.Array
     cell_depth: int = eqx.field(static=True)
     band_capacity: tuple[int, ...] = eqx.field(static=True)
-    symmetric_adjoint: bool = eqx.field(static=True, default=False)
 
     @property
     def width(self) -> int:

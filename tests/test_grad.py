@@ -198,7 +198,7 @@ def test_vmap_of_grad_equals_grad_of_vmap(short_objective):
     scene, params = short_objective
     with jax.enable_x64(True):
         ob = _objective(scene, params, "nested", names=("omega",))
-        f = lambda v: ob.reverse_fn(v)[0]  # noqa: E731
+        f = lambda v: ob.fn(v)[0]  # noqa: E731
         batch = jnp.asarray([[9.0], [10.9], [12.0]])
         g1 = jax.jit(jax.vmap(jax.grad(f)))(batch)
         g2 = jax.jit(jax.grad(lambda b: jnp.sum(jax.vmap(f)(b))))(batch)
