@@ -60,13 +60,13 @@ def memory_mb(fn, *args) -> float:
     return total / 2**20
 
 
-def objective(case, n_steps, remat, record_every):
+def objective(case, n_steps, remat, record_every, names=("mu", "omega")):
     scene, params, depth = case
     return Objective(
         scene,
         params,
         make_loss(depth),
-        names=("mu", "omega"),
+        names=names,
         n_steps=n_steps,
         observe=observe,
         record_every=record_every,
@@ -74,14 +74,26 @@ def objective(case, n_steps, remat, record_every):
     )
 
 
-def timed(f, *args, repeat=3):
-    jax.block_until_ready(f(*args))
-    ts = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        jax.block_until_ready(f(*args))
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
+def interleaved(fns: dict, rounds: int) -> dict:
+    """Median over ``rounds`` of each function's time divided by the first's, timed in turn
+    within each round (the machine's drift cancels); also the first's median time [s]."""
+    for f, x in fns.values():
+        jax.block_until_ready(f(x))  # compile
+    ratios = {k: [] for k in fns}
+    base = []
+    for _ in range(rounds):
+        ts = {}
+        for k, (f, x) in fns.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(x))
+            ts[k] = time.perf_counter() - t0
+        first = next(iter(ts.values()))
+        base.append(first)
+        for k in fns:
+            ratios[k].append(ts[k] / first)
+    out = {k: float(np.median(r)) for k, r in ratios.items()}
+    out["seconds"] = float(np.median(base))
+    return out
 
 
 def memory_table(case, steps_list, policies, record_every):
@@ -98,23 +110,30 @@ def memory_table(case, steps_list, policies, record_every):
         print(f"| {n} | " + " | ".join(row) + " |", flush=True)
 
 
-def time_table(case, steps_list, record_every, label):
-    print(f"\nTimes, {label} (medians after compilation, float32, 2 parameters):\n")
+def time_table(case, steps_list, record_every, label, rounds=5):
     print(
-        "| steps | forward [s] | reverse (nested) [s] | reverse / forward | "
-        "forward-mode (2 jvp) [s] | jvp / forward |"
+        f"\nTimes, {label} (float32; each a median over {rounds} rounds, over the forward run's "
+        "time in the same round):\n"
     )
-    print("|---|---|---|---|---|---|")
+    print(
+        "| steps | forward [s] | reverse nested | reverse steps | reverse 3 levels | "
+        "forward mode, 1 parameter | forward mode, 2 parameters |"
+    )
+    print("|---|---|---|---|---|---|---|")
     for n in steps_list:
         ob = objective(case, n, "nested", record_every)
-        v = ob.vector()
-        tf = timed(ob._value, v)
-        tr = timed(ob._vg, v)
-        tj = timed(ob._fwd, v)
-        print(
-            f"| {n} | {tf:.3g} | {tr:.3g} | {tr / tf:.1f} | {tj:.3g} | {tj / tf:.1f} |", flush=True
-        )
-    return tf, tr, tj
+        one = objective(case, n, "nested", record_every, names=("mu",))
+        fns = {"forward": (ob._value, ob.vector())}
+        fns["nested"] = (ob._vg, ob.vector())
+        for p in ("steps", 3):
+            o = objective(case, n, p, record_every)
+            fns[p] = (o._vg, o.vector())
+        fns["jvp1"] = (one._fwd, one.vector())
+        fns["jvp2"] = (ob._fwd, ob.vector())
+        r = interleaved(fns, rounds)
+        cells = " | ".join(f"{r[k]:.2f}×" for k in ("nested", "steps", 3, "jvp1", "jvp2"))
+        print(f"| {n} | {r['seconds']:.3g} | {cells} |", flush=True)
+    return r
 
 
 def main(argv=None):
@@ -150,10 +169,11 @@ def main(argv=None):
         ob = objective(big, n10, p, rec)
         grad = jax.value_and_grad(lambda x, ob=ob: ob.fn(x)[0])
         print(f"| {p} | {memory_mb(grad, ob.vector()):.0f} |", flush=True)
-    tf, tr, tj = time_table(big, [500], 100, "CLI default case, 500 steps")
+    r = time_table(big, [500], 100, "CLI default case, 500 steps")
+    hours = r["seconds"] / 500 * n10 / 3600
     print(
-        f"\nextrapolated to 10 periods ({n10} steps): forward {tf / 500 * n10 / 3600:.1f} h, "
-        f"reverse {tr / 500 * n10 / 3600:.1f} h, forward mode {tj / 500 * n10 / 3600:.1f} h"
+        f"\nextrapolated to 10 periods ({n10} steps): forward {hours:.1f} h, reverse (nested) "
+        f"{r['nested'] * hours:.1f} h, forward mode (1 parameter) {r['jvp1'] * hours:.1f} h"
     )
 
 

@@ -285,7 +285,7 @@ def calibrate(
     fit_from: float = 0.0,
     records_per_period: int = 100,
     temperature: float | None = None,
-    remat="nested",
+    remat="auto",
     dt_factor: float = 0.9,
     mode: str = "auto",
     tol: float = 0.0,
@@ -299,7 +299,7 @@ def calibrate(
     reference times ≥ ``fit_from`` [s] enter the loss (to skip a start-up transient).
     ``temperature`` [m] of the soft per-period maxima (default 2 % of the largest reference
     maximum). ``mode``: "reverse" (checkpointed by ``remat``), "forward" (one jvp per
-    parameter) or "auto" (forward for up to 3 parameters, where it is cheaper).
+    parameter) or "auto" (forward for up to 2 parameters, where it is cheaper).
     ``tol``: stop when an iteration changes every log-parameter by less than this.
     ``log(entry)`` is called after every iteration. Adam (optax) steps θ = log(p/p0) with a
     cosine-decayed ``learning_rate`` and momentum ``b1`` = 0.5 (optax's 0.9 overshoots a
@@ -317,8 +317,9 @@ def calibrate(
             raise ConfigError(f"cannot fit {n!r}: choose from {', '.join(FITTABLE)}")
     if mode not in ("auto", "reverse", "forward"):
         raise ConfigError(f"mode={mode!r} must be 'auto', 'reverse' or 'forward'")
-    if mode == "auto":  # measured: a jvp costs ~2 forward runs, a checkpointed vjp ~8-10
-        mode = "forward" if len(names) <= 3 else "reverse"
+    if mode == "auto":  # measured (bench_grad.py, 80 / 1350 particles): 1 jvp costs 2.5 /
+        # 2.6 forward runs, 2 jvps 4.0 / 6.1, the checkpointed vjp 5-6.4 for any number
+        mode = "forward" if len(names) <= 2 else "reverse"
     if not (isinstance(iterations, int) and iterations >= 1):
         raise ConfigError(f"iterations={iterations!r} must be an int ≥ 1")
     if not learning_rate > 0:

@@ -49,12 +49,13 @@ def register(subparsers) -> None:
         "--mode",
         choices=["auto", "reverse", "forward"],
         default="auto",
-        help="gradient mode (auto: forward for up to 3 parameters)",
+        help="gradient mode (auto: forward for up to 2 parameters)",
     )
     c.add_argument(
         "--remat",
-        default="nested",
-        help="checkpoint policy of reverse mode: none, steps, nested (default) or levels (int)",
+        default="auto",
+        help="checkpoint policy of reverse mode: none, steps, nested, levels (int) or auto "
+        "(default: steps when every step's carry fits in 1 GiB, else nested)",
     )
     c.set_defaults(dt_factor=0.9)  # --dt-factor comes with the case options
     c.set_defaults(func=cmd_calibrate)

@@ -11,7 +11,8 @@ of n iterations into L nested scans of ≈ n^(1/L) iterations whose bodies are r
 (``jax.checkpoint``), so the stored carries grow as L n^(1/L) instead of n; every step is
 itself checkpointed (its backward pass recomputes it from its carry, which measured cheaper
 than storing a block's intermediates), for L extra forward passes in all (``remat=`` of
-:func:`sphjax.simulate`; the default, ``"nested"``, is L = 2).
+:func:`sphjax.simulate`: ``"nested"`` is L = 2; the default, ``"auto"``, keeps every step's
+carry instead, one forward pass fewer, when they fit in 1 GiB).
 
 Two rules a gradient run must follow, enforced by :class:`Objective`:
 
@@ -52,21 +53,31 @@ __all__ = [
     "forward_grad",
 ]
 
-REMAT_POLICIES = ("none", "steps", "nested")
+REMAT_POLICIES = ("none", "steps", "nested", "auto")
+
+# remat="auto" keeps every step's carry ("steps") when they fit in this many bytes, else
+# nests ("nested"): "steps" saves one forward pass of the L + 1 ("nested": 6.4× the forward
+# time against 5.1×, benchmarks/bench_grad.py), for memory linear in the steps.
+AUTO_STEPS_BYTES = 1 << 30
 
 
-def remat_levels(remat) -> int:
+def remat_levels(remat, n_steps: int | None = None, carry_bytes: int | None = None) -> int:
     """The nesting depth of a ``remat`` policy: "none" → 0, "steps" → 1, "nested" → 2, an
-    int L ≥ 2 → L."""
+    int L ≥ 2 → L; "auto" → 1 when ``n_steps`` carries of ``carry_bytes`` fit in
+    ``AUTO_STEPS_BYTES`` (1 GiB), else 2."""
     if isinstance(remat, str):
         if remat not in REMAT_POLICIES:
             raise ConfigError(
                 f"remat={remat!r} is not one of {', '.join(map(repr, REMAT_POLICIES))} "
                 "or an int ≥ 2 (nesting levels)"
             )
+        if remat == "auto":
+            if n_steps is None or carry_bytes is None:
+                return 2
+            return 1 if n_steps * carry_bytes <= AUTO_STEPS_BYTES else 2
         return REMAT_POLICIES.index(remat)
     if isinstance(remat, bool) or not isinstance(remat, int) or remat < 2:
-        raise ConfigError(f"remat={remat!r}: give 'none', 'steps', 'nested' or an int ≥ 2")
+        raise ConfigError(f"remat={remat!r}: give 'none', 'steps', 'nested', 'auto' or an int ≥ 2")
     return int(remat)
 
 
@@ -74,14 +85,17 @@ def _blocks(length: int, levels: int, unit: int = 1) -> int:
     """Number of outer blocks of a scan of ``length`` iterations of ``unit`` steps each:
     ≈ (length · unit)^(1/levels), so that each level stores about as many carries as the
     innermost block holds steps; a divisor of ``length`` within a factor 2 of it when there
-    is one (no tail scan, so one copy of the body to compile), else it; within [2, length]."""
+    is one (no tail scan, so one copy of the body to compile), else as many blocks of
+    length / target iterations as fit (the tail shorter than a block); within [2, length]."""
     target = min(float(length), max(2.0, (length * unit) ** (1.0 / levels)))
     divisors = [
         d for d in range(2, length + 1) if length % d == 0 and target / 2 <= d <= 2 * target
     ]
     if divisors:
         return min(divisors, key=lambda d: abs(math.log(d / target)))
-    return max(2, min(length, round(target)))
+    # blocks of m = length / target iterations, as many as fit: the tail (stored at the level
+    # below, with no nesting of its own) is shorter than one block
+    return max(2, length // max(1, round(length / target)))
 
 
 def nested_scan(f, carry, length: int, levels: int, unit: int = 1):
@@ -191,7 +205,7 @@ class Objective:
     dt_factor: float = 0.9
     observe: Callable | None = None
     record_every: int = 1
-    remat: str | int = "nested"
+    remat: str | int = "auto"
     allow_unstable: bool = False
 
     def __post_init__(self):

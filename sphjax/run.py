@@ -72,7 +72,7 @@ def simulate(
     observe: Observe | None = None,
     record_every: int = 1,
     batched: bool = False,
-    remat: str | int = "nested",
+    remat: str | int = "auto",
 ):
     """Advance ``n_steps`` steps of size ``dt``; record ``observe`` every ``record_every``.
 
@@ -87,7 +87,9 @@ def simulate(
     - ``"none"``: every step's intermediates are kept (memory ∝ n_steps × a step's residuals);
     - ``"steps"``: only the carry of each step is kept, a step is recomputed in the backward
       pass (memory ∝ n_steps × the carry; one extra forward pass);
-    - ``"nested"`` (default, = 2) or an int L ≥ 2: the run is split into L nested,
+    - ``"auto"`` (default): ``"steps"`` when the carries of all steps fit in
+      ``sphjax.grad.AUTO_STEPS_BYTES`` (1 GiB), else ``"nested"``;
+    - ``"nested"`` (= 2) or an int L ≥ 2: the run is split into L nested,
       rematerialised scans of ≈ n_steps^(1/L) steps (:func:`sphjax.grad.nested_scan`),
       the innermost block keeping the carry of each of its steps as ``"steps"`` does: memory
       ∝ L n_steps^(1/L) carries, for L extra forward passes. Records are grouped into the
@@ -98,7 +100,8 @@ def simulate(
         raise ValueError(f"n_steps={n_steps} is not a multiple of record_every={record_every}")
     from .grad import nested_scan, remat_levels
 
-    levels = remat_levels(remat)
+    carry_bytes = sum(leaf.size * leaf.dtype.itemsize for leaf in jax.tree.leaves((state, nb)))
+    levels = remat_levels(remat, n_steps, carry_bytes)
 
     def observe_one(p, s):
         out = {"t": s.t}

@@ -276,6 +276,11 @@ def test_nested_scan_equals_scan_and_its_gradient():
 
 def test_remat_policy_is_validated():
     assert [remat_levels(r) for r in ("none", "steps", "nested", 3)] == [0, 1, 2, 3]
+    # "auto": every step's carry while they fit in AUTO_STEPS_BYTES, else nested
+    from sphjax.grad import AUTO_STEPS_BYTES
+
+    assert remat_levels("auto", 1000, AUTO_STEPS_BYTES // 1000) == 1
+    assert remat_levels("auto", 1000, AUTO_STEPS_BYTES // 1000 + 1) == 2
     for bad in ("sqrt", 1, True, 0.5):
         with pytest.raises(ConfigError, match="remat"):
             remat_levels(bad)
@@ -340,3 +345,32 @@ def test_checkpoint_policies_give_the_same_gradient():
     for key, (val, g) in out.items():
         assert val == pytest.approx(ref_val, rel=1e-12), key
         assert g["mu"] == pytest.approx(ref_g["mu"], rel=1e-9), key
+
+
+def test_nested_memory_stays_sublinear_with_a_prime_record_count():
+    """1009 records (a prime: no block count divides it) of 168 steps, as the CLI case's
+    records: the nested policy's compiled reverse pass (XLA's memory analysis, nothing run)
+    stores ≈ 500 record carries and a block's 336 step carries, a small fraction of "steps"
+    (all 169 512). A tail of records left outside the blocks used to be stored step by step
+    (185 × 168 carries here; 15 GB in the CLI case)."""
+    scene, params = scenes.sloshing_tank(
+        length=0.1, depth=0.02, height=0.05, rows=4, amplitude=0.003
+    )
+
+    def memory(remat):
+        ob = Objective(
+            scene,
+            params,
+            moment_loss,
+            names=("mu",),
+            n_steps=1009 * 168,
+            observe=moment,
+            record_every=168,
+            remat=remat,
+        )
+        grad = jax.jit(jax.value_and_grad(lambda v: ob.fn(v)[0]))
+        ma = grad.lower(ob.vector()).compile().memory_analysis()
+        return ma.temp_size_in_bytes + ma.argument_size_in_bytes + ma.output_size_in_bytes
+
+    nested, steps = memory("nested"), memory("steps")
+    assert nested < 0.05 * steps, (nested, steps)
