@@ -55,9 +55,8 @@ def stack_params(params_list) -> Params:
 
 
 # A record of up to this many balanced blocks (n_steps^(1/L) steps) is kept whole in the
-# innermost block of reverse mode (its steps' carries stored: the CLI case's 10 periods at
-# 1350 particles, 100 records of 1680 steps, ≈ 0.9 GB) rather than nested within itself
-# (one forward pass more: measured 6.8× against 5.9× the forward time).
+# innermost block of reverse mode (its steps' carries stored) rather than nested within
+# itself, which costs one forward pass more of the ≈ 6 a nested gradient takes.
 RECORD_GROUPING = 8
 
 

@@ -89,7 +89,7 @@ def _fd_errors(ob, grads, rel_step=1e-3):
 # ---- finite differences (float64, 1000 steps) ----------------------------------------------
 
 
-@pytest.mark.parametrize("which", [pytest.param("mu,omega", marks=pytest.mark.slow), "alpha"])
+@pytest.mark.parametrize("which", ["mu,omega", "alpha"])
 def test_forward_gradient_matches_central_differences(which):
     """Forward-mode (jvp) gradients against the 4-point central difference (step 1e-3 of the
     value; truncation O(h⁴) ~ 1e-12, rounding ~ ε64 |f| / (h |f'|) ~ 1e-12), Wendland C2,
@@ -125,10 +125,9 @@ def test_gaussian_gradient_bias_against_central_differences():
     assert all(abs(e1[n] - e2[n]) <= 1e-4 for n in g), (e1, e2)
 
 
-@pytest.mark.slow
 def test_reverse_gradient_matches_central_differences_1000_steps():
-    """Reverse mode (checkpointed, the default nested policy) against FD over 1000 steps in
-    float64 with Wendland C2: ≤ 1e-6 for μ and ω."""
+    """Reverse mode (checkpointed by the default policy, which keeps every step's carry at
+    this size) against FD over 1000 steps in float64 with Wendland C2: ≤ 1e-6 for μ and ω."""
     with jax.enable_x64(True):
         ob = _moment_objective(Kernel.WENDLAND_C2)
         _, g = ob.value_and_grad()
@@ -174,7 +173,6 @@ def _objective(scene, params, remat, names=("mu", "omega", "amplitude", "c_s")):
     )
 
 
-@pytest.mark.slow  # three float64 compilations (~100 s); nested_scan's own test is fast
 def test_reverse_equals_forward_and_checkpointing_changes_nothing(short_objective):
     """vjp (nested checkpoints), vjp (no checkpoints) and jvp give the same gradient of a
     probe loss w.r.t. μ, ω, A and c_s, to float64 rounding (1e-9 relative: the three
@@ -191,7 +189,6 @@ def test_reverse_equals_forward_and_checkpointing_changes_nothing(short_objectiv
         assert g_fwd[n] == pytest.approx(g_nested[n], rel=1e-9), n
 
 
-@pytest.mark.slow  # two vmapped reverse-mode compilations (~100 s)
 def test_vmap_of_grad_equals_grad_of_vmap(short_objective):
     """jax.vmap(jax.grad(f)) over three ω equals jax.grad of the summed vmapped loss (each
     member's loss depends only on its own ω), to float64 rounding."""
@@ -316,10 +313,10 @@ def test_objective_refuses_bad_names():
 
 def test_checkpoint_policies_give_the_same_gradient():
     """Every checkpoint policy of reverse mode computes the gradient of no checkpoints
-    (float64, 100 steps of the small tank, 1e-9 relative), records grouped into the nested
-    blocks (a record every 5 steps) or a record nested within itself (one record of 100
-    steps, longer than RECORD_GROUPING blocks of √100 steps). The loss reads the last record,
-    the same in both."""
+    (float64, 100 steps of the small tank, 1e-9 relative): "steps", and "nested" with a
+    record nested within itself (one record of 100 steps, longer than RECORD_GROUPING blocks
+    of √100 steps; records grouped into the blocks: test_reverse_equals_forward...). The loss
+    reads the last record, the same in both."""
     from sphjax.run import RECORD_GROUPING
 
     assert 100 > RECORD_GROUPING * 100**0.5  # the one-record case takes the other branch
@@ -328,7 +325,7 @@ def test_checkpoint_policies_give_the_same_gradient():
             length=0.1, depth=0.02, height=0.05, rows=4, amplitude=0.003, dtype=jnp.float64
         )
         out = {}
-        for remat, every in (("none", 5), ("steps", 5), ("nested", 5), ("nested", 100)):
+        for remat, every in (("none", 5), ("steps", 5), ("nested", 100)):
             ob = Objective(
                 scene,
                 params,
