@@ -156,8 +156,8 @@ def simulate(
     # Records up to RECORD_GROUPING × the balanced block length n^(1/L) are grouped into the
     # blocks (the innermost block, one record at least, stores the carry of each of its
     # steps); longer ones are nested within themselves, for one more forward pass.
-    balanced = n_steps ** (1.0 / levels) if levels >= 2 else n_steps
-    inner = 1 if record_every <= RECORD_GROUPING * balanced else levels
+    long_records = levels >= 2 and record_every > RECORD_GROUPING * n_steps ** (1.0 / levels)
+    inner = levels if long_records else 1
 
     def one_record(carry, _):
         carry, _ = nested_scan(one_step, carry, record_every, inner)
