@@ -74,7 +74,13 @@ def _parser():
     ap.add_argument("--periods", type=float, default=6.0, help="excitation periods")
     ap.add_argument("--snapshots-per-period", type=int, default=16)
     ap.add_argument("--skip-periods", type=float, default=2.0, help="start-up left out of BL")
-    ap.add_argument("--kernel", choices=["gaussian", "wendland-c2"], default="wendland-c2")
+    ap.add_argument(
+        "--kernel",
+        choices=["gaussian", "wendland-c2"],
+        default="gaussian",
+        help="the paper's Gaussian (default); Wendland C2 needs α ≥ 0.05, a still oil tank at "
+        "2 mm is not still with it (README, model notes)",
+    )
     ap.add_argument("--oil-delta-sph", type=float, default=None, metavar="DELTA")
     ap.add_argument("--oil-shifting", type=float, default=None, metavar="A")
     ap.add_argument("--oil-rezone", type=float, default=None, metavar="SECONDS")

@@ -291,6 +291,7 @@ def calibrate(
     tol: float = 0.0,
     log: Callable[[dict], None] | None = None,
     allow_unstable: bool = False,
+    rezone_interval: float | None = None,
 ) -> FitResult:
     """Fit ``names`` (from α, μ, ω, A, c_s) of ``params`` to ``reference`` by Adam.
 
@@ -301,7 +302,9 @@ def calibrate(
     maximum). ``mode``: "reverse" (checkpointed by ``remat``), "forward" (one jvp per
     parameter) or "auto" (forward for up to 2 parameters, where it is cheaper).
     ``tol``: stop when an iteration changes every log-parameter by less than this.
-    ``log(entry)`` is called after every iteration. Adam (optax) steps θ = log(p/p0) with a
+    ``log(entry)`` is called after every iteration. ``rezone_interval`` [s]: rezone onto the
+    lattice this often (:mod:`sphjax.rezone`).
+    Adam (optax) steps θ = log(p/p0) with a
     cosine-decayed ``learning_rate`` and momentum ``b1`` = 0.5 (optax's 0.9 overshoots a
     near-quadratic minimum by tens of percent and needs ≫ 30 iterations to settle).
     """
@@ -309,6 +312,7 @@ def calibrate(
 
     from .grad import Objective
     from .probes import depth_at
+    from .rezone import with_rezoning
 
     t0 = time.perf_counter()
     names = tuple(names)
@@ -357,6 +361,7 @@ def calibrate(
     record_every = max(1, round(period / records_per_period / float(np.asarray(dt0))))
     n_steps = int(math.ceil(n0 / record_every)) * record_every
     dt = t_end / n_steps
+    scene = with_rezoning(scene, rezone_interval, dt)
     probe_x = jnp.asarray(reference.probe_x, params.dtype)
     depth = _still_depth(scene)
 

@@ -9,21 +9,72 @@ from __future__ import annotations
 import numpy as np
 
 from .config import ConfigError, Params, Scene, Viscosity
+from .kernels import Kernel
 from .run import batch_size
 
-__all__ = ["ALPHA_MIN", "check_run", "min_stable_nu", "max_stable_dx_for"]
+__all__ = [
+    "ALPHA_MIN",
+    "KERNEL_ALPHA_MIN",
+    "alpha_min",
+    "STABILITY_MARGIN",
+    "UnstableResolution",
+    "check_run",
+    "min_stable_nu",
+    "max_stable_dx_for",
+    "below_eq7",
+]
 
-ALPHA_MIN = 0.01  # smallest stable Monaghan factor (paper §IV-A)
+ALPHA_MIN = 0.01  # smallest stable Monaghan factor (paper §IV-A, its Gaussian kernel)
+# The factor per kernel. Wendland C2 is not still at the paper's α: a still tank at α = 0.02
+# starts moving for h = 1.33-2 dx, at 0.05 it stays still (scenes.hydrostatic), and a still
+# oil tank at dx = 2 mm (ν = α h c_s / 8 with α = 0.0098) grows a velocity noise from 6e-4
+# to 0.6 m/s in 0.8 s where the Gaussian's stays below 1e-3 m/s (README, model notes).
+KERNEL_ALPHA_MIN = {Kernel.GAUSSIAN: ALPHA_MIN, Kernel.WENDLAND_C2: 0.05}
+# Eq. 7 (ν ∼ α h c_s / 8 with α ≥ 0.01) is an order-of-magnitude bound, and the paper ran its
+# oil case 2 % beyond it (dx = 2 mm where it gives 1.96 mm), stabilised by rezoning. A run
+# is refused only when its viscosity is below the bound by more than this factor: a dx more
+# than twice what eq. 7 asks. Within the factor the run is allowed and, where it lies below
+# the bound itself, the tank commands rezone it by default (the paper's method).
+STABILITY_MARGIN = 2.0
+
+
+class UnstableResolution(ConfigError):
+    """A resolution that eq. 7 says cannot be stable: ``reason`` (the message without its
+    advice) and ``dx_max`` [m], the coarsest spacing that would be accepted."""
+
+    def __init__(self, reason: str, dx_max: float):
+        super().__init__(
+            f"{reason}. Use dx ≤ {dx_max:.3g} m, or artificial viscosity, or pass allow_unstable"
+        )
+        self.reason = reason
+        self.dx_max = dx_max
+
+
+def alpha_min(scene: Scene) -> float:
+    """The smallest stable Monaghan factor for the scene's kernel (:data:`KERNEL_ALPHA_MIN`)."""
+    return KERNEL_ALPHA_MIN[scene.kernel]
 
 
 def min_stable_nu(scene: Scene, params: Params):
     """ν below which the run cannot be stable: α_min h c_s / 8 (paper eq. 7)."""
-    return ALPHA_MIN * scene.h * np.asarray(params.c_s) / 8.0
+    return alpha_min(scene) * scene.h * np.asarray(params.c_s) / 8.0
 
 
-def max_stable_dx_for(scene: Scene, params: Params, nu):
-    """The coarsest dx at which kinematic viscosity ν is stable (eq. 7 solved for dx)."""
-    return 8.0 * nu / (ALPHA_MIN * scene.h_factor * np.asarray(params.c_s))
+def max_stable_dx_for(scene: Scene, params: Params, nu, margin: float = 1.0):
+    """The coarsest dx at which kinematic viscosity ν is stable (eq. 7 solved for dx), or
+    accepted with ``margin`` (ν ≥ ν_min / margin)."""
+    return margin * 8.0 * nu / (alpha_min(scene) * scene.h_factor * np.asarray(params.c_s))
+
+
+def below_eq7(scene: Scene, params: Params) -> bool:
+    """True when the scene's viscosity (physical ν, or α h c_s / 8) is below eq. 7's bound
+    for some member: a run the paper would stabilise by rezoning."""
+    if scene.viscosity in (Viscosity.CLEARY, Viscosity.MORRIS):
+        nu = np.asarray(params.mu) / np.asarray(params.rho0)
+        return bool(np.any(nu < min_stable_nu(scene, params)))
+    if scene.viscosity is Viscosity.ARTIFICIAL:
+        return bool(np.any(np.asarray(params.alpha) < alpha_min(scene)))
+    return False
 
 
 def check_run(scene: Scene, params: Params, *, allow_unstable: bool = False) -> None:
@@ -38,13 +89,14 @@ def check_run(scene: Scene, params: Params, *, allow_unstable: bool = False) -> 
             )
         nu = p["mu"] / p["rho0"]
         nu_min = min_stable_nu(scene, params)
-        if np.any(nu < nu_min) and not allow_unstable:
-            dx_need = float(np.min(max_stable_dx_for(scene, params, nu)))
-            raise ConfigError(
+        if np.any(nu < nu_min / STABILITY_MARGIN) and not allow_unstable:
+            dx_max = float(np.min(max_stable_dx_for(scene, params, nu, STABILITY_MARGIN)))
+            raise UnstableResolution(
                 f"dx={scene.dx:.4g} m cannot be stable for ν = μ/ρ0 = {np.min(nu):.3g} m²/s"
-                f"{who}: the smallest stable viscosity at this resolution is α h c_s / 8 = "
-                f"{np.max(nu_min):.3g} m²/s with α = {ALPHA_MIN} (paper eqs. 7-8). Use dx ≤ "
-                f"{dx_need:.3g} m, or artificial viscosity, or pass allow_unstable"
+                f"{who}: eq. 7 (paper §IV-A) asks ν ≥ α h c_s / 8 = {np.max(nu_min):.3g} m²/s "
+                f"with α = {alpha_min(scene)} ({scene.kernel.value}), and runs more than "
+                f"{STABILITY_MARGIN:g}× below it are refused",
+                dx_max,
             )
     if scene.viscosity is Viscosity.ARTIFICIAL and np.any(p["alpha"] <= 0):
         raise ConfigError(f"alpha={p['alpha']}{who}: artificial viscosity needs α > 0")

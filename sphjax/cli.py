@@ -41,7 +41,7 @@ def _parser():
     r.add_argument(
         "--checkpoint",
         default=None,
-        help="checkpoint file, written after every snapshot (default: OUTPUT with "
+        help="checkpoint file, written after every chunk (default: OUTPUT with "
         "-checkpoint.h5; removed once the result is written)",
     )
     r.add_argument(
@@ -128,6 +128,11 @@ def cmd_run(a) -> int:
         "steps": case.steps,
         "dt": float(case.dt),
         "wall_time_s": case.wall_time,
+        "compile_time_s": case.result.compile_time,
+        # work repeated by overflow re-runs and blow-up location, and the chunk bound
+        "rerun_steps": case.result.rerun_steps,
+        "rerun_share": case.result.rerun_share,
+        "longest_chunk_steps": case.result.longest_chunk,
         "t_end": float(t[-1]),
         "resumed": bool(a.resume),
         "output": a.output,
@@ -153,7 +158,11 @@ def cmd_run(a) -> int:
         print(json.dumps(summary, indent=2))
     else:
         print(f"{case.steps} steps in {case.wall_time:.1f} s → {a.output}")
-        for k, v in summary["probes"].items():
+        for j, (k, v) in enumerate(summary["probes"].items()):
+            if not v["per_period_max"]:  # shorter than one period: no per-period statistic
+                top = np.max(eta[:, j]) * 1e3
+                print(f"  probe {k} m: max elevation {top:.2f} mm (shorter than one period)")
+                continue
             print(
                 f"  probe {k} m: per-period max elevation {v['mean'] * 1e3:.2f} ± "
                 f"{v['std'] * 1e3:.2f} mm"

@@ -119,6 +119,7 @@ def cmd_calibrate(a) -> int:
         mode=a.mode,
         log=log,
         allow_unstable=a.allow_unstable,
+        rezone_interval=a.rezone_interval,
     )
     write_fit(a.output, fit, scene, params)
     figure = None

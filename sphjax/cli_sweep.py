@@ -224,6 +224,7 @@ def cmd_sweep(a) -> int:
         member_block=a.member_block,
         progress=bar,
         allow_unstable=a.allow_unstable,
+        rezone_interval=case.rezone_interval,
     )
     depth = a.depth
     meta = {
@@ -235,6 +236,7 @@ def cmd_sweep(a) -> int:
         "dx": scene.dx,
         "particles": scene.n_particles,
         "viscosity": scene.viscosity.value,
+        "rezone_interval": case.rezone_interval,
         "devices": [str(d) for d in devices],
         "output": a.output,
     }

@@ -26,13 +26,24 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from .config import Params, Scene
+from .config import ConfigError, Params, Scene
 from .kernels import kernel_w
 from .motion import body_force
 from .walls import image_map, images
 
-__all__ = ["rezone", "rezoned", "lattice_shape"]
+__all__ = ["rezone", "rezoned", "lattice_shape", "with_rezoning"]
+
+
+def with_rezoning(scene: Scene, interval: float | None, dt) -> Scene:
+    """The scene rezoned every ``interval`` [s] (None: as it is), in steps of the smallest
+    member Δt ``dt`` [s] (a batch rezones all its members at the same step)."""
+    if interval is None:
+        return scene
+    if not interval > 0:
+        raise ConfigError(f"rezone_interval={interval} must be > 0 [s]")
+    return scene.replace(rezone_every=max(1, round(interval / float(np.min(dt)))))
 
 
 def lattice_shape(scene: Scene) -> tuple[int, int]:

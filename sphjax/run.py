@@ -30,10 +30,43 @@ from .integrate import drift, kick, prime_checked, stable_dt, step
 from .neighbours import Neighbours, allocate, enlarged, needs_rebuild, rebuild
 from .state import State, initial_state
 
-__all__ = ["simulate", "run", "RunResult", "SimulationError", "stack_params", "batch_size"]
+__all__ = [
+    "simulate",
+    "run",
+    "RunResult",
+    "SimulationError",
+    "stack_params",
+    "batch_size",
+    "chunk_bound",
+]
 
 Observe = Callable[[Scene, Params, State], Any]
 MAX_ENLARGEMENTS = 8  # list enlargements (×1.5 each) within one chunk before giving up
+# The most particle-steps (particles × members × steps) one chunk of :func:`run` advances:
+# about 20-60 s of one core at 0.5-1.5M particle-steps per CPU-second. A chunk is the unit
+# that an overflow or a blow-up re-runs and after which a checkpoint is written, so this
+# bounds the work a long run can repeat. It is a step count, not a wall time, so that the
+# chunks (and the compiled programs, the resumed runs and the re-runs that locate a
+# blow-up) are the same on every machine and in every run.
+CHUNK_PARTICLE_STEPS = 30_000_000
+
+
+def chunk_bound(n_particles: int, record_every: int, members: int | None = None) -> int:
+    """The longest chunk [steps] within :data:`CHUNK_PARTICLE_STEPS`, a whole number of
+    records (one record at least)."""
+    k = CHUNK_PARTICLE_STEPS // (n_particles * (members or 1))
+    return max(record_every, (k // record_every) * record_every)
+
+
+_COMPILE_SECONDS = [0.0]  # tracing, lowering and XLA compilation in this process so far
+
+
+def _on_duration(event: str, duration: float, **_) -> None:
+    if event.startswith("/jax/core/compile/"):
+        _COMPILE_SECONDS[0] += duration
+
+
+jax.monitoring.register_event_duration_secs_listener(_on_duration)
 
 
 class SimulationError(RuntimeError):
@@ -254,8 +287,12 @@ class RunResult:
     state: final :class:`State`; neighbours: final lists; records: observables stacked over
     records (``records["t"]`` the record times [s]); dt: step [s]; n_steps: steps taken;
     wall_time: seconds (compile included); n_rebuilds: neighbour rebuilds; n_retries: times the
-    lists were enlarged after an overflow (the chunk concerned is re-run); snapshots: what
-    ``snapshot`` returned after each chunk, stacked on axis 0 (empty without ``snapshot``).
+    lists were enlarged after an overflow (the chunk concerned is re-run); rerun_steps: steps
+    advanced again (overflowed chunks re-run, and the re-run that locates a blow-up);
+    longest_chunk: the most steps one chunk advanced; compile_time: seconds of wall_time spent
+    tracing and compiling (JAX's compile events during the run); snapshots: what
+    ``snapshot`` returned every ``snapshot_every`` steps, stacked on axis 0 (empty without
+    ``snapshot``).
     """
 
     state: State
@@ -267,6 +304,15 @@ class RunResult:
     n_rebuilds: int
     n_retries: int
     snapshots: dict = dataclasses.field(default_factory=dict)
+    rerun_steps: int = 0
+    longest_chunk: int = 0
+    compile_time: float = 0.0
+
+    @property
+    def rerun_share(self) -> float:
+        """Steps advanced again as a share of all steps advanced (0 when nothing re-ran)."""
+        total = self.n_steps + self.rerun_steps
+        return self.rerun_steps / total if total else 0.0
 
 
 def _concrete(x) -> np.ndarray:
@@ -338,6 +384,7 @@ def run(
     resume=None,
     allow_unstable: bool = False,
     snapshot: Callable[[State, Neighbours], dict] | None = None,
+    snapshot_every: int | None = None,
     mesh: jax.sharding.Mesh | None = None,
     member_block: int | None = None,
 ) -> RunResult:
@@ -352,9 +399,12 @@ def run(
     ``checkpoint``: a path written (atomically) every ``checkpoint_every`` chunks with all
     that a resume needs. ``resume``: such a path; the run continues from it and, given the same
     scene, parameters, duration and observables, ends bit for bit as the uninterrupted run.
-    ``snapshot(state, neighbours)``: called on the host after every chunk (every
-    ``chunk_steps`` steps); its dicts of arrays are stacked into ``RunResult.snapshots`` and
-    kept in checkpoints.
+    ``chunk_steps`` bounds the steps of one compiled chunk: overflow and blow-up checks and
+    checkpoints come between chunks, and an overflowed chunk is re-run (``RunResult.
+    rerun_steps``). ``snapshot(state, neighbours)``: called on the host every
+    ``snapshot_every`` steps (a multiple of ``record_every``; default: after every chunk),
+    chunks ending there too; its dicts of arrays are stacked into ``RunResult.snapshots``
+    and kept in checkpoints.
     A blow-up raises :class:`SimulationError` whose ``result`` holds the records before it.
     Scenes that cannot be stable (:func:`sphjax.checks.check_run`) are refused unless
     ``allow_unstable``.
@@ -366,7 +416,7 @@ def run(
     """
     from .checks import check_run
 
-    t0 = time.perf_counter()
+    t0, compiled0 = time.perf_counter(), _COMPILE_SECONDS[0]
     b = batch_size(params)
     check_run(scene, params, allow_unstable=allow_unstable)
     n_steps, dt_np = choose_dt(scene, params, t_end, n_steps, dt, dt_factor, allow_unstable_dt)
@@ -377,6 +427,11 @@ def run(
     record_every = min(n_steps, chunk_steps) if record_every is None else int(record_every)
     if record_every <= 0:
         raise ConfigError(f"record_every={record_every} must be > 0")
+    if snapshot_every is not None and (snapshot_every <= 0 or snapshot_every % record_every):
+        raise ConfigError(
+            f"snapshot_every={snapshot_every} must be a positive multiple of record_every="
+            f"{record_every}"
+        )
     dt_arr = jnp.asarray(dt_np, dtype=params.dtype)
     advance = _advance_fn(b, mesh, member_block)
 
@@ -392,7 +447,7 @@ def run(
 
     nb = neighbours if neighbours is not None else broadcast(allocate(scene, _first(state.x, b)))
 
-    enlargements = [0]
+    enlargements, reruns, longest = [0], [0], [0]
 
     def primed(state, nb):
         """Rates at the chunk start, with a list large enough for them (enlarged if not)."""
@@ -405,7 +460,7 @@ def run(
 
     records, snaps, done, rebuilds = [], [], 0, 0
     if resume is not None:
-        state, nb, done, rebuilds, prev, prev_snaps = _load_checkpoint(
+        state, nb, (done, rebuilds, reruns[0], longest[0]), prev, prev_snaps = _load_checkpoint(
             resume, scene, params, n_steps, record_every, b
         )
         if prev:
@@ -426,12 +481,17 @@ def run(
             n_rebuilds=rebuilds,
             n_retries=enlargements[0],
             snapshots=_concat(snaps, None),
+            rerun_steps=reruns[0],
+            longest_chunk=longest[0],
+            compile_time=_COMPILE_SECONDS[0] - compiled0,
         )
 
     per_chunk = max(record_every, (chunk_steps // record_every) * record_every)
     n_chunks = 0
     while done < n_steps:
         k = min(per_chunk, n_steps - done)
+        if snapshot_every is not None:  # a chunk ends at the next snapshot
+            k = min(k, snapshot_every - done % snapshot_every)
         if k % record_every:
             k -= k % record_every
         if k == 0:  # a tail shorter than one record interval
@@ -456,6 +516,7 @@ def run(
             if not bool(jnp.any(new_nb.overflowed)):
                 break
             tries += 1
+            reruns[0] += k
             if tries > MAX_ENLARGEMENTS:
                 raise SimulationError(
                     f"blow-up: neighbour overflow between steps {done} and {done + k} not "
@@ -469,6 +530,7 @@ def run(
             state, nb = primed(state, nb)
         problem = _diagnose(scene, new_state, f"between steps {done} and {done + k}", b)
         if problem:
+            reruns[0] += k
             problem = _locate(scene, params, state, nb, dt_arr, k, done, b) or problem
             raise SimulationError(
                 problem + f"; the result holds the run up to step {done}", result()
@@ -476,10 +538,12 @@ def run(
         state, nb = new_state, new_nb
         if rec_every == record_every:
             records.append(jax.device_get(rec))
-        if snapshot is not None:
-            snaps.append(jax.tree.map(lambda a: np.asarray(a)[None], snapshot(state, nb)))
         rebuilds += int(count)
         done += k
+        longest[0] = max(longest[0], k)
+        at_snapshot = snapshot_every is None or done % snapshot_every == 0 or done == n_steps
+        if snapshot is not None and at_snapshot:
+            snaps.append(jax.tree.map(lambda a: np.asarray(a)[None], snapshot(state, nb)))
         n_chunks += 1
         due = checkpoint is not None and (n_chunks % checkpoint_every == 0 or done == n_steps)
         if due and jax.process_index() == 0:  # one writer when several processes run
@@ -496,6 +560,8 @@ def run(
                 records,
                 snaps,
                 b,
+                rerun_steps=reruns[0],
+                longest_chunk=longest[0],
             )
         if progress is not None:
             progress(done, n_steps)
@@ -503,7 +569,20 @@ def run(
 
 
 def _save_checkpoint(
-    path, scene, params, state, nb, done, n_steps, record_every, rebuilds, records, snaps, b
+    path,
+    scene,
+    params,
+    state,
+    nb,
+    done,
+    n_steps,
+    record_every,
+    rebuilds,
+    records,
+    snaps,
+    b,
+    rerun_steps=0,
+    longest_chunk=0,
 ):
     from .io import write_checkpoint
 
@@ -524,6 +603,8 @@ def _save_checkpoint(
         "n_steps": n_steps,
         "record_every": record_every,
         "rebuilds": rebuilds,
+        "rerun_steps": rerun_steps,
+        "longest_chunk": longest_chunk,
         "band_capacity": list(nb.band_capacity),
         "cell_depth": nb.cell_depth,
         "batch": b,
@@ -565,7 +646,13 @@ def _load_checkpoint(path, scene, params, n_steps, record_every, b):
         band_capacity=tuple(meta["band_capacity"]),
     )
     snaps = a.get("snapshots") or None
-    return state, nb, meta["done"], meta["rebuilds"], a["records"] or None, snaps
+    done = (
+        meta["done"],
+        meta["rebuilds"],
+        meta.get("rerun_steps", 0),
+        meta.get("longest_chunk", 0),
+    )
+    return state, nb, done, a["records"] or None, snaps
 
 
 def _gathered(tree):

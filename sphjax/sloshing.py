@@ -7,6 +7,7 @@ is :func:`run_case`.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import functools
 import math
@@ -16,13 +17,40 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .checks import UnstableResolution, below_eq7, check_run
 from .config import ConfigError, Params, Scene, Start, Viscosity
 from .kernels import Kernel
-from .theory import LIQUIDS, liquid, max_stable_dx, max_stable_reynolds, reynolds
+from .theory import LIQUIDS, liquid
 
 __all__ = ["add_case_arguments", "case_from_args", "run_case", "CaseRun", "probe_summary"]
 
 DEFAULT_PROBES = (0.01, 0.05, 0.5)  # distance from the left wall [m] (paper §VI-B)
+PAPER_REZONE_INTERVAL = 0.1  # [s] the paper's rezoning of its oil runs (§IV-B, §VI-C)
+
+
+def _rezone_option(text: str):
+    """``--rezone-interval``: "auto", "off" or a positive number of seconds."""
+    if text in ("auto", "off"):
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not > 0 seconds, auto or off (the paper rezones oil every 0.1 s)"
+        )
+    return value
+
+
+def stable_rows(depth: float, length: float, dx_max: float) -> int:
+    """The fewest rows H/dx with dx ≤ ``dx_max`` that also divide the length whole (the
+    spacing a refusal suggests is one the command accepts)."""
+    rows = max(1, math.ceil(depth / dx_max - 1e-9))
+    while abs(length * rows / depth - round(length * rows / depth)) > 1e-6 * length * rows:
+        rows += 1
+    return rows
+
 
 # Named by their measured trade (benchmarks/convergence.py; errors and costs in README,
 # "Presets"). "balanced" is the default of every command.
@@ -109,11 +137,12 @@ def add_case_arguments(p, *, omega_ratio: bool = True, output: str = "sphjax-out
     )
     p.add_argument(
         "--rezone-interval",
-        type=float,
-        default=None,
-        metavar="SECONDS",
-        help="rezone the particles onto the lattice this often, keeping the volume (the "
-        "paper's 0.1 s for oil)",
+        type=_rezone_option,
+        default="auto",
+        metavar="SECONDS|auto|off",
+        help="rezone the particles onto the lattice this often, keeping the volume; auto "
+        f"(default): every {PAPER_REZONE_INTERVAL:g} s, the paper's method, when the viscosity "
+        "is below eq. 7's bound (oil at the paper's dx), else never",
     )
     p.add_argument(
         "--probes",
@@ -167,8 +196,9 @@ def parse_probes(text: str) -> tuple[float, ...]:
 
 def case_from_args(a, omega_ratio: float | None = None) -> tuple[Scene, Params]:
     """(scene, params) of the tank case the options describe; refuses, before any compute,
-    a resolution that cannot be stable for the liquid (paper eqs. 7-8) unless
-    ``--allow-unstable`` or ``--alpha``."""
+    a resolution that cannot be stable for the liquid (:func:`sphjax.checks.check_run`, with
+    the spacing to use as ``--rows``) unless ``--allow-unstable``. Resolves
+    ``--rezone-interval auto`` to the paper's 0.1 s below eq. 7's bound, else off."""
     from . import scenes
 
     if getattr(a, "output", None) is not None:
@@ -178,16 +208,22 @@ def case_from_args(a, omega_ratio: float | None = None) -> tuple[Scene, Params]:
             setattr(a, key, value)
     omega_ratio = a.omega_ratio if omega_ratio is None else omega_ratio
     liq = liquid(a.liquid)
+    if a.dx is None and not a.rows >= 1:
+        raise ConfigError(f"--rows {a.rows} must be ≥ 1 (particle rows in the depth)")
     dx = a.dx if a.dx is not None else a.depth / a.rows
-    if dx <= 0 or a.depth <= 0:
-        raise ConfigError("--dx and --depth must be > 0")
+    if not (math.isfinite(dx) and dx > 0 and math.isfinite(a.depth) and a.depth > 0):
+        raise ConfigError(f"--dx {dx} and --depth {a.depth} must be finite and > 0 [m]")
     rows = a.depth / dx
     if abs(rows - round(rows)) > 1e-6 * rows:
         raise ConfigError(f"--dx {dx} does not divide the depth {a.depth} m into whole rows")
     if a.depth >= a.tank_height:
         raise ConfigError(f"--depth {a.depth} m fills the tank (height {a.tank_height} m)")
-    if omega_ratio <= 0 or a.amplitude < 0 or a.periods <= 0:
-        raise ConfigError("--omega-ratio and --periods must be > 0 and --amplitude ≥ 0")
+    finite = all(math.isfinite(v) for v in (omega_ratio, a.amplitude, a.periods))
+    if not finite or omega_ratio <= 0 or a.amplitude < 0 or a.periods <= 0:
+        raise ConfigError(
+            f"--omega-ratio {omega_ratio}, --periods {a.periods} must be finite and > 0 and "
+            f"--amplitude {a.amplitude} finite and ≥ 0 (e.g. --periods 3)"
+        )
     if not a.ramp_periods > 0:
         raise ConfigError(f"--ramp-periods {a.ramp_periods} must be > 0")
     if not a.sound_speed_factor > 0:
@@ -221,23 +257,27 @@ def case_from_args(a, omega_ratio: float | None = None) -> tuple[Scene, Params]:
             raise ConfigError(f"--shifting {a.shifting} must be > 0 (typically 2)")
         scene = scene.replace(shifting=True)
         params = params.replace(shift=a.shifting)
-    if getattr(a, "rezone_interval", None) is not None and not a.rezone_interval > 0:
-        raise ConfigError(f"--rezone-interval {a.rezone_interval} must be > 0 [s]")
     if a.alpha is not None:
         if a.alpha < 0:
             raise ConfigError(f"--alpha {a.alpha} must be ≥ 0")
         scene = scene.replace(viscosity=Viscosity.ARTIFICIAL)
         params = params.replace(alpha=a.alpha)
-    else:
-        re = reynolds(a.depth, liq.nu)
-        re_max = max_stable_reynolds(a.depth, dx)
-        if re > re_max and not a.allow_unstable:
-            raise ConfigError(
-                f"{a.liquid} at H = {a.depth} m has Re = {re:.0f}, above the Re ≈ {re_max:.0f} "
-                f"that dx = {dx:.4g} m can keep stable (paper eqs. 7-8). Use --dx "
-                f"{max_stable_dx(a.depth, re):.3g} or finer, or --alpha for artificial "
-                "viscosity, or --allow-unstable"
-            )
+    try:  # the library's refusal (eq. 7 with the run's own c_s), in the options' words
+        check_run(scene, params, allow_unstable=a.allow_unstable)
+    except UnstableResolution as e:
+        rows = stable_rows(a.depth, a.length, e.dx_max)
+        other = ""
+        if scene.kernel is not Kernel.GAUSSIAN:
+            other = ", or --kernel gaussian (the paper's, stable down to α = 0.01)"
+        raise ConfigError(
+            f"{a.liquid} at H = {a.depth} m: {e.reason}. Use --rows {rows} (dx = "
+            f"{a.depth / rows:.4g} m) or finer{other}, or --alpha for artificial viscosity, "
+            "or --allow-unstable with a stabiliser (--rezone-interval, --delta-sph)"
+        ) from None
+    interval = getattr(a, "rezone_interval", "off")
+    if interval == "auto":
+        interval = PAPER_REZONE_INTERVAL if below_eq7(scene, params) else None
+    a.rezone_interval = None if interval == "off" else interval
     return scene, params
 
 
@@ -305,17 +345,15 @@ def run_case(
     :func:`sphjax.run` (a checkpoint after every snapshot). A blow-up raises
     :class:`sphjax.SimulationError` with ``.case``, the :class:`CaseRun` up to it."""
     from .probes import check_probes
-    from .run import SimulationError, batch_size, run
+    from .rezone import with_rezoning
+    from .run import SimulationError, batch_size, chunk_bound, run
 
     probes = tuple(float(p) for p in probes)
     check_probes(scene, probes)
     if snapshots < 1:
         raise ConfigError(f"snapshots={snapshots} must be ≥ 1")
     n_steps, dt, record_every = plan(scene, params, periods, records_per_period, dt_factor)
-    if rezone_interval is not None:  # in steps of the smallest member Δt
-        if not rezone_interval > 0:
-            raise ConfigError(f"rezone_interval={rezone_interval} must be > 0 [s]")
-        scene = scene.replace(rezone_every=max(1, round(rezone_interval / float(np.min(dt)))))
+    scene = with_rezoning(scene, rezone_interval, dt)
     n_records = n_steps // record_every
     seg = math.ceil(n_records / snapshots) * record_every
     b = batch_size(params)
@@ -331,7 +369,8 @@ def run_case(
         dt=dt,
         observe=observe,
         record_every=record_every,
-        chunk_steps=seg,
+        chunk_steps=min(seg, chunk_bound(scene.n_particles, record_every, b)),
+        snapshot_every=seg,
         progress=progress,
         checkpoint=checkpoint,
         resume=resume,

@@ -42,7 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .config import ConfigError, Params, Scene, Viscosity
-from .run import batch_size, choose_dt, stack_params
+from .run import batch_size, choose_dt, chunk_bound, stack_params
 
 __all__ = [
     "DEFAULT_RATIOS",
@@ -194,7 +194,8 @@ def pad_batch(params: Params, multiple: int) -> tuple[Params, int]:
 def _plan(scene, params, periods, duration, records_per_period, dt_factor, n_chunks):
     """(n_steps, dt [B], record_every, chunk_steps): a common step count, each member's Δt
     within ``dt_factor`` of its stable step, ``records_per_period`` records per period of the
-    fastest member, and n_steps a whole number of equal chunks (one compiled chunk)."""
+    fastest member, and n_steps a whole number of equal chunks (one compiled chunk), at
+    least ``n_chunks`` and each within :func:`sphjax.run.chunk_bound`."""
     period = 2 * np.pi / np.asarray(jax.device_get(params.omega), dtype=np.float64)
     if duration == "own":
         t_end = periods * period
@@ -205,7 +206,9 @@ def _plan(scene, params, periods, duration, records_per_period, dt_factor, n_chu
     record_every = max(1, n_steps // records)
     n_records = math.ceil(n_steps / record_every)
     per_chunk = math.ceil(n_records / max(1, min(n_chunks, n_records)))
-    chunk = per_chunk * record_every
+    # no longer than the driver's bound on the work one chunk may repeat (run.chunk_bound)
+    bound = chunk_bound(scene.n_particles, record_every, period.shape[0])
+    chunk = min(per_chunk * record_every, bound)
     n_steps = math.ceil(n_steps / chunk) * chunk  # ≥ the stable count: Δt only shrinks
     return n_steps, t_end / n_steps, record_every, chunk
 
@@ -294,6 +297,7 @@ def run_sweep(
     progress=None,
     allow_unstable: bool = False,
     omega1: float | None = None,
+    rezone_interval: float | None = None,
 ) -> SweepResult:
     """Run the batch ``params`` (from :func:`sweep_params` or :func:`sphjax.stack_params`) of
     the swaying tank ``scene``, recording the elevation at ``probes`` [m from the left wall]
@@ -303,10 +307,12 @@ def run_sweep(
     (one device, no sharding) or a one-axis :class:`jax.sharding.Mesh`. ``member_block``:
     members vmapped together on a device: ``"auto"`` (1 on a CPU, else all of a device's
     members), ``None`` (all of a device's members) or a number, see :func:`sphjax.run`.
-    ``progress(done, total)``: called after each of the ``n_chunks`` chunks. Bad input is
-    refused before any compute (:class:`ConfigError`)."""
+    ``progress(done, total)``: called after each of the ``n_chunks`` chunks.
+    ``rezone_interval`` [s]: rezone every member onto the lattice this often
+    (:mod:`sphjax.rezone`). Bad input is refused before any compute (:class:`ConfigError`)."""
     from .checks import check_run
     from .probes import check_probes
+    from .rezone import with_rezoning
     from .run import run
     from .theory import omega1 as first_mode
 
@@ -333,6 +339,7 @@ def run_sweep(
     n_steps, dt, record_every, chunk = _plan(
         scene, padded, periods, duration, records_per_period, dt_factor, n_chunks
     )
+    scene = with_rezoning(scene, rezone_interval, dt)
     observe = _depth_observer(probes)
     calls = []
 

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from sphjax import __version__
-from sphjax.cli import main
+from sphjax.cli import _parser, main
+from sphjax.config import ConfigError
 from sphjax.io import read_result
 
 
@@ -46,11 +47,42 @@ def test_run_writes_hdf5_json_and_figures(tmp_path, capsys):
     assert (tmp_path / "r-vorticity.png").stat().st_size > 0
 
 
-def test_unstable_resolution_is_refused_with_needed_dx(capsys):
+def test_unstable_resolution_is_refused_with_a_spacing_the_command_accepts(capsys):
+    """Oil at H/dx = 3 is refused (eq. 7 by more than its margin) naming --rows N, and
+    --rows N is accepted: the smallest whole number of rows that also divides the length."""
+    import re
+
+    from sphjax.sloshing import case_from_args
+
     rc = main(["run", "--liquid", "oil", "--rows", "3", "--output", "/nonexistent/x.h5"])
     assert rc == 2
     err = capsys.readouterr().err
-    assert "Re = " in err and "--dx" in err and "0.00196" in err
+    assert "eq. 7" in err and "--allow-unstable" in err
+    rows = int(re.search(r"Use --rows (\d+)", err).group(1))
+    assert rows == 18  # oil: dx ≤ 2 × 1.96 mm, and L/dx whole (17 rows would not be)
+    scene, _ = case_from_args(_parser().parse_args(["run", "--liquid", "oil", "--rows", str(rows)]))
+    assert scene.dx == pytest.approx(0.06 / rows)
+    with pytest.raises(ConfigError, match="cannot be stable"):
+        case_from_args(_parser().parse_args(["run", "--liquid", "oil", "--rows", str(rows - 3)]))
+
+
+def test_the_papers_oil_case_runs_as_typed():
+    """`sphjax run --liquid oil --dx 0.002` is accepted as typed, with the paper's method:
+    the Gaussian kernel and rezoning every 0.1 s (the viscosity is 2 % below eq. 7's bound);
+    glycerine at the default resolution is not rezoned."""
+    from sphjax.kernels import Kernel
+    from sphjax.sloshing import case_from_args
+
+    a = _parser().parse_args(["run", "--liquid", "oil", "--dx", "0.002"])
+    scene, _ = case_from_args(a)
+    assert scene.kernel is Kernel.GAUSSIAN and a.rezone_interval == 0.1
+    assert scene.n_particles == 15_000
+    a = _parser().parse_args(["run"])
+    case_from_args(a)
+    assert a.rezone_interval is None
+    a = _parser().parse_args(["run", "--liquid", "oil", "--dx", "2e-3", "--rezone-interval", "off"])
+    case_from_args(a)
+    assert a.rezone_interval is None
 
 
 def test_probe_outside_tank_is_refused(capsys):
@@ -80,8 +112,8 @@ def test_resume_after_an_interruption_equals_the_uninterrupted_run(tmp_path, mon
     saves = []
     real_save = run_mod._save_checkpoint
 
-    def save_then_stop(*args):
-        real_save(*args)
+    def save_then_stop(*args, **kwargs):
+        real_save(*args, **kwargs)
         saves.append(1)
         if len(saves) == 2:
             raise KeyboardInterrupt

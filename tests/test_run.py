@@ -62,6 +62,8 @@ def test_blow_up_is_reported_at_its_exact_step_with_particle(tank):
         sj.run(scene, params, n_steps=400, **kw)
     step = int(re.search(r"at step (\d+)", str(e.value)).group(1))
     assert 0 < step <= 400
+    # the chunk that blew up was advanced twice: once, and once more to find the step
+    assert e.value.result.rerun_steps == 100
     # The step before is still sane; the reported one is not (the chunk is re-run from its
     # start, deterministically, to find it).
     sj.run(scene, params, n_steps=step - 1, **kw)
@@ -83,3 +85,30 @@ def test_records_follow_record_every(tank):
     res = sj.run(scene, params, n_steps=40, record_every=10, observe=obs, chunk_steps=20)
     assert res.records["ymax"].shape == (4,)
     np.testing.assert_allclose(res.records["t"], np.arange(1, 5) * 10 * float(res.dt), rtol=1e-5)
+
+
+def test_chunks_are_bounded_apart_from_snapshots(tank):
+    """Chunks of ``chunk_steps`` between snapshots every ``snapshot_every`` steps: the
+    snapshots and the run are those of one chunk per snapshot, and no chunk is longer."""
+    scene, params = tank
+    obs = lambda sc, p, s: {"ymax": jnp.max(s.x[:, 1])}
+    snap = lambda s, nb: {"y": s.x[:, 1]}
+    kw = dict(n_steps=130, record_every=10, observe=obs, snapshot=snap)
+    ref = sj.run(scene, params, chunk_steps=60, **kw)
+    res = sj.run(scene, params, chunk_steps=20, snapshot_every=60, **kw)
+    assert (ref.longest_chunk, res.longest_chunk) == (60, 20)
+    assert res.snapshots["y"].shape == ref.snapshots["y"].shape == (3, scene.n_particles)
+    np.testing.assert_allclose(res.snapshots["y"], ref.snapshots["y"], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(res.records["ymax"], ref.records["ymax"], rtol=0, atol=1e-6)
+    assert res.rerun_steps == ref.rerun_steps == 0
+    assert 0 < res.compile_time < res.wall_time  # a 20-step chunk is a program of its own
+    with pytest.raises(sj.ConfigError, match="snapshot_every=15 must be a positive multiple"):
+        sj.run(scene, params, chunk_steps=20, snapshot_every=15, **kw)
+
+
+def test_chunk_bound_keeps_whole_records():
+    from sphjax.run import CHUNK_PARTICLE_STEPS, chunk_bound
+
+    k = chunk_bound(15_000, 500)
+    assert k % 500 == 0 and 0 < k * 15_000 <= CHUNK_PARTICLE_STEPS
+    assert chunk_bound(15_000, 500, members=16) == 500  # one record at least

@@ -111,6 +111,26 @@ def test_cli_errors_exit_2_with_message(capsys):
     assert "fills the tank" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(
+    "options, says",
+    [
+        (["--rows", "0"], "--rows 0 must be ≥ 1"),
+        (["--periods", "inf"], "--periods inf must be finite"),
+        (["--periods", "nan"], "--periods nan must be finite"),
+        (["--dx", "inf"], "--dx inf and --depth 0.06 must be finite"),
+        (["--alpha", "0"], "alpha=0.0: artificial viscosity needs α > 0"),
+        (["--sound-speed-factor", "45", "--liquid", "oil", "--dx", "0.002"], "cannot be stable"),
+    ],
+)
+def test_cli_bad_values_are_refused_without_a_traceback(options, says, capsys):
+    """Each is refused before compute (exit 2) by name, value and fix. --sound-speed-factor
+    45 raises c_s and with it eq. 7's bound (the library's check, which the CLI uses): oil
+    at 2 mm, accepted at the default 20, is then 2.3× below it."""
+    assert main(["run", *options, "--output", "/nonexistent/x.h5"]) == 2
+    err = capsys.readouterr().err
+    assert says in err and "Traceback" not in err
+
+
 class _Boom:
     """An array-like that raises mid-write, as a Ctrl-C would."""
 

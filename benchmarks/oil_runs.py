@@ -1,0 +1,307 @@
+"""The paper's oil case at the paper's resolution, run as a user types it, and its table.
+
+Sunflower oil (Re = 920), dx = 2 mm (H/dx = 30, 15 000 particles), the renormalised Gaussian,
+tank-rest start, rezoned every 0.1 s: what ``sphjax run --liquid oil --dx 0.002`` does by
+default. Four runs (paper §VI-B/C, Figs. 7-9):
+
+    no-slip-1.2    no-slip walls,   ω/ω1 = 1.2, 10 periods
+    free-slip-1.2  free-slip walls, ω/ω1 = 1.2, 10 periods
+    no-slip-0.9    no-slip walls,   ω/ω1 = 0.9,  5 periods
+    no-slip-1.0    no-slip walls,   ω/ω1 = 1.0,  5 periods
+
+    python benchmarks/oil_runs.py run --cases no-slip-1.2      # hours of one core each
+    python benchmarks/oil_runs.py report                        # table + figures into docs/
+
+``run`` starts each case as ``sphjax run`` with one XLA thread (16 snapshots per period,
+checkpointed after every chunk) and continues it with ``--resume`` when its checkpoint is
+there, so an interrupted run is resumed by repeating the command; the CPU and wall time of
+every invocation are added up in ``OUT/<case>-times.json``. ``report`` reads each finished run
+(``OUT/<case>.h5``) or, for a run still under way, its checkpoint, and writes
+``docs/oil-runs.json``, the table ``docs/oil-runs.md`` and the vorticity figure
+``docs/oil-vorticity.png`` (free-slip beside no-slip, as the paper's Figs. 7-9).
+
+Per run: per-period maxima of the elevation at 1, 5 and 50 cm from the left wall (mean ± std
+over the periods after the first), overturning snapshots (:func:`sphjax.fields.overhangs`),
+the bottom boundary layer at 4H from each side wall against eq. 9 (δ99 and δ*, medians over
+the snapshots after 2 periods with a strong outer flow, as in ``paper_validation.py``), the
+largest volume error over the snapshots (V = V0 Σ 1/(1 + δ) against the still volume L·H),
+particles outside the tank, the share of re-run work, the longest chunk and the times.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import resource
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+CASES = {
+    "no-slip-1.2": ("no-slip", 1.2, 10),
+    "free-slip-1.2": ("free-slip", 1.2, 10),
+    "no-slip-0.9": ("no-slip", 0.9, 5),
+    "no-slip-1.0": ("no-slip", 1.0, 5),
+}
+DEPTH, LENGTH, DX = 0.06, 1.0, 0.002
+PROBES = (0.01, 0.05, 0.5)
+SNAPSHOTS_PER_PERIOD = 16
+ONE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+
+
+def command(case: str, out: str) -> list[str]:
+    """The ``sphjax run`` command of a case: the oil defaults, nothing forced."""
+    wall, ratio, periods = CASES[case]
+    return [
+        sys.executable, "-m", "sphjax.cli", "run", "--liquid", "oil", "--dx", str(DX),
+        "--wall", wall, "--omega-ratio", str(ratio), "--periods", str(periods),
+        "--snapshots", str(SNAPSHOTS_PER_PERIOD * periods), "--no-figures", "--json",
+        "--output", os.path.join(out, case + ".h5"),
+    ]  # fmt: skip
+
+
+def run_case(case: str, out: str) -> int:
+    os.makedirs(out, exist_ok=True)
+    cmd = command(case, out)
+    if os.path.exists(os.path.join(out, case + "-checkpoint.h5")):
+        cmd.append("--resume")
+    env = dict(os.environ, XLA_FLAGS=ONE_THREAD)
+    print(" ".join(cmd[2:]), file=sys.stderr, flush=True)
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    w0 = time.perf_counter()
+    with open(os.path.join(out, case + ".json"), "w") as log:
+        rc = subprocess.call(cmd, env=env, stdout=log)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    times_path = os.path.join(out, case + "-times.json")
+    times = {"wall_s": 0.0, "cpu_s": 0.0, "invocations": 0}
+    if os.path.exists(times_path):
+        with open(times_path) as f:
+            times = json.load(f)
+    times["wall_s"] += time.perf_counter() - w0
+    times["cpu_s"] += (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    times["invocations"] += 1
+    with open(times_path + ".tmp", "w") as f:
+        json.dump(times, f)
+    os.replace(times_path + ".tmp", times_path)
+    return rc
+
+
+# ---- report ---------------------------------------------------------------------------------
+
+
+def _load(case: str, out: str):
+    """(status, scene dict, records t/eta, snapshots, meta) of a finished run or of the
+    checkpoint of one under way; None when neither exists."""
+    from sphjax.io import read_checkpoint, read_result
+
+    path = os.path.join(out, case + ".h5")
+    ck = os.path.join(out, case + "-checkpoint.h5")
+    if os.path.exists(path):
+        r = read_result(path)
+        meta = r["meta"]
+        status = "blew up: " + meta["error"] if "error" in meta else "finished"
+        rec = r["records"]
+        return status, r["scene"], rec["t"], rec["elevation"], r["snapshots"], meta
+    if os.path.exists(ck):
+        c = read_checkpoint(ck)
+        meta = dict(c["meta"])
+        meta["rerun_share"] = meta.get("rerun_steps", 0) / (
+            meta["done"] + meta.get("rerun_steps", 0)
+        )
+        if "longest_chunk" in meta:
+            meta["longest_chunk_steps"] = meta["longest_chunk"]
+        rec = c["arrays"]["records"]
+        status = f"under way: step {meta['done']} of {meta['n_steps']}"
+        return status, c["scene"], rec["t"], rec["depth"] - DEPTH, c["arrays"]["snapshots"], meta
+    return None
+
+
+def analyse(case: str, out: str) -> dict | None:
+    from paper_validation import _bl_profiles, _thicknesses
+
+    from sphjax import scenes
+    from sphjax.fields import overhangs, slips
+    from sphjax.sloshing import probe_summary
+    from sphjax.theory import blasius_thickness, liquid, omega1, reynolds
+
+    loaded = _load(case, out)
+    if loaded is None:
+        return None
+    status, _, t, eta, snaps, meta = loaded
+    wall, ratio, periods = CASES[case]
+    oil = liquid("oil")
+    scene, _ = scenes.sloshing_tank(
+        dx=DX, rho0=oil.rho, mu=oil.mu, omega_ratio=ratio, wall_condition=wall
+    )
+    period = 2 * math.pi / (ratio * omega1(LENGTH, DEPTH))
+    res = dict(case=case, wall=wall, omega_ratio=ratio, periods=periods, status=status)
+    res["t_reached"] = float(t[-1]) if len(t) else 0.0
+    res["periods_reached"] = res["t_reached"] / period
+    # per-period maxima, the first (start-up) period left out
+    late = t > period * (1 - 1e-6)
+    res["probes"] = probe_summary(t[late] - period, eta[late], period, PROBES)
+    st, sx, sv, sd, sw = (np.asarray(snaps[k]) for k in ("t", "x", "v", "delta", "vort"))
+    res["snapshots"] = len(st)
+    over = [float(st[i]) for i in range(len(st)) if any(f[4] for f in overhangs(sx[i], DX))]
+    res["overturning_snapshots"] = len(over)
+    res["overturning_periods"] = [round(s / period, 2) for s in over]
+    volume = DX * DX * np.sum(1.0 / (1.0 + sd), axis=-1)
+    res["volume_error_max"] = float(np.max(np.abs(volume / (LENGTH * DEPTH) - 1.0)))
+    outside = (sx[..., 0] < 0) | (sx[..., 0] > LENGTH) | (sx[..., 1] < 0)
+    res["particles_outside_max"] = int(np.max(np.sum(outside, axis=-1)))
+    re = reynolds(DEPTH, oil.nu)
+    strong_late = st > 2 * period
+    bl = {}
+    for station in (4 * DEPTH, LENGTH - 4 * DEPTH):
+        prof = _bl_profiles(scene, sx, sv, station)
+        th = np.array([_thicknesses(ys, u, slips(scene)) for ys, u in prof])
+        ok = strong_late & np.isfinite(th[:, 0])
+        if not np.any(ok):
+            continue
+        strong = ok & (np.abs(th[:, 0]) >= 0.5 * np.percentile(np.abs(th[ok, 0]), 90))
+        bl[f"{station:g}"] = dict(
+            snapshots=int(np.sum(strong)),
+            d99_median=float(np.nanmedian(th[strong, 2])),
+            d_star_median=float(np.nanmedian(th[strong, 1])),
+        )
+    res["bl"] = bl
+    res["blasius_eq9_4H"] = blasius_thickness(4 * DEPTH, DEPTH, re)
+    for k in ("rerun_steps", "rerun_share", "longest_chunk_steps", "steps", "wall_time_s"):
+        if k in meta:
+            res[k] = meta[k]
+    times_path = os.path.join(out, case + "-times.json")
+    if os.path.exists(times_path):
+        with open(times_path) as f:
+            res["times"] = json.load(f)
+    from sphjax.run import chunk_bound
+
+    res["chunk_bound_steps_max"] = chunk_bound(scene.n_particles, 1)
+    res["_draw"] = dict(t=st, x=sx, w=sw, period=period)
+    return res
+
+
+def _vorticity_figure(results, path):
+    """Free-slip beside no-slip at ω/ω1 = 1.2, at the same snapshot times (Figs. 7-9)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pair = [r for r in results if r["case"] in ("free-slip-1.2", "no-slip-1.2")]
+    if len(pair) < 2:
+        return False
+    n = min(len(r["_draw"]["t"]) for r in pair)
+    picks = [i for i in (n // 2, (3 * n) // 4, n - 1) if i >= 0][-3:]
+    fig, axes = plt.subplots(len(picks), 2, figsize=(14, 1.6 * len(picks) + 0.6), squeeze=False)
+    for col, r in enumerate(sorted(pair, key=lambda r: r["wall"])):
+        d = r["_draw"]
+        for row, i in enumerate(picks):
+            ax = axes[row][col]
+            x, w = d["x"][i], d["w"][i]
+            ax.scatter(x[:, 0], x[:, 1], c=w, s=0.3, cmap="RdBu_r", vmin=-40,
+                       vmax=40)  # fmt: skip
+            ax.set_aspect("equal")
+            ax.set_xlim(0, LENGTH)
+            ax.set_ylim(0, 0.15)
+            ax.set_title(f"{r['wall']}, t/T = {d['t'][i] / d['period']:.2f}", fontsize=8)
+            ax.tick_params(labelsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return True
+
+
+def _markdown(results) -> str:
+    lines = [
+        "| case | status | periods | η max 1 / 5 / 50 cm [mm] (mean ± std) | overturning "
+        "snapshots | δ99 / δ* at 4H [mm] (left, right) | eq. 9 at 4H [mm] | max volume error "
+        "| particles outside | re-run share | longest chunk [steps] | wall / CPU [h] |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in results:
+        pr = r["probes"]
+        eta = " / ".join(
+            f"{pr[k]['mean'] * 1e3:.1f} ± {pr[k]['std'] * 1e3:.1f}" for k in ("0.01", "0.05", "0.5")
+        )
+        bl = ", ".join(
+            f"{b['d99_median'] * 1e3:.1f} / {b['d_star_median'] * 1e3:.1f}"
+            for b in r["bl"].values()
+        )
+        tm = r.get("times", {})
+        hours = f"{tm.get('wall_s', 0) / 3600:.2f} / {tm.get('cpu_s', 0) / 3600:.2f}" if tm else "-"
+        share = r.get("rerun_share")
+        lines.append(
+            f"| {r['case']} | {r['status']} | {r['periods_reached']:.2f} of {r['periods']} "
+            f"| {eta} | {r['overturning_snapshots']}/{r['snapshots']} | {bl or '-'} "
+            f"| {r['blasius_eq9_4H'] * 1e3:.1f} | {r['volume_error_max'] * 100:.3f} % "
+            f"| {r['particles_outside_max']} | {'-' if share is None else f'{share:.3f}'} "
+            f"| {r.get('longest_chunk_steps', '-')} (bound {r['chunk_bound_steps_max']}) "
+            f"| {hours} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+HEADER = """# The paper's oil case at dx = 2 mm
+
+<!-- written by `python benchmarks/oil_runs.py report` (docs/oil-runs.json); do not edit -->
+
+Oil (Re = 920), H/dx = 30 (15 000 particles), renormalised Gaussian, tank-rest start,
+rezoned every 0.1 s: `sphjax run --liquid oil --dx 0.002` with its defaults, one XLA thread
+(`python benchmarks/oil_runs.py run`). A run still under way is reported from its last
+checkpoint (its status says so); repeating the `run` command resumes it. η max: the
+per-period maxima of the elevation after the first period. δ99 / δ*: the bottom layer at 4H
+from the left and the right wall, medians over the snapshots after 2 periods with a strong
+outer flow. Volume error: the largest |V0 Σ 1/(1 + δ) / (L H) − 1| over the snapshots
+(the hydrostatic compression alone is 0.125 %). Re-run share: steps advanced again after a
+neighbour overflow or to locate a blow-up, of all steps advanced.
+
+"""
+FOOTER = """
+The paper (§VI-B/C): no-slip oil does not overturn, free-slip oil does; the no-slip boundary
+layer is 8 mm thick at 4H, against 7 mm from Blasius (eq. 9 here is the scale √(2xH/Re);
+a Blasius layer's δ99 is ≈ 4.9 √(νx/U)).
+
+![vorticity, free-slip beside no-slip](oil-vorticity.png)
+"""
+
+
+def report(out: str, docs: str) -> None:
+    results = [r for c in CASES if (r := analyse(c, out)) is not None]
+    os.makedirs(docs, exist_ok=True)
+    clean = [{k: v for k, v in r.items() if not k.startswith("_")} for r in results]
+    with open(os.path.join(docs, "oil-runs.json"), "w") as f:
+        json.dump(dict(command="python benchmarks/oil_runs.py report", xla_flags=ONE_THREAD,
+                       runs=clean), f, indent=1)  # fmt: skip
+    table = _markdown(results)
+    with open(os.path.join(docs, "oil-runs.md"), "w") as f:
+        f.write(HEADER + table + FOOTER)
+    print(table)
+    if _vorticity_figure(results, os.path.join(docs, "oil-vorticity.png")):
+        print(f"figure: {os.path.join(docs, 'oil-vorticity.png')}")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("what", choices=["run", "report"])
+    ap.add_argument(
+        "--cases", default=",".join(CASES), help="comma-separated, of " + ", ".join(CASES)
+    )
+    ap.add_argument("--out", default="sphjax-out/oil", help="runs, checkpoints and their times")
+    ap.add_argument("--docs", default="docs", help="where report writes its table and figure")
+    a = ap.parse_args(argv)
+    cases = [c.strip() for c in a.cases.split(",") if c.strip()]
+    for c in cases:
+        if c not in CASES:
+            ap.error(f"--cases: {c!r} is not one of {', '.join(CASES)}")
+    if a.what == "run":
+        return max(run_case(c, a.out) for c in cases)
+    report(a.out, a.docs)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
