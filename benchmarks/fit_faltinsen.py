@@ -1,5 +1,5 @@
 """Fit Monaghan's α to a measured elevation series: Faltinsen, Rognebakke, Lukovsky &
-Timokha (2000), J. Fluid Mech. 407, 201-234, Fig. 7 (shared/data/faltinsen_2000_sloshing.csv,
+Timokha (2000), J. Fluid Mech. 407, 201-234, Fig. 7 (tests/data/faltinsen_2000_sloshing.csv,
 digitised as distributed with PySPH; about 1-2 % of each axis range).
 
 Their tank: breadth 1.73 m, water depth 0.6 m, swayed horizontally with amplitude 0.032 m
@@ -36,15 +36,13 @@ import json
 import math
 import os
 import time
+from pathlib import Path
 
 import numpy as np
 
-DATA = os.path.join(
-    os.path.dirname(__file__), "..", "..", "shared", "data", "faltinsen_2000_sloshing.csv"
-)
 DATA = os.environ.get(
     "FALTINSEN_CSV",
-    DATA if os.path.exists(DATA) else "/work/shared/data/faltinsen_2000_sloshing.csv",
+    str(Path(__file__).resolve().parents[1] / "tests" / "data" / "faltinsen_2000_sloshing.csv"),
 )
 L, H, A, PERIOD, PROBE = 1.73, 0.6, 0.032, 1.3, 0.05
 

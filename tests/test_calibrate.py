@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -21,7 +22,7 @@ from sphjax.calibrate import Reference, calibrate, load_reference
 from sphjax.config import ConfigError, Start, Viscosity
 from sphjax.probes import depth_at
 
-FALTINSEN = "/work/shared/data/faltinsen_2000_sloshing.csv"
+FALTINSEN = str(Path(__file__).parent / "data" / "faltinsen_2000_sloshing.csv")
 
 
 def _tank(alpha=0.1):
@@ -103,7 +104,7 @@ def test_good_references_load(tmp_path):
     np.testing.assert_array_equal(ref.probe_x, [0.0, 0.05])
     m = load_reference(_write(tmp_path, "m.csv", "period,x=0.01\n0,0.002\n1,0.003\n"))
     assert m.kind == "maxima" and m.probe_x.tolist() == [0.01]
-    # Faltinsen et al. (2000), J. Fluid Mech. 407, Fig. 7 (shared/data/README.md): probe
+    # Faltinsen et al. (2000), J. Fluid Mech. 407, Fig. 7 (tests/data/README.md): probe
     # 0.05 m from the wall, a column named H. Digitised from a figure, it repeats three
     # times (steep segments): refused as it is, loaded once the repeats are merged.
     with pytest.raises(ConfigError, match="row 34: 2.2302 after 2.2302"):

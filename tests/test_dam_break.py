@@ -1,6 +1,6 @@
 """Dam break: the surge front of a collapsing column against experiments.
 
-Reference data (``shared/data``, digitised figures distributed with PySPH 1.0b2, ≈ 1-2 % of
+Reference data (``tests/data``, digitised figures distributed with PySPH 1.0b2, ≈ 1-2 % of
 each axis range):
 
 - J.C. Martin & W.J. Moyce (1952), "An experimental study of the collapse of liquid columns
@@ -43,7 +43,7 @@ What was measured (T ≤ 2.5; errors (Z_sim − Z_exp)/Z_exp; 40 rows unless sta
   front definition and resolution), and the same shift for every data set:
   Z_sim(T − ΔT) against Z_exp(T).
 - With ΔT = 0.175, Martin & Moyce: layer front within 3.8 % (a = 1.125 in; 2.8 % for
-  2.25 in), leading particle within 8.4 %: the tests use the issue's 5 % (layer front) and
+  2.25 in), leading particle within 8.4 %: the tests require 5 % (layer front) and
   9 % (leading particle). With jax-md's neighbour lists and skin 1 dx (same physics, another
   summation order) the layer front was within 4.9 %, the leading particle 7.6 %; at 60 rows
   7.1 % and 9.2 %, at 20 rows 6.0 %. So ≤ 5 % holds at this resolution and for this front
@@ -72,7 +72,7 @@ from sphjax.run import run
 
 pytestmark = pytest.mark.slow
 
-DATA_DIR = Path(__file__).resolve().parents[2] / "shared" / "data"
+DATA_DIR = Path(__file__).resolve().parent / "data"
 MM_FILES = {
     "a=1.125in": "martin_moyce_1952_a1.125in_n2_2.csv",
     "a=2.25in": "martin_moyce_1952_a2.25in_n2_2.csv",
@@ -84,16 +84,16 @@ RELEASE_DELAY = 0.175  # ΔT, gate-release delay of the experiments (see module 
 N_RECORDS = 52
 T_END = 2.6  # ≥ T_MAX − ΔT, with margin
 
-MM_TOLERANCE = 0.05  # layer front, measured 3.8 % (see the module docstring): the issue's 5 %
+MM_TOLERANCE = 0.05  # layer front, measured 3.8 % (see the module docstring): 5 % required
 MM_LEAD_TOLERANCE = 0.09  # leading particle, measured 8.4 %
 KO_TOLERANCE = 0.09  # layer front, measured 7.6 %
 
 
 def load(name: str) -> np.ndarray:
-    """(T, Z) rows with 0 < T ≤ T_MAX of one data file; skips if the data are absent."""
+    """(T, Z) rows with 0 < T ≤ T_MAX of one data file; fails if the data are absent."""
     path = DATA_DIR / name
     if not path.is_file():
-        pytest.skip(f"reference data {path} not found (expected in ../shared/data of the repo)")
+        pytest.fail(f"reference data {path} not found (expected in tests/data)")
     data = np.loadtxt(path, delimiter=",", skiprows=1)
     return data[(data[:, 0] > 0.0) & (data[:, 0] <= T_MAX)]
 
@@ -121,7 +121,7 @@ def front():
     """Simulated fronts: dict of T = t √(2g/a), Z = x/a for the layer front and the leading
     particle (both [records + 1], from t = 0), and y/dx of every particle [records, n]."""
     for name in (*MM_FILES.values(), KO_FILE):
-        load(name)  # skip before the long run when the data are absent
+        load(name)  # fail before the long run when the data are absent
     scene, params = scenes.dam_break()
     a = scene.fluid[0].x1
     t_scale = math.sqrt(a / (2.0 * 9.81))
