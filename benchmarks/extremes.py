@@ -1,4 +1,4 @@
-"""The extreme cases too long for the test suite (issue 5; the cheap ones are in
+"""The extreme cases too long for the test suite (the cheap ones are in
 ``tests/test_extremes.py``).
 
     python benchmarks/extremes.py --float32   # float32 against float64 over 10⁶ steps

@@ -80,7 +80,7 @@ class GhostPressure(enum.Enum):
 
 
 class Start(enum.Enum):
-    """How a swaying-tank run starts (DESIGN §1: the paper does not say; a run records it).
+    """How a swaying-tank run starts (the paper does not say; a run records it).
 
     The liquid always starts on the lattice with a flat surface and hydrostatic density.
     """

@@ -1,9 +1,10 @@
 """Neighbour lists: strips of cells sorted in x, and the ghost bands' capacities.
 
-Layout and policy (measured: ``benchmarks/bench_engine.py``, ``shared/notes``):
+Layout and policy (measured: ``benchmarks/bench_engine.py``):
 
 - A Dense list, [n, K] neighbour indices padded with n. The force pass gathers each particle
-  field as its own [n, K] array, 3× faster than gathering [n, K, 2] vectors.
+  field as its own [n, K] array, 3× faster than gathering [n, K, 2] vectors (measured before
+  sphjax had its own list, on jax-md's Dense list: jax-md 0.2.29, jax 0.10.2).
 - The list holds, for each particle, every particle of the cutoff circle (support + skin)
   and a few just beyond it, found without a distance test: the domain is cut into
   horizontal strips (``STRIPS_PER_CUTOFF`` per cutoff) and the particles are sorted by

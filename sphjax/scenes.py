@@ -27,7 +27,7 @@ def hydrostatic(
     h_factor: float | None = None,
     dtype=None,
 ):
-    """Liquid at rest in a closed tank; c_s = 10 · 2√(gH) (DESIGN §2), artificial viscosity.
+    """Liquid at rest in a closed tank; c_s = 10 · 2√(gH) (paper §IV-A), artificial viscosity.
 
     Defaults per kernel, measured (0.12 m tank, 10 rows, 1.5 s): the Gaussian at the paper's
     h = 1.33 dx is still with α = 0.02. Wendland C2 is not: at α = 0.02 the tank starts moving

@@ -1,5 +1,5 @@
 """A tank of liquid at rest stays at rest: hydrostatic pressure, stillness, no particle through
-a wall, mass exact (DESIGN §4: "hydrostatic tank at rest").
+a wall, mass exact.
 
 Still depth H = 0.06 m (the paper's), 10 rows (dx = 6 mm), a 0.12 m long tank (20 columns,
 200 particles; shortened from 0.3 m to keep the test cheap: the side walls then sit 2.5

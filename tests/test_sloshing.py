@@ -1,5 +1,5 @@
 """Sloshing in a closed tank: the first mode against linear theory, containment, and the
-three starts of a swaying run (DESIGN §1, §4).
+three starts of a swaying run.
 
 Standing-wave runs (no sway; free-slip ghost walls on all four sides; Cleary viscosity;
 c_s = 20 √(gH), the factory's default). The liquid starts on the regular lattice with a flat
@@ -285,8 +285,8 @@ def test_glycerine_decay_rate(glycerine_tank):
 
 @pytest.mark.slow
 def test_first_mode_period_long_tank():
-    """The design's example tank, L = 0.24 m, H = 0.06 m (kH = 0.785), H/dx = 15 (900
-    particles), 2.6 periods: T within 1 % (measured −0.35 %)."""
+    """A tank L = 0.24 m, H = 0.06 m (kH = 0.785), H/dx = 15 (900 particles), 2.6 periods:
+    T within 1 % (measured −0.35 %)."""
     r = _standing_wave(0.24, 0.06, 15, rho0=1000.0, mu=0.2, periods=2.6)
     assert _period(r["t"], r["eta"]) / r["period"] == pytest.approx(1.0, abs=0.01)
     _assert_contained(r)
@@ -397,8 +397,9 @@ def test_ramped_force_is_continuous_where_the_ramp_ends(ramp_periods):
 
 
 def test_no_ramp_terms_without_the_ramp():
-    """A scene without the ramp traces none of its terms (DESIGN §3): the body force of
-    tank-rest and lab-rest is the same program, A ω² sin(ωt) alone (no cos, no clip)."""
+    """A scene without the ramp traces none of its terms (a term a scene does not use is not
+    computed): the body force of tank-rest and lab-rest is the same program, A ω² sin(ωt)
+    alone (no cos, no clip)."""
     tank_rest, params = _tiny("tank-rest")
     lab_rest, _ = _tiny("lab-rest")
     ramped, _ = _tiny("ramp")

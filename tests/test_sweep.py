@@ -1,4 +1,4 @@
-"""Frequency sweeps (issue 7): one vmapped program equals the single runs, sharded equals
+"""Frequency sweeps: one vmapped program equals the single runs, sharded equals
 unsharded, the CLI end to end, bad input refused before compute; the glycerine response
 (paper Fig. 4) as a slow test.
 

@@ -9,8 +9,8 @@ from sphjax import theory
 H, L = 0.06, 1.0
 
 
-def test_omega1_matches_design_value():
-    # DESIGN §1: ω1 = sqrt(g k tanh(kH)), k = π/L → 2.3961 rad/s, T1 = 2.622 s.
+def test_omega1_of_the_papers_tank():
+    # eq. 1 of the paper: ω1 = sqrt(g k tanh(kH)), k = π/L → 2.3961 rad/s, T1 = 2.622 s.
     w1 = theory.omega1(L, H)
     assert w1 == pytest.approx(2.3961, abs=5e-4)
     assert 2 * math.pi / w1 == pytest.approx(2.622, abs=1e-3)
@@ -26,7 +26,7 @@ def test_table_one_re_and_we_within_10_percent(name, re, we):
 
 
 def test_stability_relation_re_30_h_over_dx():
-    # eq. 7 with α = 0.01, c_s = 10·2√(gH), h = 1.33 dx gives Re ≲ 30 H/dx (DESIGN §2), and
+    # eq. 7 with α = 0.01, c_s = 10·2√(gH), h = 1.33 dx gives Re ≲ 30 H/dx (paper §IV-A), and
     # with H = 0.06 m this is eq. 8's Re ~ 2/dx.
     dx = 0.002
     assert theory.max_stable_reynolds(H, dx) == pytest.approx(30 * H / dx, rel=0.01)
