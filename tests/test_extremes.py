@@ -1,4 +1,4 @@
-"""Stability at the extremes of the paper's range (issue 5): the frequency ends ω/ω1 = 0.5 and
+"""Stability at the extremes of the paper's range: the frequency ends ω/ω1 = 0.5 and
 2.0, a violent amplitude A/L = 0.1, and the resolution limit of eqs. 7-8. Each either runs
 sane (finite, every particle in the tank, density in a narrow band, volume kept) or is refused
 or detected; never garbage. The float32-over-10⁶-steps and coarse-water cases are scripts:
