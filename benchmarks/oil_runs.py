@@ -103,7 +103,9 @@ def _load(case: str, out: str):
     if os.path.exists(path):
         r = read_result(path)
         meta = r["meta"]
-        status = "blew up: " + meta["error"] if "error" in meta else "finished"
+        status = "finished"
+        if "error" in meta:  # "blow-up: <cause> at step N (t = T s): ..."
+            status = "blew up: " + meta["error"].split(": ", 1)[-1].split(";")[0]
         rec = r["records"]
         return status, r["scene"], rec["t"], rec["elevation"], r["snapshots"], meta
     if os.path.exists(ck):
@@ -225,18 +227,24 @@ def _markdown(results) -> str:
     for r in results:
         pr = r["probes"]
         eta = " / ".join(
-            f"{pr[k]['mean'] * 1e3:.1f} ± {pr[k]['std'] * 1e3:.1f}" for k in ("0.01", "0.05", "0.5")
+            f"{pr[k]['mean'] * 1e3:.1f} ± {pr[k]['std'] * 1e3:.1f}"
+            for k in ("0.01", "0.05", "0.5")
+            if pr[k]["per_period_max"]
         )
         bl = ", ".join(
             f"{b['d99_median'] * 1e3:.1f} / {b['d_star_median'] * 1e3:.1f}"
             for b in r["bl"].values()
         )
         tm = r.get("times", {})
-        hours = f"{tm.get('wall_s', 0) / 3600:.2f} / {tm.get('cpu_s', 0) / 3600:.2f}" if tm else "-"
+        cpu = tm.get("cpu_s")
+        hours = "-"
+        if tm:
+            hours = f"{tm['wall_s'] / 3600:.2f} / " + ("-" if cpu is None else f"{cpu / 3600:.2f}")
         share = r.get("rerun_share")
         lines.append(
             f"| {r['case']} | {r['status']} | {r['periods_reached']:.2f} of {r['periods']} "
-            f"| {eta} | {r['overturning_snapshots']}/{r['snapshots']} | {bl or '-'} "
+            f"| {eta or '- (under 2 periods)'} "
+            f"| {r['overturning_snapshots']}/{r['snapshots']} | {bl or '-'} "
             f"| {r['blasius_eq9_4H'] * 1e3:.1f} | {r['volume_error_max'] * 100:.3f} % "
             f"| {r['particles_outside_max']} | {'-' if share is None else f'{share:.3f}'} "
             f"| {r.get('longest_chunk_steps', '-')} (bound {r['chunk_bound_steps_max']}) "
@@ -264,9 +272,8 @@ FOOTER = """
 The paper (§VI-B/C): no-slip oil does not overturn, free-slip oil does; the no-slip boundary
 layer is 8 mm thick at 4H, against 7 mm from Blasius (eq. 9 here is the scale √(2xH/Re);
 a Blasius layer's δ99 is ≈ 4.9 √(νx/U)).
-
-![vorticity, free-slip beside no-slip](oil-vorticity.png)
 """
+FIGURE = "\n![vorticity, free-slip beside no-slip at the same times](oil-vorticity.png)\n"
 
 
 def report(out: str, docs: str) -> None:
@@ -277,10 +284,11 @@ def report(out: str, docs: str) -> None:
         json.dump(dict(command="python benchmarks/oil_runs.py report", xla_flags=ONE_THREAD,
                        runs=clean), f, indent=1)  # fmt: skip
     table = _markdown(results)
+    figure = _vorticity_figure(results, os.path.join(docs, "oil-vorticity.png"))
     with open(os.path.join(docs, "oil-runs.md"), "w") as f:
-        f.write(HEADER + table + FOOTER)
+        f.write(HEADER + table + FOOTER + (FIGURE if figure else ""))
     print(table)
-    if _vorticity_figure(results, os.path.join(docs, "oil-vorticity.png")):
+    if figure:
         print(f"figure: {os.path.join(docs, 'oil-vorticity.png')}")
 
 

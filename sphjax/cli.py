@@ -99,7 +99,14 @@ def cmd_run(a) -> int:
                 params,
                 records={"t": c.t, "elevation": c.eta, "probe_x": np.asarray(probes)},
                 snapshots=c.snapshots,
-                meta={"error": str(e), "steps": c.steps, "sphjax_version": __version__},
+                meta={
+                    "error": str(e),
+                    "steps": c.steps,
+                    "sphjax_version": __version__,
+                    "rerun_steps": c.result.rerun_steps,
+                    "rerun_share": c.result.rerun_share,
+                    "longest_chunk_steps": c.result.longest_chunk,
+                },
             )
             raise SimulationError(
                 f"{e}\n  written: {a.output} (the run up to step {c.steps})"

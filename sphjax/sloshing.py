@@ -26,21 +26,24 @@ __all__ = ["add_case_arguments", "case_from_args", "run_case", "CaseRun", "probe
 
 DEFAULT_PROBES = (0.01, 0.05, 0.5)  # distance from the left wall [m] (paper §VI-B)
 PAPER_REZONE_INTERVAL = 0.1  # [s] the paper's rezoning of its oil runs (§IV-B, §VI-C)
+AUTO_DELTA_SPH = 0.1  # δ-SPH coefficient added below eq. 7's bound (README, model notes)
 
 
-def _rezone_option(text: str):
-    """``--rezone-interval``: "auto", "off" or a positive number of seconds."""
-    if text in ("auto", "off"):
-        return text
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(
-            f"{text!r} is not > 0 seconds, auto or off (the paper rezones oil every 0.1 s)"
-        )
-    return value
+def _auto_option(example: str):
+    """An option's type that takes "auto", "off" or a positive number."""
+
+    def parse(text: str):
+        if text in ("auto", "off"):
+            return text
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if not (math.isfinite(value) and value > 0):
+            raise argparse.ArgumentTypeError(f"{text!r} is not > 0, auto or off ({example})")
+        return value
+
+    return parse
 
 
 def stable_rows(depth: float, length: float, dx_max: float) -> int:
@@ -123,10 +126,12 @@ def add_case_arguments(p, *, omega_ratio: bool = True, output: str = "sphjax-out
     )
     p.add_argument(
         "--delta-sph",
-        type=float,
-        default=None,
-        metavar="DELTA",
-        help="add δ-SPH density diffusion with this coefficient (typically 0.1)",
+        type=_auto_option("typically 0.1"),
+        default="auto",
+        metavar="DELTA|auto|off",
+        help="δ-SPH density diffusion with this coefficient; auto (default): "
+        f"{AUTO_DELTA_SPH:g} with the rezoning of --rezone-interval auto (below eq. 7's bound: "
+        "a thin run-up jet rattles against the wall without it), else off",
     )
     p.add_argument(
         "--shifting",
@@ -137,7 +142,7 @@ def add_case_arguments(p, *, omega_ratio: bool = True, output: str = "sphjax-out
     )
     p.add_argument(
         "--rezone-interval",
-        type=_rezone_option,
+        type=_auto_option("the paper rezones oil every 0.1 s"),
         default="auto",
         metavar="SECONDS|auto|off",
         help="rezone the particles onto the lattice this often, keeping the volume; auto "
@@ -247,11 +252,6 @@ def case_from_args(a, omega_ratio: float | None = None) -> tuple[Scene, Params]:
     params = params.replace(
         c_s=a.sound_speed_factor * math.sqrt(float(-params.gravity[1]) * a.depth)
     )
-    if a.delta_sph is not None:
-        if not a.delta_sph > 0:
-            raise ConfigError(f"--delta-sph {a.delta_sph} must be > 0 (typically 0.1)")
-        scene = scene.replace(density_diffusion=True)
-        params = params.replace(diffusion=a.delta_sph)
     if a.shifting is not None:
         if not a.shifting > 0:
             raise ConfigError(f"--shifting {a.shifting} must be > 0 (typically 2)")
@@ -274,10 +274,18 @@ def case_from_args(a, omega_ratio: float | None = None) -> tuple[Scene, Params]:
             f"{a.depth / rows:.4g} m) or finer{other}, or --alpha for artificial viscosity, "
             "or --allow-unstable with a stabiliser (--rezone-interval, --delta-sph)"
         ) from None
+    below = below_eq7(scene, params)
     interval = getattr(a, "rezone_interval", "off")
     if interval == "auto":
-        interval = PAPER_REZONE_INTERVAL if below_eq7(scene, params) else None
+        interval = PAPER_REZONE_INTERVAL if below else None
     a.rezone_interval = None if interval == "off" else interval
+    delta = getattr(a, "delta_sph", None) or "off"
+    if delta == "auto":
+        delta = AUTO_DELTA_SPH if below else None
+    a.delta_sph = None if delta == "off" else delta
+    if a.delta_sph is not None:
+        scene = scene.replace(density_diffusion=True)
+        params = params.replace(diffusion=a.delta_sph)
     return scene, params
 
 

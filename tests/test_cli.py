@@ -68,18 +68,19 @@ def test_unstable_resolution_is_refused_with_a_spacing_the_command_accepts(capsy
 
 def test_the_papers_oil_case_runs_as_typed():
     """`sphjax run --liquid oil --dx 0.002` is accepted as typed, with the paper's method:
-    the Gaussian kernel and rezoning every 0.1 s (the viscosity is 2 % below eq. 7's bound);
-    glycerine at the default resolution is not rezoned."""
+    the Gaussian kernel, rezoning every 0.1 s and δ-SPH 0.1 (the viscosity is 2 % below
+    eq. 7's bound); glycerine at the default resolution gets neither."""
     from sphjax.kernels import Kernel
     from sphjax.sloshing import case_from_args
 
     a = _parser().parse_args(["run", "--liquid", "oil", "--dx", "0.002"])
-    scene, _ = case_from_args(a)
+    scene, params = case_from_args(a)
     assert scene.kernel is Kernel.GAUSSIAN and a.rezone_interval == 0.1
+    assert scene.density_diffusion and float(params.diffusion) == pytest.approx(0.1)
     assert scene.n_particles == 15_000
     a = _parser().parse_args(["run"])
-    case_from_args(a)
-    assert a.rezone_interval is None
+    scene, _ = case_from_args(a)
+    assert a.rezone_interval is None and not scene.density_diffusion
     a = _parser().parse_args(["run", "--liquid", "oil", "--dx", "2e-3", "--rezone-interval", "off"])
     case_from_args(a)
     assert a.rezone_interval is None

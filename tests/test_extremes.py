@@ -69,13 +69,13 @@ def _command_case(*options):
 
 def test_oil_no_slip_at_1_2_runs_three_periods_with_the_default_method():
     """Oil, no-slip, ω/ω1 = 1.2 at H/dx = 3 (eq. 7 violated 14×, hence --allow-unstable)
-    with what the command does by default below eq. 7: the Gaussian and rezoning every
-    0.1 s. Without the rezoning this run leaves the density band at t ≈ 5.6 s (2.6
-    periods); a blow-up fails the test."""
+    with what the command does by default below eq. 7: the Gaussian, rezoning every 0.1 s
+    and δ-SPH 0.1. Without the rezoning and δ-SPH this run leaves the density band at
+    t ≈ 5.6 s (2.6 periods); a blow-up fails the test."""
     scene, params, rezone = _command_case(
         "--liquid", "oil", "--rows", "3", "--omega-ratio", "1.2", "--allow-unstable"
     )
-    assert rezone == 0.1
+    assert rezone == 0.1 and scene.density_diffusion
     case = run_case(
         scene,
         params,
