@@ -145,7 +145,10 @@ def analyse(case: str, out: str) -> dict | None:
     res["periods_reached"] = res["t_reached"] / period
     # per-period maxima, the first (start-up) period left out
     late = t > period * (1 - 1e-6)
-    res["probes"] = probe_summary(t[late] - period, eta[late], period, PROBES)
+    if np.any(late):
+        res["probes"] = probe_summary(t[late] - period, eta[late], period, PROBES)
+    else:  # not past the first period yet
+        res["probes"] = {f"{p:g}": {"per_period_max": []} for p in PROBES}
     st, sx, sv, sd, sw = (np.asarray(snaps[k]) for k in ("t", "x", "v", "delta", "vort"))
     res["snapshots"] = len(st)
     over = [float(st[i]) for i in range(len(st)) if any(f[4] for f in overhangs(sx[i], DX))]

@@ -28,7 +28,8 @@ ALPHA_MIN = 0.01  # smallest stable Monaghan factor (paper §IV-A, its Gaussian 
 # The factor per kernel. Wendland C2 is not still at the paper's α: a still tank at α = 0.02
 # starts moving for h = 1.33-2 dx, at 0.05 it stays still (scenes.hydrostatic), and a still
 # oil tank at dx = 2 mm (ν = α h c_s / 8 with α = 0.0098) grows a velocity noise from 6e-4
-# to 0.6 m/s in 0.8 s where the Gaussian's stays below 1e-3 m/s (README, model notes).
+# to 0.47 m/s in 0.74 s where the Gaussian's stays below 3e-3 m/s (benchmarks/
+# still_noise.py).
 KERNEL_ALPHA_MIN = {Kernel.GAUSSIAN: ALPHA_MIN, Kernel.WENDLAND_C2: 0.05}
 # Eq. 7 (ν ∼ α h c_s / 8 with α ≥ 0.01) is an order-of-magnitude bound, and the paper ran its
 # oil case 2 % beyond it (dx = 2 mm where it gives 1.96 mm), stabilised by rezoning. A run
