@@ -1,6 +1,6 @@
 """Engine throughput: force evaluation, neighbour rebuild and the full step.
 
-    python benchmarks/bench_engine.py            # the README table (several minutes)
+    python benchmarks/bench_engine.py            # the docs/benchmarks.md table (several minutes)
     python benchmarks/bench_engine.py --quick    # N = 2k only
     python benchmarks/bench_engine.py --terms    # only the cost of each optional term
 
@@ -9,7 +9,7 @@ particle-evaluations/s and pair-interactions/s of one force evaluation (fluid pa
 bands + body force), the time of one forced neighbour rebuild, and for the 16.5k dam break the
 full step (integrator, ghosts, amortised skin-triggered rebuilds) in particle-steps/s.
 "per CPU-second" divides by the CPU time of this process (both cores count), the basis of
-the peers' figures quoted in the README.
+the peers' figures quoted in docs/benchmarks.md.
 
 Times are medians of repeated calls after compilation. This machine is shared: compare the
 ratios within one run rather than absolute figures across runs.

@@ -1,6 +1,6 @@
 """Sweep throughput: a batch of B members in one program against B runs one after another.
 
-    python benchmarks/bench_sweep.py            # the README table (N ≈ 150, 1350, 15000)
+    python benchmarks/bench_sweep.py            # the docs/sweeps.md table (N ≈ 150, 1350, 15000)
     python benchmarks/bench_sweep.py --quick    # B = 1 and 8 only (4 at N = 15000)
     python benchmarks/bench_sweep.py --quick --cpu-time   # CPU seconds: a shared machine
 

@@ -3,9 +3,9 @@ probes of the paper (1 cm, 5 cm, 50 cm from the wall), against the finest run, f
 resolution, kernel, sound-speed factor, time-step factor, precision and neighbour skin,
 with the wall time and peak memory of each run.
 
-    python benchmarks/convergence.py                 # the README study (about an hour, 2 cores)
+    python benchmarks/convergence.py                 # docs/speed-accuracy.md (an hour, 2 cores)
     python benchmarks/convergence.py --quick         # rows 3 and 6 against 9 (minutes)
-    python benchmarks/convergence.py --liquid oil --allow-unstable ...   # oil, see README
+    python benchmarks/convergence.py --liquid oil --allow-unstable ...   # oil (same page)
 
 Every configuration runs the excitation frequencies (default ω/ω1 = 1.0 and 1.2) as one
 batch (one compiled program), in a subprocess of its own so that its peak memory (max RSS)

@@ -6,7 +6,7 @@ measured at 4H from the wall, 7 mm quoted; glycerine about 30 mm mid-tank).
 
     python benchmarks/paper_validation.py --quick          # rows 3, 1 period: cost check
     python benchmarks/paper_validation.py --allow-unstable --oil-delta-sph 0.1   # all four
-    # the README run (oil and glycerine at different sizes, then one table over both):
+    # the docs/validation.md run (oil and glycerine at different sizes, then one table over both):
     python benchmarks/paper_validation.py --cases oil/free-slip,oil/no-slip --oil-rows 15 \\
         --periods 6 --oil-delta-sph 0.1 --allow-unstable
     python benchmarks/paper_validation.py --cases glycerine/no-slip,glycerine/free-slip \\
@@ -79,7 +79,7 @@ def _parser():
         choices=["gaussian", "wendland-c2"],
         default="gaussian",
         help="the paper's Gaussian (default); Wendland C2 needs α ≥ 0.05, a still oil tank at "
-        "2 mm is not still with it (README, model notes)",
+        "2 mm is not still with it (docs/model-notes.md)",
     )
     ap.add_argument("--oil-delta-sph", type=float, default=None, metavar="DELTA")
     ap.add_argument("--oil-shifting", type=float, default=None, metavar="A")

@@ -26,7 +26,7 @@ __all__ = ["add_case_arguments", "case_from_args", "run_case", "CaseRun", "probe
 
 DEFAULT_PROBES = (0.01, 0.05, 0.5)  # distance from the left wall [m] (paper §VI-B)
 PAPER_REZONE_INTERVAL = 0.1  # [s] the paper's rezoning of its oil runs (§IV-B, §VI-C)
-AUTO_DELTA_SPH = 0.1  # δ-SPH coefficient added below eq. 7's bound (README, model notes)
+AUTO_DELTA_SPH = 0.1  # δ-SPH coefficient added below eq. 7's bound (docs/model-notes.md)
 
 
 def _auto_option(example: str):
@@ -55,8 +55,8 @@ def stable_rows(depth: float, length: float, dx_max: float) -> int:
     return rows
 
 
-# Named by their measured trade (benchmarks/convergence.py; errors and costs in README,
-# "Presets"). "balanced" is the default of every command.
+# Named by their measured trade (benchmarks/convergence.py; errors and costs in
+# docs/speed-accuracy.md, "Presets"). "balanced" is the default of every command.
 PRESETS = {
     "fast": dict(rows=6, kernel="wendland-c2", sound_speed_factor=20.0, dt_factor=1.0),
     "balanced": dict(rows=9, kernel="gaussian", sound_speed_factor=20.0, dt_factor=1.0),
@@ -80,7 +80,7 @@ def add_case_arguments(p, *, omega_ratio: bool = True, output: str = "sphjax-out
         choices=sorted(PRESETS),
         default="balanced",
         help="resolution, kernel and sound speed by their measured speed/accuracy trade "
-        "(README, 'Presets'); explicit --rows/--kernel/--sound-speed-factor/--dt-factor win",
+        "(docs/speed-accuracy.md); explicit --rows/--kernel/--sound-speed-factor/--dt-factor win",
     )
     p.add_argument(
         "--rows",

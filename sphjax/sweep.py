@@ -18,7 +18,7 @@ one compiled program, the members vmapped together and sharded over the visible 
   member its own rebuilds, single-system gathers and working set). The default, ``"auto"``,
   is 1 on a CPU, where a vmapped step costs more per member than the members one after
   another (measured: 0.61-0.85× sequential vmapped, 0.93-1.05× in blocks of one, at 150 to
-  15k particles; README, Sweeps), and the whole batch elsewhere.
+  15k particles; docs/sweeps.md), and the whole batch elsewhere.
 - Several hosts: start every process with ``jax.distributed.initialize()`` (``sphjax sweep
   --distributed``); the mesh then spans every process's devices, every process gathers each
   chunk's outputs (:func:`sphjax.run` reads the same records and overflow flags on all of

@@ -42,7 +42,7 @@ def test_far_from_the_wall_the_ghosts_do_not_matter():
 
 def test_simulation_lattice_shows_the_cleary_deficit():
     # On the simulation lattice (spacing dx, h = 1.33 dx) the same sum far from the wall is
-    # 0.94: the lattice error of Cleary's weighting (README "Model notes").
+    # 0.94: the lattice error of Cleary's weighting (docs/model-notes.md).
     h = 1.33
     sx, _ = stress_divergence(10.0, 1.0, h=h, spacing=1.0, lattice_offset=0.0)
     assert sx == pytest.approx(0.938, abs=0.01)
