@@ -49,10 +49,11 @@ def _auto_option(example: str):
 def stable_rows(depth: float, length: float, dx_max: float) -> int:
     """The fewest rows H/dx with dx ≤ ``dx_max`` that also divide the length whole (the
     spacing a refusal suggests is one the command accepts)."""
-    rows = max(1, math.ceil(depth / dx_max - 1e-9))
-    while abs(length * rows / depth - round(length * rows / depth)) > 1e-6 * length * rows:
-        rows += 1
-    return rows
+    first = max(1, math.ceil(depth / dx_max - 1e-9))
+    for rows in range(first, first + 10_000):
+        if abs(length * rows / depth - round(length * rows / depth)) <= 1e-6 * length * rows:
+            return rows
+    return first  # no whole L/dx nearby: the depth's rows alone
 
 
 # Named by their measured trade (benchmarks/convergence.py; errors and costs in
