@@ -276,14 +276,14 @@ def case_from_args(a, omega_ratio: float | None = None) -> tuple[Scene, Params]:
             "or --allow-unstable with a stabiliser (--rezone-interval, --delta-sph)"
         ) from None
     below = below_eq7(scene, params)
-    interval = getattr(a, "rezone_interval", "off")
-    if interval == "auto":
-        interval = PAPER_REZONE_INTERVAL if below else None
-    a.rezone_interval = None if interval == "off" else interval
-    delta = getattr(a, "delta_sph", None) or "off"
-    if delta == "auto":
-        delta = AUTO_DELTA_SPH if below else None
-    a.delta_sph = None if delta == "off" else delta
+
+    def resolved(value, auto):  # "auto" → ``auto`` below eq. 7's bound; "off"/None → None
+        if value == "auto":
+            return auto if below else None
+        return None if value in (None, "off") else value
+
+    a.rezone_interval = resolved(getattr(a, "rezone_interval", None), PAPER_REZONE_INTERVAL)
+    a.delta_sph = resolved(getattr(a, "delta_sph", None), AUTO_DELTA_SPH)
     if a.delta_sph is not None:
         scene = scene.replace(density_diffusion=True)
         params = params.replace(diffusion=a.delta_sph)
