@@ -64,29 +64,76 @@ def command(case: str, out: str) -> list[str]:
     ]  # fmt: skip
 
 
-def run_case(case: str, out: str) -> int:
+def _done_steps(checkpoint: str) -> int:
+    """Steps a case's checkpoint holds (0 when there is none or it cannot be read yet)."""
+    from sphjax.io import read_checkpoint
+
+    try:
+        return int(read_checkpoint(checkpoint)["meta"]["done"])
+    except (OSError, KeyError, ValueError):
+        return 0
+
+
+def _cpu_seconds(pid: int) -> float | None:
+    """CPU seconds (user + system) a live process has used so far, from /proc (Linux)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def run_case(case: str, out: str, poll_s: float = 60.0) -> int:
+    """Run or resume one case; its times go to ``OUT/<case>-times.json`` every ``poll_s``
+    seconds while it runs (so an interrupted run keeps them) and once more at its end.
+
+    ``timed_steps`` counts the steps advanced under this accounting; ``untimed_steps``, if
+    present, those advanced before it (their time is not in ``wall_s``/``cpu_s``)."""
     os.makedirs(out, exist_ok=True)
     cmd = command(case, out)
-    if os.path.exists(os.path.join(out, case + "-checkpoint.h5")):
+    checkpoint = os.path.join(out, case + "-checkpoint.h5")
+    if os.path.exists(checkpoint):
         cmd.append("--resume")
     env = dict(os.environ, XLA_FLAGS=ONE_THREAD)
     print(" ".join(cmd[2:]), file=sys.stderr, flush=True)
-    before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    w0 = time.perf_counter()
-    with open(os.path.join(out, case + ".json"), "w") as log:
-        rc = subprocess.call(cmd, env=env, stdout=log)
-    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     times_path = os.path.join(out, case + "-times.json")
-    times = {"wall_s": 0.0, "cpu_s": 0.0, "invocations": 0}
+    times = {"wall_s": 0.0, "cpu_s": 0.0, "invocations": 0, "timed_steps": 0}
     if os.path.exists(times_path):
         with open(times_path) as f:
-            times = json.load(f)
-    times["wall_s"] += time.perf_counter() - w0
-    times["cpu_s"] += (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-    times["invocations"] += 1
-    with open(times_path + ".tmp", "w") as f:
-        json.dump(times, f)
-    os.replace(times_path + ".tmp", times_path)
+            times.update(json.load(f))
+    base = dict(times)
+    start_steps = _done_steps(checkpoint)
+    w0 = time.perf_counter()
+    last_cpu = 0.0
+
+    def account(cpu: float, steps: int, end: bool = False) -> None:
+        now = dict(base, wall_s=base["wall_s"] + time.perf_counter() - w0,
+                   cpu_s=base["cpu_s"] + cpu,
+                   timed_steps=base["timed_steps"] + max(steps - start_steps, 0),
+                   invocations=base["invocations"] + 1, running=not end)  # fmt: skip
+        with open(times_path + ".tmp", "w") as f:
+            json.dump(now, f)
+        os.replace(times_path + ".tmp", times_path)
+
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    with open(os.path.join(out, case + ".json"), "w") as log:
+        child = subprocess.Popen(cmd, env=env, stdout=log)
+        while True:
+            try:
+                rc = child.wait(timeout=poll_s)
+                break
+            except subprocess.TimeoutExpired:
+                last_cpu = _cpu_seconds(child.pid) or last_cpu
+                account(last_cpu, _done_steps(checkpoint))
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    done = _done_steps(checkpoint) if os.path.exists(checkpoint) else None
+    if done is None:  # finished: the checkpoint is gone, the run holds every step
+        from sphjax.io import read_result
+
+        done = int(read_result(os.path.join(out, case + ".h5"))["meta"].get("steps", 0))
+    account(cpu, done, end=True)
     return rc
 
 
