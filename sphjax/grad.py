@@ -276,18 +276,7 @@ class Objective:
 
     def vector(self, values=None):
         """Parameter values as the vector ``fn`` takes (dict, sequence or None)."""
-        if values is None:
-            values = {}
-        if isinstance(values, dict):
-            unknown = set(values) - set(self.names)
-            if unknown:
-                raise ConfigError(f"values for {sorted(unknown)}, not in names={self.names}")
-            vals = [values.get(n, getattr(self.params, n)) for n in self.names]
-        else:
-            vals = list(values)
-            if len(vals) != len(self.names):
-                raise ConfigError(f"{len(vals)} values for names={self.names}")
-        return jnp.asarray(jnp.stack([jnp.asarray(v) for v in vals]), self.params.dtype)
+        return parameter_vector(self.params, self.names, values)
 
     def _retry(self, call, values):
         from .neighbours import enlarged
@@ -342,11 +331,32 @@ class Objective:
 
     def check_stable(self, values=None) -> float:
         """The ratio Δt / stable step at ``values`` (≤ 1: the fixed Δt is still stable)."""
-        from .integrate import stable_dt
+        return stable_ratio(self.scene, self.params, self.names, self.vector(values), self.dt)
 
-        v = self.vector(values)
-        p = self.params.replace(**{n: v[i] for i, n in enumerate(self.names)})
-        return float(self.dt / float(stable_dt(self.scene, p)))
+
+def parameter_vector(params: Params, names, values=None):
+    """Values of the parameters ``names`` as a vector: from a dict name → value (missing
+    names keep their value in ``params``), a sequence in the order of ``names``, or None."""
+    if values is None:
+        values = {}
+    if isinstance(values, dict):
+        unknown = set(values) - set(names)
+        if unknown:
+            raise ConfigError(f"values for {sorted(unknown)}, not in names={tuple(names)}")
+        vals = [values.get(n, getattr(params, n)) for n in names]
+    else:
+        vals = list(values)
+        if len(vals) != len(names):
+            raise ConfigError(f"{len(vals)} values for names={tuple(names)}")
+    return jnp.asarray(jnp.stack([jnp.asarray(v) for v in vals]), params.dtype)
+
+
+def stable_ratio(scene: Scene, params: Params, names, vector, dt: float) -> float:
+    """Δt / the stable step of ``params`` with ``names`` set to ``vector`` (≤ 1: stable)."""
+    from .integrate import stable_dt
+
+    p = params.replace(**{n: vector[i] for i, n in enumerate(names)})
+    return float(dt / float(stable_dt(scene, p)))
 
 
 def central_difference(f, x: float, rel_step: float = 1e-3, richardson: bool = True) -> float:

@@ -105,6 +105,7 @@ def simulate(
     record_every: int = 1,
     batched: bool = False,
     remat: str | int = "auto",
+    between_records: Callable[[Params, State, Neighbours], State] | None = None,
 ):
     """Advance ``n_steps`` steps of size ``dt``; record ``observe`` every ``record_every``.
 
@@ -112,6 +113,10 @@ def simulate(
     ``observe(scene, params, state)`` plus ``"t"``, stacked over the n_steps // record_every
     records (axis 0; axis 1 when batched). ``state`` must have its rates evaluated
     (:func:`sphjax.integrate.prime`). Overflow is data: ``nb.overflowed``.
+    ``between_records(params, state, nb) -> state``, of one system (vmapped over a batch), is
+    applied
+    to the carry after each record is taken (the tangent filters of :mod:`sphjax.ensemble`:
+    the identity on values, acting on derivatives only).
 
     ``remat`` is the checkpoint policy of reverse-mode differentiation (it changes nothing
     else: the forward computation is the same for every policy):
@@ -194,7 +199,16 @@ def simulate(
 
     def one_record(carry, _):
         carry, _ = nested_scan(one_step, carry, record_every, inner)
-        return carry, record(carry[0])
+        out = record(carry[0])
+        if between_records is not None:
+            s, n, count = carry
+            s = (
+                jax.vmap(between_records)(params, s, n)
+                if batched
+                else between_records(params, s, n)
+            )
+            carry = (s, n, count)
+        return carry, out
 
     carry = (state, nb, jnp.zeros((), jnp.int32))
     if inner > 1:  # keep each record's carry (fewer than n^(1 − 1/L) / RECORD_GROUPING)
