@@ -1,0 +1,347 @@
+"""Gradients of losses over whole, chaotic runs: ensembles of perturbed starts and filtered
+tangents.
+
+The pointwise derivative of a long SPH run is no use: the particles' trajectories are chaotic,
+the exact tangent grows by ~e⁴⁸ over 10⁴ steps (:mod:`sphjax.grad`), and over the 10-period
+records that calibration needs it overflows. What a fit needs is the derivative of the
+*expected* loss, ⟨L⟩(θ): the loss averaged over the runs that differ only in what the
+experiment does not control (here the particles' start, perturbed by ``scale`` · dx). Its
+estimator here:
+
+- **an ensemble of M perturbed starts**, advanced in one program (vmapped, one rebuild
+  decision for the batch): ⟨L⟩ ≈ the mean of the members' losses, and the spread of the
+  members gives its standard error;
+- **a filtered tangent** (forward mode, one jvp per parameter): within a window of W steps
+  the tangent is exact; at the end of each window it is filtered (:func:`tangent_filter`).
+  ``"smooth"`` replaces each particle's tangent of position, velocity and density by its
+  kernel average over the fluid neighbours (``passes`` times): the part of the tangent that
+  varies from particle to particle, where the chaotic growth lives (neighbours trading
+  places), is removed, and the part that varies on the scale of the flow (the wave's
+  sensitivity: the surface displaced, the velocity field changed) is kept and carried on to
+  the next window. ``"reset"`` zeroes the tangent instead (the truncated, windowed
+  sensitivity: only the effect of θ within the last window); ``"none"`` is the exact tangent.
+
+What it estimates and its bias. With ``"none"`` and W = ∞ the estimator is the mean of the
+members' exact gradients, which is unbiased for d⟨L⟩/dθ only while the tangent is not chaotic
+(≲ 10³ steps here). ``"reset"`` drops every effect of θ older than W: over a record that
+remembers its forcing for a damping time τ ≫ W (a wave's amplitude), it is biased towards
+zero by about W/τ. ``"smooth"`` drops only the particle-scale part of the tangent at every
+window end; its bias is that of the smoothing on the flow-scale part (a kernel average
+per pass: O(h²) against the wave length, larger in the boundary layer, whose profile it
+blurs) plus whatever of the chaotic growth is not removed. These are measured against
+central differences of ⟨L⟩ (``benchmarks/ensemble_gradient.py``; ``docs/gradients.md``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .checks import check_run
+from .config import ConfigError, Params, Scene
+from .forces import rates
+from .grad import _check_names, parameter_vector, stable_ratio
+from .integrate import prime
+from .kernels import kernel_w
+from .neighbours import Neighbours, allocate, enlarged
+from .run import choose_dt, simulate
+from .state import State, initial_state
+
+__all__ = ["ESTIMATORS", "FILTERS", "perturbed_states", "tangent_filter", "EnsembleObjective"]
+
+FILTERS = ("none", "reset", "smooth")
+
+
+def perturbed_states(scene: Scene, params: Params, members: int, scale: float = 1e-3, seed=0):
+    """A batch of ``members`` starting states [M, ...]: the scene's start with every particle
+    displaced by ``scale`` · dx · N(0, 1) in each direction (independent draws, ``seed``);
+    velocity and density as :func:`sphjax.initial_state` gives them."""
+    if not (isinstance(members, int) and members >= 1):
+        raise ConfigError(f"members={members!r} must be an int ≥ 1")
+    if not (math.isfinite(scale) and scale >= 0):
+        raise ConfigError(f"scale={scale!r} must be finite and ≥ 0 (a fraction of dx)")
+    s0 = initial_state(scene, params)
+    noise = jax.random.normal(jax.random.PRNGKey(seed), (members,) + s0.x.shape, s0.x.dtype)
+    xs = s0.x[None] + (scale * scene.dx) * noise
+    return jax.vmap(lambda x: dataclasses.replace(s0, x=x))(xs)
+
+
+def _smooth(scene: Scene, x, idx, fields):
+    """Kernel (Shepard) averages over each particle and its fluid neighbours of ``fields``
+    (arrays [n] or [n, 2]), with positions ``x`` [n, 2] held fixed: linear in the fields."""
+    pad = jnp.concatenate([x, jnp.full((1, 2), 1e4, x.dtype)])
+    r = x[:, None, :] - pad[idx]
+    w = kernel_w(scene.kernel, jnp.sum(r * r, axis=-1), scene.h)  # [n, K]; pads weigh 0
+    w0 = kernel_w(scene.kernel, jnp.zeros((), x.dtype), scene.h)
+    norm = w0 + jnp.sum(w, axis=-1)
+
+    def one(f):
+        fp = jnp.concatenate([f, jnp.zeros((1,) + f.shape[1:], f.dtype)])
+        nb = fp[idx]  # [n, K(, 2)]
+        ww = w if f.ndim == 1 else w[..., None]
+        nn = norm if f.ndim == 1 else norm[:, None]
+        return (w0 * f + jnp.sum(ww * nb, axis=1)) / nn
+
+    return [one(f) for f in fields]
+
+
+def tangent_filter(scene: Scene, every: int, mode: str = "smooth", passes: int = 1):
+    """A function ``(state, nb) -> state`` for :func:`sphjax.simulate`'s ``between_records``:
+    the identity on values; on derivatives (jvp and its transpose, so forward and reverse
+    mode), at steps that are multiples of ``every``, ``"smooth"`` replaces the tangents of
+    x, v and δ by ``passes`` kernel averages over the fluid neighbours, ``"reset"`` zeroes
+    them, ``"none"`` leaves them; the rates' tangents follow (the rates are evaluated once
+    more at the filtered state, their values kept bit for bit)."""
+    if mode not in FILTERS:
+        raise ConfigError(f"filter={mode!r} must be one of {', '.join(map(repr, FILTERS))}")
+    if not (isinstance(every, int) and every >= 1):
+        raise ConfigError(f"window={every!r} must be an int ≥ 1 (steps)")
+    if not (isinstance(passes, int) and passes >= 1):
+        raise ConfigError(f"passes={passes!r} must be an int ≥ 1")
+
+    @jax.custom_jvp
+    def filt(fields, x, idx, step):
+        return fields
+
+    @filt.defjvp
+    def filt_jvp(primals, tangents):
+        fields, x, idx, step = primals
+        t = tangents[0]
+        if mode == "reset":
+            new = jax.tree.map(jnp.zeros_like, t)
+        else:
+            new = list(t)
+            for _ in range(passes):
+                new = _smooth(scene, x, idx, new)
+        on = step % every == 0
+        out = [jnp.where(on, a, b) for a, b in zip(new, t, strict=True)]
+        return fields, out
+
+    def between(params: Params, state: State, nb: Neighbours) -> State:
+        fields = [state.x, state.v, state.delta]
+        x = jax.lax.stop_gradient(state.x)
+        xs, v, d = filt(fields, x, nb.idx, state.step)
+        # the rates' tangents made consistent with the filtered state: their values are kept
+        # exactly, their tangents are those of the rates evaluated at the filtered state
+        a, dd, _ = rates(scene, params, xs, v, d, state.t, nb)
+        sg = jax.lax.stop_gradient
+        on = state.step % every == 0
+        a = jnp.where(on, sg(state.dvdt) + (a - sg(a)), state.dvdt)
+        dd = jnp.where(on, sg(state.ddelta) + (dd - sg(dd)), state.ddelta)
+        return dataclasses.replace(state, x=xs, v=v, delta=d, dvdt=a, ddelta=dd)
+
+    return between
+
+
+ESTIMATORS = ("perturbation", "tangent")
+
+
+@dataclasses.dataclass
+class EnsembleObjective:
+    """The ensemble-averaged loss ⟨L⟩ over ``members`` perturbed starts and an estimate of
+    its gradient, as a function of chosen scalar parameters.
+
+    ``loss(records) -> scalar`` takes the records of one member (as :class:`sphjax.grad.
+    Objective`'s loss does); ⟨L⟩ is their mean. Duration ``n_steps`` or ``t_end``; Δt fixed
+    at ``dt`` or ``dt_factor`` of the stable step. ``scale`` and ``seed`` set the starts
+    (:func:`perturbed_states`).
+
+    ``estimator``:
+
+    - ``"perturbation"`` (default): each member runs twice, at θ·e^(σξ) and θ·e^(−σξ)
+      (σ = ``sigma`` in log-parameter; ξ a random direction with E[ξξᵀ] = I, ±1 for one
+      parameter), from the same start (common random numbers). The estimate
+      (1/M) Σ (L⁺ − L⁻) ξ / 2σ is unbiased for the gradient of ⟨L⟩ smoothed over log θ
+      (Gaussian smoothing, as evolution strategies use on chaotic unrolled systems); it
+      differs from d⟨L⟩/dlog θ by about σ² times the third derivative / 6, and needs no
+      derivative of the trajectory. ⟨L⟩ is reported as the mean of the 2M runs.
+    - ``"tangent"``: one run per member, forward-mode tangent with the filter
+      ``filter``/``passes`` applied every ``window`` steps (a multiple of ``record_every``;
+      :func:`tangent_filter`). Measured in the sloshing tank (benchmarks/ensemble_gradient.py):
+      "smooth" does not contain the chaotic growth and "reset" is biased towards zero by
+      about the window over the record's memory; kept for short records and for study.
+
+    ``value_and_grad(v)`` returns (⟨L⟩, {name: d⟨L⟩/dname estimate}) and keeps the runs'
+    losses in ``last_losses`` and the members' gradient estimates in ``last_grads``
+    [M, len(names)]; ``values(v)`` the members' losses at ``v`` itself (forward only, M runs).
+    ``neighbours``: one member's list to start from (e.g. ``first_list()`` of an objective
+    whose runs enlarged it), else one allocated for the start; an overflow re-runs with a
+    larger list.
+    """
+
+    scene: Scene
+    params: Params
+    loss: Callable
+    names: Sequence[str] = ("mu",)
+    members: int = 8
+    n_steps: int | None = None
+    t_end: float | None = None
+    dt: float | None = None
+    dt_factor: float = 0.9
+    observe: Callable | None = None
+    record_every: int = 1
+    estimator: str = "perturbation"
+    sigma: float = 0.1
+    window: int | None = None
+    filter: str = "smooth"
+    passes: int = 1
+    scale: float = 1e-3
+    seed: int = 0
+    allow_unstable: bool = False
+    neighbours: Neighbours | None = None
+
+    def __post_init__(self):
+        self.names = _check_names(self.params, self.names)
+        check_run(self.scene, self.params, allow_unstable=self.allow_unstable)
+        if self.params.rho0.ndim != 0:
+            raise ConfigError("EnsembleObjective takes one parameter set, not a batch")
+        if self.estimator not in ESTIMATORS:
+            raise ConfigError(
+                f"estimator={self.estimator!r} must be one of {', '.join(map(repr, ESTIMATORS))}"
+            )
+        if not (math.isfinite(self.sigma) and 0 < self.sigma <= 1):
+            raise ConfigError(f"sigma={self.sigma!r} must be in (0, 1] (a log-parameter step)")
+        if not (isinstance(self.record_every, int) and self.record_every > 0):
+            raise ConfigError(f"record_every={self.record_every!r} must be an int > 0")
+        n, dt = choose_dt(
+            self.scene, self.params, self.t_end, self.n_steps, self.dt, self.dt_factor
+        )
+        n = int(math.ceil(n / self.record_every)) * self.record_every
+        if n <= 0:
+            raise ConfigError(f"n_steps={n} must be > 0")
+        self.n_steps, self.dt = n, float(np.asarray(dt))
+        if self.window is None:
+            self.window = self.record_every
+        if self.window % self.record_every:
+            raise ConfigError(
+                f"window={self.window} steps must be a multiple of record_every={self.record_every}"
+            )
+        flt = tangent_filter(self.scene, self.window, self.filter, self.passes)
+        self._filter = None if self.filter == "none" or self.estimator != "tangent" else flt
+        self.times = np.arange(1, n // self.record_every + 1) * self.record_every * self.dt
+        self.starts = perturbed_states(self.scene, self.params, self.members, self.scale, self.seed)
+        d = len(self.names)
+        xi = np.random.default_rng(self.seed).standard_normal((self.members, d))
+        # directions of length √d: E[ξξᵀ] = I, and ±1 for one parameter
+        self.directions = xi / np.linalg.norm(xi, axis=1, keepdims=True) * math.sqrt(d)
+        nb = self.neighbours  # one member's list to start from (a run's enlarged one), or new
+        self._nb1 = allocate(self.scene, self.starts.x[0]) if nb is None else nb
+        self._compile()
+
+    @property
+    def runs(self) -> int:
+        """Systems advanced for one gradient estimate: 2M (perturbation) or M (tangent)."""
+        return 2 * self.members if self.estimator == "perturbation" else self.members
+
+    def _compile(self):
+        scene, base, names, nb1 = self.scene, self.params, self.names, self._nb1
+        dt = jnp.asarray(self.dt, base.dtype)
+        starts = self.starts
+
+        def losses_at(pvals, states):
+            """Losses [B] of the runs with parameter rows ``pvals`` [B, d] from ``states``."""
+            b = pvals.shape[0]
+            pb = jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + jnp.shape(a)), base)
+            pb = pb.replace(**{n: pvals[:, i] for i, n in enumerate(names)})
+            nb0 = jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + a.shape), nb1)
+            s = jax.vmap(lambda pp, st, nn: prime(scene, pp, st, nn))(pb, states, nb0)
+            _, nb_out, records, _ = simulate(
+                scene, pb, s, nb0, n_steps=self.n_steps, dt=jnp.broadcast_to(dt, (b,)),
+                observe=self.observe, record_every=self.record_every, batched=True,
+                remat="none", between_records=self._filter,
+            )  # fmt: skip
+            return jax.vmap(self.loss)(records), (records, nb_out)
+
+        m = self.members
+
+        def at(values):
+            return losses_at(jnp.broadcast_to(values, (m, len(names))), starts)
+
+        def tangent(values):
+            basis = jnp.eye(len(names), dtype=values.dtype)
+            primal, (grads, _) = jax.vmap(
+                lambda e: jax.jvp(at, (values,), (e,)), out_axes=(None, 0)
+            )(basis)
+            losses, (records, nb_out) = primal
+            return losses, grads.T, records, nb_out  # grads [M, d]
+
+        xi = jnp.asarray(self.directions, base.dtype)
+        sigma = self.sigma
+        both = jax.tree.map(lambda a: jnp.concatenate([a, a]), starts)
+
+        def perturbation(values):
+            up = values[None] * jnp.exp(sigma * xi)
+            down = values[None] * jnp.exp(-sigma * xi)
+            losses, (records, nb_out) = losses_at(jnp.concatenate([up, down]), both)
+            lp, lm = losses[:m], losses[m:]
+            glog = ((lp - lm) / (2 * sigma))[:, None] * xi  # [M, d]: d⟨L⟩/dlog θ, per pair
+            return losses, glog / values[None], records, nb_out
+
+        self._value = jax.jit(at)
+        self._grad = jax.jit(tangent if self.estimator == "tangent" else perturbation)
+
+    def _retry(self, call, values):
+        v = parameter_vector(self.params, self.names, values)
+        for _ in range(4):
+            out = call(v)
+            nb_out = out[-1]  # the members' lists as the run left them: they know what overflowed
+            if not bool(jnp.any(nb_out.overflowed)):
+                return out
+            self._nb1 = enlarged(self.scene, self.starts.x[0], nb_out)
+            self._compile()
+        raise RuntimeError("neighbour list still overflows after 4 enlargements")
+
+    def first_list(self) -> Neighbours:
+        """One member's list as the objective holds it now (enlarged by any overflow)."""
+        return self._nb1
+
+    def vector(self, values=None):
+        """Parameter values as a vector (dict, sequence or None), as :class:`Objective`."""
+        return parameter_vector(self.params, self.names, values)
+
+    def check_stable(self, values=None) -> float:
+        """The largest ratio Δt / stable step over the runs at ``values`` (≤ 1: stable);
+        with "perturbation", at the parameters the runs use, θ e^(±σξ)."""
+        v = np.asarray(self.vector(values), np.float64)
+        rows = [v]
+        if self.estimator == "perturbation":
+            rows = [v * np.exp(s * self.sigma * x) for x in self.directions for s in (1, -1)]
+        ratio = lambda r: stable_ratio(self.scene, self.params, self.names, r, self.dt)
+        return max(ratio(jnp.asarray(r, self.params.dtype)) for r in rows)
+
+    def values(self, values=None) -> np.ndarray:
+        """The members' losses [M] at ``values`` (forward only)."""
+
+        def call(v):
+            losses, (rec, nb_out) = self._value(v)
+            return losses, rec, nb_out
+
+        losses, rec, _ = self._retry(call, values)
+        self.last_records = jax.tree.map(np.asarray, rec)
+        return np.asarray(losses, np.float64)
+
+    def value(self, values=None) -> float:
+        """⟨L⟩ at ``values``: the mean of the members' losses."""
+        return float(np.mean(self.values(values)))
+
+    def value_and_grad(self, values=None):
+        """(⟨L⟩, {name: estimate of d⟨L⟩/dname}); the records of the runs (2M with
+        "perturbation": the θ·e^(σξ) runs first) in ``last_records``."""
+        losses, g, rec, _ = self._retry(self._grad, values)
+        self.last_records = jax.tree.map(np.asarray, rec)
+        self.last_losses = np.asarray(losses, np.float64)
+        self.last_grads = np.asarray(g, np.float64)
+        mean = self.last_grads.mean(axis=0)
+        return float(self.last_losses.mean()), {n: float(mean[i]) for i, n in enumerate(self.names)}
+
+    def standard_error(self) -> dict:
+        """Standard errors over the members of the last ⟨L⟩ and gradient estimates."""
+        se = lambda a: float(np.std(a, ddof=1) / math.sqrt(len(a))) if len(a) > 1 else math.nan
+        out = {"loss": se(self.last_losses)}
+        out.update({n: se(self.last_grads[:, i]) for i, n in enumerate(self.names)})
+        return out

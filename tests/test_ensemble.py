@@ -1,0 +1,139 @@
+"""The ensemble estimator (sphjax.ensemble): perturbed starts, tangent filters, gradients of
+the ensemble-averaged loss against central differences."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sphjax import scenes
+from sphjax.config import ConfigError
+from sphjax.ensemble import EnsembleObjective, _smooth, perturbed_states, tangent_filter
+from sphjax.grad import Objective
+from sphjax.integrate import prime
+from sphjax.neighbours import allocate
+from sphjax.probes import depth_at
+from sphjax.run import simulate
+from sphjax.state import initial_state
+
+# A short tank (0.3 m, H/dx = 3: 45 particles) swayed at its first mode: cheap, and its
+# exact tangent over a few hundred steps is not yet chaotic.
+LENGTH, DEPTH = 0.3, 0.06
+
+
+@pytest.fixture(scope="module")
+def tank():
+    scene, params = scenes.sloshing_tank(length=LENGTH, depth=DEPTH, rows=3, omega_ratio=1.0)
+    return scene, params
+
+
+def _observe(sc, p, s):
+    return {"depth": depth_at(sc, s.x, jnp.asarray([0.02, 0.15], s.x.dtype))}
+
+
+def _loss(records):
+    return jnp.mean((records["depth"] - DEPTH) ** 2) * 1e4
+
+
+def test_perturbed_starts_differ_by_the_asked_scale(tank):
+    scene, params = tank
+    s = perturbed_states(scene, params, 3, scale=1e-3, seed=1)
+    x0 = initial_state(scene, params).x
+    d = np.asarray(s.x - x0[None]) / scene.dx
+    assert d.shape == (3,) + x0.shape
+    assert 0.7e-3 < float(np.std(d)) < 1.3e-3  # N(0, 1) · 1e-3 dx, 270 draws
+    assert not np.allclose(d[0], d[1])
+    np.testing.assert_array_equal(perturbed_states(scene, params, 2, 0.0).x[1], x0)
+    with pytest.raises(ConfigError, match="members"):
+        perturbed_states(scene, params, 0)
+
+
+def test_smoothing_keeps_uniform_fields_and_damps_particle_scale_ones(tank):
+    scene, params = tank
+    x = initial_state(scene, params).x
+    nb = allocate(scene, x)
+    ones = jnp.ones(x.shape[0], x.dtype)
+    (u,) = _smooth(scene, x, nb.idx, [ones])
+    np.testing.assert_allclose(np.asarray(u), 1.0, rtol=1e-6)
+    # a checkerboard (the lattice's shortest wave) loses most of its amplitude in one pass
+    i = np.round(np.asarray(x) / scene.dx - 0.5).astype(int)
+    chess = jnp.asarray((-1.0) ** (i[:, 0] + i[:, 1]), x.dtype)
+    (c,) = _smooth(scene, x, nb.idx, [chess])
+    assert float(jnp.max(jnp.abs(c))) < 0.5
+
+
+def test_the_filter_changes_derivatives_only(tank):
+    """Records with a filter applied are bit for bit those without; the tangents are not."""
+    scene, params = tank
+    nb = allocate(scene, initial_state(scene, params).x)
+    dt = jnp.asarray(2e-4, params.dtype)
+
+    def run(mu, between):
+        p = params.replace(mu=mu)
+        s = prime(scene, p, initial_state(scene, p), nb)
+        out = simulate(scene, p, s, nb, n_steps=200, dt=dt, observe=_observe, record_every=20,
+                       between_records=between)  # fmt: skip
+        return out[2]["depth"]
+
+    filt = tangent_filter(scene, 40, "reset")
+    mu = params.mu
+    plain = jax.jit(lambda m: run(m, None))(mu)
+    filtered = jax.jit(lambda m: run(m, filt))(mu)
+    np.testing.assert_array_equal(np.asarray(plain), np.asarray(filtered))
+    tangent = lambda f: jax.jit(lambda m: jax.jvp(f, (m,), (jnp.ones_like(m),))[1])(mu)
+    t_plain = tangent(lambda m: run(m, None))
+    t_reset = tangent(lambda m: run(m, filt))
+    # equal up to the first window end (step 40, records 0-1), different after it
+    np.testing.assert_allclose(np.asarray(t_reset[:2]), np.asarray(t_plain[:2]), rtol=1e-5)
+    assert not np.allclose(np.asarray(t_reset[-1]), np.asarray(t_plain[-1]), rtol=1e-2)
+
+
+def test_without_a_filter_one_member_is_the_exact_gradient(tank):
+    scene, params = tank
+    kw = dict(names=("mu",), n_steps=300, dt=2e-4, observe=_observe, record_every=20)
+    exact = Objective(scene, params, _loss, **kw).forward_grad()
+    ens = EnsembleObjective(
+        scene, params, _loss, members=1, scale=0.0, estimator="tangent", filter="none", **kw
+    )
+    val, g = ens.value_and_grad()
+    assert val == pytest.approx(exact[0], rel=1e-5)
+    assert g["mu"] == pytest.approx(exact[1]["mu"], rel=1e-4)
+
+
+def test_estimator_options_are_checked(tank):
+    scene, params = tank
+    kw = dict(names=("mu",), n_steps=40, dt=2e-4, observe=_observe, record_every=20)
+    with pytest.raises(ConfigError, match="window=30 steps must be a multiple"):
+        EnsembleObjective(scene, params, _loss, window=30, **kw)
+    with pytest.raises(ConfigError, match="filter='blur'"):
+        EnsembleObjective(scene, params, _loss, filter="blur", **kw)
+    with pytest.raises(ConfigError, match="estimator='adjoint'"):
+        EnsembleObjective(scene, params, _loss, estimator="adjoint", **kw)
+    with pytest.raises(ConfigError, match="sigma=0"):
+        EnsembleObjective(scene, params, _loss, sigma=0.0, **kw)
+
+
+def test_the_perturbation_estimate_follows_central_differences_of_the_ensemble_loss(tank):
+    """Over 2 periods of the short tank (≈ 9000 steps, past the point where one member's
+    exact tangent has grown by orders of magnitude): the perturbation estimate of
+    d⟨L⟩/dlog μ (6 pairs, σ = 0.1) has the sign of paired central differences of ⟨L⟩ on
+    starts of their own (8 pairs, log step 0.2) and lies within 3 combined standard errors
+    of it."""
+    scene, params = tank
+    period = 2 * math.pi / float(params.omega)
+    kw = dict(names=("mu",), t_end=2 * period, observe=_observe, record_every=40)
+    mu = float(params.mu)
+    ref = EnsembleObjective(scene, params, _loss, members=8, seed=1000, **kw)
+    h = 0.2
+    d = (ref.values([mu * math.exp(h)]) - ref.values([mu * math.exp(-h)])) / (2 * h)
+    fd, fd_se = float(d.mean()), float(d.std(ddof=1) / math.sqrt(len(d)))
+    assert abs(fd) > 3 * fd_se  # the reference resolves the slope
+    ens = EnsembleObjective(scene, params, _loss, members=6, sigma=0.1, seed=0,
+                            neighbours=ref.first_list(), **kw)  # fmt: skip
+    _, g = ens.value_and_grad([mu])
+    est, est_se = g["mu"] * mu, ens.standard_error()["mu"] * mu
+    assert np.sign(est) == np.sign(fd)
+    assert abs(est - fd) < 3 * math.hypot(est_se, fd_se)
+    assert ens.runs == 12 and ens.last_grads.shape == (6, 1)
