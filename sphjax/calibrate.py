@@ -39,6 +39,11 @@ from .config import ConfigError, Params, Scene
 __all__ = ["Reference", "load_reference", "FitResult", "calibrate", "write_fit", "plot_fit"]
 
 FITTABLE = ("alpha", "mu", "omega", "amplitude", "c_s")
+# estimator="auto" differentiates one run exactly up to this many steps (the exact gradient
+# matches central differences over 10³ steps and is chaotic beyond ~10⁴, sphjax.grad) and
+# fits the ensemble-averaged loss with filtered tangents beyond (sphjax.ensemble).
+EXACT_STEPS = 3000
+ESTIMATORS = ("auto", "exact", "perturbation", "tangent")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,6 +58,22 @@ class Reference:
     values: np.ndarray
     probe_x: np.ndarray
     columns: tuple[str, ...]
+
+    def maxima(self, period: float) -> Reference:
+        """A series as its per-period maxima over the windows (kT, (k+1)T] (the paper's
+        statistic, :func:`sphjax.probes.period_maxima`); maxima are returned as they are."""
+        if self.kind == "maxima":
+            return self
+        from .probes import period_maxima
+
+        m, _, _ = period_maxima(self.t, self.values, period)
+        if len(m) == 0:
+            raise ConfigError(
+                f"{self.path}: the series lasts {self.t[-1]:g} s, less than one period "
+                f"({period:g} s); per-period maxima need at least one whole period"
+            )
+        t = np.arange(len(m), dtype=np.float64)
+        return dataclasses.replace(self, kind="maxima", t=t, values=np.asarray(m, np.float64))
 
     def check_scene(self, scene: Scene) -> None:
         """Refuse probes outside the tank of ``scene``."""
@@ -237,6 +258,8 @@ class FitResult:
     wall_time: float
     dt: float
     n_steps: int
+    estimator: str = "exact"
+    members: int = 1
 
 
 def _loss_fn(ref: Reference, times, depth, fit_from, period, temperature):
@@ -292,6 +315,13 @@ def calibrate(
     log: Callable[[dict], None] | None = None,
     allow_unstable: bool = False,
     rezone_interval: float | None = None,
+    estimator: str = "auto",
+    members: int = 4,
+    sigma: float = 0.1,
+    window_periods: float = 0.05,
+    tangent_filter: str = "reset",
+    scale: float = 1e-3,
+    seed: int = 0,
 ) -> FitResult:
     """Fit ``names`` (from α, μ, ω, A, c_s) of ``params`` to ``reference`` by Adam.
 
@@ -304,6 +334,17 @@ def calibrate(
     ``tol``: stop when an iteration changes every log-parameter by less than this.
     ``log(entry)`` is called after every iteration. ``rezone_interval`` [s]: rezone onto the
     lattice this often (:mod:`sphjax.rezone`).
+
+    ``estimator``: "exact" differentiates one run (exact, and useful while the run is short:
+    ≲ 10³-10⁴ steps, beyond which the particles' chaos makes the pointwise gradient grow
+    without bound); "perturbation" fits the loss averaged over ``members`` starts perturbed
+    by ``scale`` · dx (``seed``), each run at θ·e^(±σξ) (``sigma``), whose gradient it
+    estimates without differentiating the trajectory (:class:`sphjax.ensemble.
+    EnsembleObjective`); "tangent" the same ensemble with windowed forward-mode tangents
+    (``window_periods`` excitation periods, filter ``tangent_filter``; biased, for study);
+    "auto" (default) is "exact" up to ``EXACT_STEPS`` steps and "perturbation" beyond. With an
+    ensemble the loss, the gradient and ``rms`` are ensemble means, and ``fitted``/``first``
+    are the first member's series.
     Adam (optax) steps θ = log(p/p0) with a
     cosine-decayed ``learning_rate`` and momentum ``b1`` = 0.5 (optax's 0.9 overshoots a
     near-quadratic minimum by tens of percent and needs ≫ 30 iterations to settle).
@@ -319,6 +360,10 @@ def calibrate(
     for n in names:
         if n not in FITTABLE:
             raise ConfigError(f"cannot fit {n!r}: choose from {', '.join(FITTABLE)}")
+    if estimator not in ESTIMATORS:
+        raise ConfigError(
+            f"estimator={estimator!r} must be one of {', '.join(map(repr, ESTIMATORS))}"
+        )
     if mode not in ("auto", "reverse", "forward"):
         raise ConfigError(f"mode={mode!r} must be 'auto', 'reverse' or 'forward'")
     if mode == "auto":  # measured (bench_grad.py, 80 / 1350 particles): 1 jvp costs 2.5 /
@@ -370,18 +415,32 @@ def calibrate(
 
     times = (np.arange(1, n_steps // record_every + 1) * record_every) * dt
     loss, misfit, _ = _loss_fn(reference, times, depth, fit_from, period, temperature)
-    obj = Objective(
-        scene,
-        params,
-        loss,
+    if estimator == "auto":
+        estimator = "exact" if n_steps <= EXACT_STEPS else "perturbation"
+    common = dict(
         names=names,
         n_steps=n_steps,
         dt=dt,
         observe=observe,
         record_every=record_every,
-        remat=remat,
         allow_unstable=allow_unstable,
     )
+    if estimator == "exact":
+        obj = Objective(scene, params, loss, remat=remat, **common)
+        grad_fn = obj.value_and_grad if mode == "reverse" else obj.forward_grad
+        member0 = lambda r: r
+    else:
+        from .ensemble import EnsembleObjective
+
+        window = max(1, round(window_periods * period / (record_every * dt))) * record_every
+        obj = EnsembleObjective(
+            scene, params, loss, members=members, estimator=estimator, sigma=sigma,
+            window=window, filter=tangent_filter, scale=scale, seed=seed, **common,
+        )  # fmt: skip
+        grad_fn = obj.value_and_grad
+        member0 = lambda r: jax.tree.map(lambda a: a[0], r)
+        obj.values([float(getattr(params, n)) for n in names])
+        first = member0(obj.last_records)["depth"] - depth  # the first member at the start
     p0 = np.array([float(getattr(params, n)) for n in names])
     theta = jnp.zeros(len(names))
     # Adam with a cosine-decayed step: full steps while far off, small ones to settle
@@ -390,8 +449,8 @@ def calibrate(
     opt = optax.adam(schedule, b1=b1)
     state = opt.init(theta)
     history = []
-    grad_fn = obj.value_and_grad if mode == "reverse" else obj.forward_grad
-    first = None
+    if estimator == "exact":
+        first = None
     for it in range(iterations):
         values = p0 * np.exp(np.asarray(theta, np.float64))
         ratio = obj.check_stable(values)
@@ -402,12 +461,18 @@ def calibrate(
             )
         val, g = grad_fn(values)
         if not math.isfinite(val) or not all(math.isfinite(v) for v in g.values()):
+            hint = (
+                f"the exact gradient of a run of {n_steps} steps is chaotic: use the ensemble "
+                "estimator (estimator='ensemble', CLI --estimator ensemble)"
+                if estimator == "exact" and n_steps > EXACT_STEPS
+                else "lower the learning rate or start nearer"
+            )
             raise ConfigError(
                 f"iteration {it}: non-finite loss or gradient at {dict(zip(names, values))}; "
-                "lower the learning rate or start nearer"
+                + hint
             )
         if first is None:
-            first = obj.last_records["depth"] - depth
+            first = member0(obj.last_records)["depth"] - depth
         # d loss / d theta = d loss / d p · p
         gth = jnp.asarray([g[n] * v for n, v in zip(names, values)])
         entry = {"iteration": it, "loss": val, **dict(zip(names, values.tolist()))}
@@ -420,10 +485,17 @@ def calibrate(
         if tol > 0 and float(jnp.max(jnp.abs(updates))) < tol:
             break
     values = p0 * np.exp(np.asarray(theta, np.float64))
-    rec = obj.records(values)
+    if estimator == "exact":
+        rec = obj.records(values)
+        final_loss = float(loss(jax.tree.map(jnp.asarray, rec)))
+        rms = float(np.sqrt(np.mean(np.asarray(misfit(jnp.asarray(rec["depth"] - depth))) ** 2)))
+    else:
+        final_loss = obj.value(values)
+        etas = obj.last_records["depth"] - depth
+        rms = float(np.sqrt(np.mean([np.mean(np.asarray(misfit(jnp.asarray(e))) ** 2)
+                                     for e in etas])))  # fmt: skip
+        rec = member0(obj.last_records)
     eta = rec["depth"] - depth
-    final_loss = float(loss(jax.tree.map(jnp.asarray, rec)))
-    rms = float(np.sqrt(np.mean(np.asarray(misfit(jnp.asarray(eta))) ** 2)))
     entry = {"iteration": len(history), "loss": final_loss, **dict(zip(names, values.tolist()))}
     if log is not None:
         log(entry)
@@ -444,6 +516,8 @@ def calibrate(
         wall_time=time.perf_counter() - t0,
         dt=float(dt),
         n_steps=n_steps,
+        estimator=estimator,
+        members=1 if estimator == "exact" else members,
     )
 
 
@@ -474,6 +548,8 @@ def write_fit(path, fit: FitResult, scene: Scene, params: Params) -> None:
             "period": fit.period,
             "dt": fit.dt,
             "n_steps": fit.n_steps,
+            "estimator": fit.estimator,
+            "members": fit.members,
             "wall_time_s": fit.wall_time,
         }
         f.attrs["meta"] = json.dumps(meta)

@@ -57,6 +57,35 @@ def register(subparsers) -> None:
         help="checkpoint policy of reverse mode: none, steps, nested, levels (int) or auto "
         "(default: steps when every step's carry fits in 1 GiB, else nested)",
     )
+    c.add_argument(
+        "--statistic",
+        choices=["series", "maxima"],
+        default="series",
+        help="fit a series reference as it is, or its per-period maxima (the paper's "
+        "statistic; a maxima reference is fitted as maxima either way)",
+    )
+    c.add_argument(
+        "--estimator",
+        choices=["auto", "exact", "perturbation", "tangent"],
+        default="auto",
+        help="gradient of one run (exact; for runs up to a few thousand steps) or of the loss "
+        "averaged over perturbed starts (perturbation: for whole records; tangent: windowed "
+        "tangents, biased); auto: exact up to 3000 steps, else perturbation",
+    )
+    c.add_argument("--members", type=int, default=4, help="ensemble members (perturbed starts)")
+    c.add_argument(
+        "--sigma",
+        type=float,
+        default=0.1,
+        help="perturbation estimator: the runs' step in log-parameter, θ·exp(±σ)",
+    )
+    c.add_argument(
+        "--window-periods",
+        type=float,
+        default=0.05,
+        help="tangent estimator: window [excitation periods] after which the tangent is reset",
+    )
+    c.add_argument("--seed", type=int, default=0, help="ensemble: the starts' seed")
     c.set_defaults(dt_factor=0.9)  # --dt-factor comes with the case options
     c.set_defaults(func=cmd_calibrate)
 
@@ -94,6 +123,14 @@ def cmd_calibrate(a) -> int:
     names = tuple(s.strip() for s in a.fit.split(",") if s.strip())
     remat = int(a.remat) if a.remat.isdigit() else a.remat
     ref = load_reference(a.reference, probes=_probe_map(a.reference_probes), scene=scene)
+    if not (isinstance(a.members, int) and a.members >= 1):
+        raise ConfigError(f"--members {a.members}: give an int ≥ 1, e.g. --members 4")
+    if not (math.isfinite(a.window_periods) and a.window_periods > 0):
+        raise ConfigError(f"--window-periods {a.window_periods}: give a value > 0, e.g. 0.05")
+    if not (math.isfinite(a.sigma) and 0 < a.sigma <= 1):
+        raise ConfigError(f"--sigma {a.sigma}: give a value in (0, 1], e.g. 0.1")
+    if a.statistic == "maxima":
+        ref = ref.maxima(2 * math.pi / float(params.omega))
 
     def log(entry):
         if not a.json:
@@ -120,6 +157,11 @@ def cmd_calibrate(a) -> int:
         log=log,
         allow_unstable=a.allow_unstable,
         rezone_interval=a.rezone_interval,
+        estimator=a.estimator,
+        members=a.members,
+        sigma=a.sigma,
+        window_periods=a.window_periods,
+        seed=a.seed,
     )
     write_fit(a.output, fit, scene, params)
     figure = None
@@ -133,6 +175,8 @@ def cmd_calibrate(a) -> int:
         "loss": fit.loss,
         "rms_m": fit.rms,
         "iterations": len(fit.history) - 1,
+        "estimator": fit.estimator,
+        "members": fit.members,
         "reference": ref.path,
         "reference_kind": ref.kind,
         "probes": ref.probe_x.tolist(),
