@@ -49,7 +49,24 @@ def _parser():
         action="store_true",
         help="continue an interrupted run from its checkpoint (same options)",
     )
+    r.add_argument(
+        "--vtk",
+        action="store_true",
+        help="also write the snapshots for ParaView beside OUTPUT: STEM.pvd (the collection, "
+        "with the times) and STEM-vtk/STEM-NNNN.vtu (see sphjax export)",
+    )
     r.set_defaults(func=cmd_run)
+    e = sub.add_parser(
+        "export",
+        help="write a run result's snapshots for ParaView (.vtu files and a .pvd collection)",
+    )
+    e.add_argument("result", help="an HDF5 file written by sphjax run")
+    e.add_argument(
+        "--out",
+        default=None,
+        help="directory for STEM.pvd and STEM-vtk/ (default: the result's directory)",
+    )
+    e.set_defaults(func=cmd_export)
     for name in COMMAND_MODULES:
         importlib.import_module(f"sphjax.{name}").register(sub)
     return p
@@ -161,10 +178,16 @@ def cmd_run(a) -> int:
     os.remove(ck)
     if not a.no_figures:
         _figures(a.output, scene, t, eta, probes, snaps, a)
+    if a.vtk:
+        from .vtk import export_result
+
+        summary["vtk"] = export_result(a.output)[-1]
     if a.json:
         print(json.dumps(summary, indent=2))
     else:
         print(f"{case.steps} steps in {case.wall_time:.1f} s → {a.output}")
+        if a.vtk:
+            print(f"  ParaView: {summary['vtk']}")
         for j, (k, v) in enumerate(summary["probes"].items()):
             if not v["per_period_max"]:  # shorter than one period: no per-period statistic
                 top = np.max(eta[:, j]) * 1e3
@@ -206,6 +229,15 @@ def _figures(out, scene, t, eta, probes, snaps, a):
     fig.tight_layout()
     fig.savefig(base + "-vorticity.png", dpi=120)
     plt.close(fig)
+
+
+def cmd_export(a) -> int:
+    """The snapshots of a run result as ParaView files; prints the collection's path."""
+    from .vtk import export_result
+
+    written = export_result(a.result, a.out)
+    print(f"{len(written) - 1} snapshots → {written[-1]}")
+    return 0
 
 
 def cmd_theory(a) -> int:
