@@ -17,7 +17,14 @@ from .config import Params, Scene
 
 FORMAT_VERSION = 1
 
-__all__ = ["FORMAT_VERSION", "scene_to_dict", "atomic_h5", "write_result", "read_result"]
+__all__ = [
+    "FORMAT_VERSION",
+    "scene_to_dict",
+    "atomic_path",
+    "atomic_h5",
+    "write_result",
+    "read_result",
+]
 
 
 def _plain(v):
@@ -36,24 +43,40 @@ def scene_to_dict(scene: Scene) -> dict:
     return _plain(scene)
 
 
+def _default_mode() -> int:
+    """The mode a newly created file gets here (0o666 less the umask); temporary files are
+    created 0o600 and would keep that mode through the rename."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 @contextlib.contextmanager
-def atomic_h5(path):
-    """Open a temporary HDF5 file beside ``path``; on success it replaces ``path``."""
+def atomic_path(path, suffix: str = ""):
+    """A temporary path beside ``path`` (its directory created) to write; on success it
+    replaces ``path``, with the mode of a newly created file. On failure it is removed."""
     path = os.fspath(path)
     d = os.path.dirname(os.path.abspath(path))
     os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".h5", dir=d)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=suffix, dir=d)
     os.close(fd)
     try:
-        with h5py.File(tmp, "w") as f:
-            f.attrs["format_version"] = FORMAT_VERSION
-            f.attrs["sphjax_version"] = __version__
-            yield f
+        yield tmp
+        os.chmod(tmp, _default_mode())
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+@contextlib.contextmanager
+def atomic_h5(path):
+    """Open a temporary HDF5 file beside ``path``; on success it replaces ``path``."""
+    with atomic_path(path, ".h5") as tmp, h5py.File(tmp, "w") as f:
+        f.attrs["format_version"] = FORMAT_VERSION
+        f.attrs["sphjax_version"] = __version__
+        yield f
 
 
 def _write_params(f, params: Params) -> None:

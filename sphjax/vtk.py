@@ -14,14 +14,13 @@ from __future__ import annotations
 import base64
 import contextlib
 import os
-import tempfile
 from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
 from .config import ConfigError
 
-__all__ = ["SNAPSHOT_FIELDS", "point_data", "write_vtu", "write_pvd", "export_result"]
+__all__ = ["SNAPSHOT_FIELDS", "load_run", "point_data", "write_vtu", "write_pvd", "export_result"]
 
 # What a run's snapshots must hold for an export.
 SNAPSHOT_FIELDS = ("t", "x", "v", "delta", "vort")
@@ -58,17 +57,10 @@ def _pad3(a: np.ndarray) -> np.ndarray:
 
 @contextlib.contextmanager
 def _atomic_text(path):
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.splitext(path)[1], dir=d)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            yield f
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
+    from .io import atomic_path
+
+    with atomic_path(path, os.path.splitext(path)[1]) as tmp, open(tmp, "w", encoding="utf-8") as f:
+        yield f
 
 
 def write_vtu(path, x, fields: dict) -> None:
@@ -134,7 +126,7 @@ def point_data(snaps: dict, params: dict, k: int) -> dict:
     }
 
 
-def _load(path) -> dict:
+def load_run(path) -> dict:
     """A run result's snapshots and parameters, or a ConfigError that names what is wrong."""
     import h5py
 
@@ -185,7 +177,7 @@ def export_result(path, out_dir=None) -> list[str]:
     ``OUT/STEM-vtk/STEM-NNNN.vtu`` (``OUT`` defaults to the result's directory, ``STEM`` is
     its name without ``.h5``). Returns the paths written, the collection last."""
     path = os.fspath(path)
-    res = _load(path)
+    res = load_run(path)
     snaps, params = res["snapshots"], res["params"]
     out_dir = os.fspath(out_dir) if out_dir is not None else os.path.dirname(path) or "."
     stem = os.path.splitext(os.path.basename(path))[0]
