@@ -17,6 +17,7 @@ import numpy as np
 
 from . import __version__
 from .config import ConfigError, Start
+from .progress import Progress
 from .run import SimulationError
 from .sloshing import add_case_arguments
 from .theory import LIQUIDS, max_stable_dx, omega1, reynolds
@@ -48,6 +49,11 @@ def _parser():
         "--resume",
         action="store_true",
         help="continue an interrupted run from its checkpoint (same options)",
+    )
+    r.add_argument(
+        "--quiet",
+        action="store_true",
+        help="no progress line (it is drawn on stderr, on a terminal only)",
     )
     r.add_argument(
         "--vtk",
@@ -87,9 +93,7 @@ def cmd_run(a) -> int:
     if a.resume and not os.path.exists(ck):
         raise ConfigError(f"--resume: no checkpoint {ck} (give --checkpoint PATH)")
 
-    def progress(done, total):
-        if not a.json:
-            print(f"\r  step {done}/{total}", end="", file=sys.stderr, flush=True)
+    progress = Progress("run", enabled=False if a.quiet else None)
 
     try:
         case = run_case(
@@ -106,8 +110,7 @@ def cmd_run(a) -> int:
             allow_unstable=a.allow_unstable,
         )
     except SimulationError as e:
-        if not a.json:
-            print(file=sys.stderr)
+        progress.close()
         if e.case is not None and e.case.steps > 0:
             c = e.case
             write_result(
@@ -130,8 +133,7 @@ def cmd_run(a) -> int:
                 + (f"; checkpoint: {ck}" if os.path.exists(ck) else "")
             ) from None
         raise
-    if not a.json:
-        print(file=sys.stderr)
+    progress.close()
     t, eta, snaps = case.t, case.eta, dict(case.snapshots)
     snaps["profile_y"] = profile_heights(scene)
     slip = slips(scene)

@@ -108,6 +108,11 @@ def register(sub) -> None:
     p.add_argument("--coordinator", default=None, help="HOST:PORT of process 0 (--distributed)")
     p.add_argument("--num-processes", type=int, default=None, help="(--distributed)")
     p.add_argument("--process-id", type=int, default=None, help="(--distributed)")
+    p.add_argument(
+        "--quiet",
+        action="store_true",
+        help="no progress line (it is drawn on stderr, on a terminal only)",
+    )
     p.set_defaults(func=cmd_sweep)
 
     q = sub.add_parser(
@@ -211,7 +216,7 @@ def cmd_sweep(a) -> int:
         devices = devices[: a.devices]
     mesh = device_mesh(devices) if len(devices) > 1 else None
     lead = jax.process_index() == 0  # several processes: process 0 reports and writes
-    bar = None if a.json or not lead else ProgressBar(len(ratios))
+    bar = ProgressBar(len(ratios), enabled=False if a.quiet or not lead else None)
     sw = run_sweep(
         scene,
         batch,

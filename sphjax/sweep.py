@@ -42,6 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .config import ConfigError, Params, Scene, Viscosity
+from .progress import Progress
 from .run import batch_size, choose_dt, chunk_bound, stack_params
 
 __all__ = [
@@ -241,34 +242,13 @@ def _period_maxima(t, eta, period, k):
     return np.stack(out)
 
 
-class ProgressBar:
-    """A one-line progress bar with ETA for a whole batch, on stderr (or ``stream``). Call it
-    with (done, total) steps. The ETA is measured from the first call, which comes after
-    the first chunk, so compile time does not distort it."""
+class ProgressBar(Progress):
+    """:class:`sphjax.progress.Progress` labelled for a batch of ``members`` (the older name,
+    kept): a one-line display with rate and ETA on stderr (or ``stream``)."""
 
-    def __init__(self, members: int, stream=None, width: int = 30):
-        import sys
-
-        self.members, self.stream, self.width = members, stream or sys.stderr, width
-        self.t0 = time.perf_counter()
-        self.first = None
-
-    def __call__(self, done: int, total: int) -> None:
-        now = time.perf_counter()
-        if self.first is None:
-            self.first = (now, done)
-        t1, d1 = self.first
-        rate = (done - d1) / (now - t1) if now > t1 and done > d1 else None
-        eta = f"{(total - done) / rate:6.0f} s" if rate else "     ?"
-        fill = int(self.width * done / total)
-        bar = "#" * fill + "-" * (self.width - fill)
-        print(
-            f"\r  sweep of {self.members}: [{bar}] {done}/{total} steps, "
-            f"{now - self.t0:5.0f} s, ETA {eta}",
-            end="" if done < total else "\n",
-            file=self.stream,
-            flush=True,
-        )
+    def __init__(self, members: int, stream=None, width: int = 30, enabled: bool | None = None):
+        super().__init__(f"sweep of {members}", stream=stream, width=width, enabled=enabled)
+        self.members = members
 
 
 def resolve_member_block(member_block):
