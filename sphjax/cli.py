@@ -73,6 +73,20 @@ def _parser():
         help="directory for STEM.pvd and STEM-vtk/ (default: the result's directory)",
     )
     e.set_defaults(func=cmd_export)
+    m = sub.add_parser(
+        "animate",
+        help="animate a run result: particles coloured by a field beside the probe series",
+    )
+    m.add_argument("result", help="an HDF5 file written by sphjax run")
+    m.add_argument("--field", choices=("vorticity", "pressure"), default="vorticity")
+    m.add_argument(
+        "--out",
+        default=None,
+        help="FILE.gif (default: the result path without .h5 plus -FIELD.gif) or FILE.mp4 "
+        "(needs ffmpeg)",
+    )
+    m.add_argument("--fps", type=float, default=4.0, help="frames (snapshots) per second")
+    m.set_defaults(func=cmd_animate)
     for name in COMMAND_MODULES:
         importlib.import_module(f"sphjax.{name}").register(sub)
     return p
@@ -239,6 +253,14 @@ def cmd_export(a) -> int:
 
     written = export_result(a.result, a.out)
     print(f"{len(written) - 1} snapshots → {written[-1]}")
+    return 0
+
+
+def cmd_animate(a) -> int:
+    """One frame per snapshot; prints the animation's path."""
+    from .animate import animate
+
+    print(animate(a.result, a.field, a.out, fps=a.fps))
     return 0
 
 

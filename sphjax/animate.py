@@ -1,0 +1,108 @@
+"""An animation of a run result: the particles coloured by vorticity or pressure, one frame
+per snapshot, above the probe elevation series with a marker at the frame's time.
+
+GIF through matplotlib's Pillow writer (no other dependency); MP4 through ffmpeg when it is
+installed.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from .config import ConfigError
+
+__all__ = ["FIELDS", "animate"]
+
+FIELDS = ("vorticity", "pressure")
+
+
+def _frames(res: dict, field: str) -> np.ndarray:
+    from .vtk import point_data
+
+    snaps, params = res["snapshots"], res["params"]
+    return np.stack([point_data(snaps, params, k)[field] for k in range(len(snaps["t"]))])
+
+
+def animate(path, field: str = "vorticity", out=None, *, fps: float = 4.0, dpi: int = 80):
+    """Write the animation of the run result ``path`` to ``out`` (``.gif``, or ``.mp4`` with
+    ffmpeg; default: the result path without ``.h5`` plus ``-FIELD.gif``). Returns ``out``.
+    Bad input raises :class:`ConfigError` naming what is wrong."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib import animation
+
+    from .io import atomic_path
+    from .vtk import load_run
+
+    if field not in FIELDS:
+        raise ConfigError(f"--field {field}: one of {', '.join(FIELDS)}")
+    if not fps > 0:
+        raise ConfigError(f"--fps {fps} must be > 0")
+    path = os.fspath(path)
+    out = os.fspath(out) if out is not None else f"{os.path.splitext(path)[0]}-{field}.gif"
+    suffix = os.path.splitext(out)[1].lower()
+    if suffix == ".gif":
+        writer = animation.PillowWriter(fps=fps)
+    elif suffix == ".mp4":
+        if not animation.writers.is_available("ffmpeg"):
+            raise ConfigError(
+                f"--out {out}: an .mp4 needs ffmpeg, which is not on PATH; install it or "
+                f"write a GIF (--out {os.path.splitext(out)[0]}.gif)"
+            )
+        writer = animation.FFMpegWriter(fps=fps)
+    else:
+        raise ConfigError(f"--out {out}: the animation is written as .gif or .mp4")
+    res = load_run(path)
+    rec, snaps, scene = res["records"], res["snapshots"], res["scene"]
+    if "elevation" not in rec or "t" not in rec or "probe_x" not in rec:
+        raise ConfigError(f"{path}: no probe records (t, elevation, probe_x); give a run result")
+
+    x, ts = np.asarray(snaps["x"]), np.asarray(snaps["t"])
+    values = _frames(res, field)
+    if field == "vorticity":
+        lim = float(np.percentile(np.abs(values), 98)) or 1.0
+        cmap, vmin, vmax, unit = "RdBu_r", -lim, lim, "1/s"
+    else:
+        vmin, vmax = (float(v) for v in np.percentile(values, [2, 98]))
+        vmax = vmax if vmax > vmin else vmin + 1.0
+        cmap, unit = "viridis", "Pa"
+    block = scene["fluid"][0]
+    depth = block["y1"] - block["y0"]
+
+    fig, (ax, bx) = plt.subplots(2, 1, figsize=(9, 5), height_ratios=[1.2, 1])
+    sc = ax.scatter(x[0, :, 0], x[0, :, 1], c=values[0], s=4, cmap=cmap, vmin=vmin, vmax=vmax)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_xlim(0, scene["length"])
+    ax.set_ylim(0, max(3 * depth, float(x[..., 1].max()) * 1.1))
+    fig.colorbar(sc, ax=ax, fraction=0.02, label=f"{field} [{unit}]")
+    title = ax.set_title("")
+    t, eta = np.asarray(rec["t"]), np.asarray(rec["elevation"])
+    for j, xp in enumerate(np.atleast_1d(rec["probe_x"])):
+        bx.plot(t, eta[:, j] * 1e3, lw=1, label=f"{float(xp) * 100:g} cm from the wall")
+    marker = bx.axvline(float(ts[0]), color="k", lw=1)
+    bx.set_xlim(float(t[0]), float(t[-1]))
+    bx.set_xlabel("t [s]")
+    bx.set_ylabel("elevation [mm]")
+    bx.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+
+    def draw(k):
+        sc.set_offsets(x[k])
+        sc.set_array(values[k])
+        marker.set_xdata([float(ts[k])] * 2)
+        title.set_text(f"{field} at t = {float(ts[k]):.3f} s")
+        return sc, marker, title
+
+    anim = animation.FuncAnimation(fig, draw, frames=len(ts), blit=False)
+    try:
+        with atomic_path(out, suffix) as tmp:  # an interrupted write leaves no partial file
+            anim.save(tmp, writer=writer, dpi=dpi)
+    finally:
+        plt.close(fig)
+    return out
