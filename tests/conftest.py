@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 
+import jax
 import numpy as np
 import pytest
 
@@ -13,6 +14,11 @@ if os.environ.get("PYTEST_XDIST_WORKER") and "XLA_FLAGS" not in os.environ:
     # thread bought nothing on the 16.5k dam break (benchmarks/bench_engine.py: 34.8 s one
     # thread against 34-49 s with two, at twice the CPU time).
     os.environ["XLA_FLAGS"] = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+
+# Broadcasting between arrays of different ranks (say [n] against [n, 2]) is an error in the
+# tests: the library writes its broadcasts out ([:, None]), so that a shape mistake cannot
+# pass silently. Scalars still broadcast.
+jax.config.update("jax_numpy_rank_promotion", "raise")
 
 
 @pytest.fixture

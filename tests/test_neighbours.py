@@ -245,7 +245,8 @@ def _jax_md_pairs(scene, x):
     fns = partition.neighbor_list(
         space.free()[0], box, r_cutoff=scene.cutoff, format=partition.NeighborListFormat.Dense
     )
-    idx = np.asarray(fns.allocate(jnp.asarray(x + m, jnp.float32)).idx)
+    with jax.numpy_rank_promotion("allow"):  # jax-md broadcasts [n, 2] against [2] itself
+        idx = np.asarray(fns.allocate(jnp.asarray(x + m, jnp.float32)).idx)
     n = x.shape[0]
     a = np.repeat(np.arange(n), idx.shape[1])
     b = idx.ravel()
