@@ -17,6 +17,7 @@ import numpy as np
 
 from . import __version__
 from .config import ConfigError, Start
+from .progress import Progress
 from .run import SimulationError
 from .sloshing import add_case_arguments
 from .theory import LIQUIDS, max_stable_dx, omega1, reynolds
@@ -49,7 +50,43 @@ def _parser():
         action="store_true",
         help="continue an interrupted run from its checkpoint (same options)",
     )
+    r.add_argument(
+        "--quiet",
+        action="store_true",
+        help="no progress line (it is drawn on stderr, on a terminal only)",
+    )
+    r.add_argument(
+        "--vtk",
+        action="store_true",
+        help="also write the snapshots for ParaView beside OUTPUT: STEM.pvd (the collection, "
+        "with the times) and STEM-vtk/STEM-NNNN.vtu (see sphjax export)",
+    )
     r.set_defaults(func=cmd_run)
+    e = sub.add_parser(
+        "export",
+        help="write a run result's snapshots for ParaView (.vtu files and a .pvd collection)",
+    )
+    e.add_argument("result", help="an HDF5 file written by sphjax run")
+    e.add_argument(
+        "--out",
+        default=None,
+        help="directory for STEM.pvd and STEM-vtk/ (default: the result's directory)",
+    )
+    e.set_defaults(func=cmd_export)
+    m = sub.add_parser(
+        "animate",
+        help="animate a run result: particles coloured by a field beside the probe series",
+    )
+    m.add_argument("result", help="an HDF5 file written by sphjax run")
+    m.add_argument("--field", choices=("vorticity", "pressure"), default="vorticity")
+    m.add_argument(
+        "--out",
+        default=None,
+        help="FILE.gif (default: the result path without .h5 plus -FIELD.gif) or FILE.mp4 "
+        "(needs ffmpeg)",
+    )
+    m.add_argument("--fps", type=float, default=4.0, help="frames (snapshots) per second")
+    m.set_defaults(func=cmd_animate)
     for name in COMMAND_MODULES:
         importlib.import_module(f"sphjax.{name}").register(sub)
     return p
@@ -70,9 +107,7 @@ def cmd_run(a) -> int:
     if a.resume and not os.path.exists(ck):
         raise ConfigError(f"--resume: no checkpoint {ck} (give --checkpoint PATH)")
 
-    def progress(done, total):
-        if not a.json:
-            print(f"\r  step {done}/{total}", end="", file=sys.stderr, flush=True)
+    progress = Progress("run", enabled=False if a.quiet else None)
 
     try:
         case = run_case(
@@ -89,8 +124,7 @@ def cmd_run(a) -> int:
             allow_unstable=a.allow_unstable,
         )
     except SimulationError as e:
-        if not a.json:
-            print(file=sys.stderr)
+        progress.close()
         if e.case is not None and e.case.steps > 0:
             c = e.case
             write_result(
@@ -113,8 +147,7 @@ def cmd_run(a) -> int:
                 + (f"; checkpoint: {ck}" if os.path.exists(ck) else "")
             ) from None
         raise
-    if not a.json:
-        print(file=sys.stderr)
+    progress.close()
     t, eta, snaps = case.t, case.eta, dict(case.snapshots)
     snaps["profile_y"] = profile_heights(scene)
     slip = slips(scene)
@@ -161,10 +194,16 @@ def cmd_run(a) -> int:
     os.remove(ck)
     if not a.no_figures:
         _figures(a.output, scene, t, eta, probes, snaps, a)
+    if a.vtk:
+        from .vtk import export_result
+
+        summary["vtk"] = export_result(a.output)[-1]
     if a.json:
         print(json.dumps(summary, indent=2))
     else:
         print(f"{case.steps} steps in {case.wall_time:.1f} s → {a.output}")
+        if a.vtk:
+            print(f"  ParaView: {summary['vtk']}")
         for j, (k, v) in enumerate(summary["probes"].items()):
             if not v["per_period_max"]:  # shorter than one period: no per-period statistic
                 top = np.max(eta[:, j]) * 1e3
@@ -206,6 +245,23 @@ def _figures(out, scene, t, eta, probes, snaps, a):
     fig.tight_layout()
     fig.savefig(base + "-vorticity.png", dpi=120)
     plt.close(fig)
+
+
+def cmd_export(a) -> int:
+    """The snapshots of a run result as ParaView files; prints the collection's path."""
+    from .vtk import export_result
+
+    written = export_result(a.result, a.out)
+    print(f"{len(written) - 1} snapshots → {written[-1]}")
+    return 0
+
+
+def cmd_animate(a) -> int:
+    """One frame per snapshot; prints the animation's path."""
+    from .animate import animate
+
+    print(animate(a.result, a.field, a.out, fps=a.fps))
+    return 0
 
 
 def cmd_theory(a) -> int:
