@@ -13,6 +13,7 @@ import json
 import math
 import os
 import sys
+import time
 
 from .config import ConfigError
 
@@ -109,6 +110,7 @@ def _probe_map(text: str) -> dict:
 
 def cmd_calibrate(a) -> int:
     from .calibrate import calibrate, load_reference, plot_fit, write_fit
+    from .progress import Progress, format_seconds
     from .sloshing import case_from_args
 
     scene, params = case_from_args(a)
@@ -132,11 +134,19 @@ def cmd_calibrate(a) -> int:
     if a.statistic == "maxima":
         ref = ref.maxima(2 * math.pi / float(params.omega))
 
+    bar = Progress("calibrate", unit="iterations", enabled=False)  # its rate, on our lines
+
     def log(entry):
-        if not a.json:
+        # one line per iteration (kept in logs), with the rate and ETA of the progress display
+        done = entry["iteration"] + 1
+        bar(done, a.iterations)
+        if not a.json and done <= a.iterations:
             vals = " ".join(f"{n}={entry[n]:.6g}" for n in names)
+            rate = bar.rate(done)
+            eta = format_seconds((a.iterations - done) / rate) if rate else "?"
             print(
-                f"  iter {entry['iteration']:3d}  loss {entry['loss']:.6g}  {vals}",
+                f"  iter {entry['iteration']:3d}  loss {entry['loss']:.6g}  {vals}  "
+                f"({format_seconds(time.perf_counter() - bar.t0)}, ETA {eta})",
                 file=sys.stderr,
                 flush=True,
             )
