@@ -20,7 +20,8 @@ At each m, the script computes
     python benchmarks/ensemble_gradient.py              # three m, ~1.5 h of one core
     python benchmarks/ensemble_gradient.py --m 1 --periods 2 --fd-members 4   # a quick look
 
-Writes the JSON (``--json``, default docs/ensemble-gradient.json) and prints a table.
+Writes the JSON (``--json``, default docs/ensemble-gradient.json) and its table beside it
+(docs/ensemble-gradient.md) after each m; ``--report FILE.json`` rewrites the table only.
 """
 
 from __future__ import annotations
@@ -104,6 +105,47 @@ def parse_estimators(text):
     return out
 
 
+HEADER = """# The ensemble gradient estimator against central differences
+
+<!-- written by `python benchmarks/ensemble_gradient.py` from docs/ensemble-gradient.json;
+do not edit -->
+
+Glycerine, no-slip, ω/ω1 = 1.0, H/dx = {rows} ({particles} particles), {periods:g} periods
+({steps} steps), tank-rest start; the loss of a member is the calibration loss against the
+interFoam per-period maxima at 1, 5 and 50 cm. d⟨L⟩/dlog m: the reference is the paired
+central difference of ⟨L⟩ (step {h:g} in log m, {fd_members} members on starts of their own);
+each estimate uses {members} members (seed 0). ± one standard error over the members.
+"agrees": the sign matches and the two differ by at most 2 combined standard errors. Cost:
+seconds of one estimate per member over seconds of one forward run of one member, in the same
+process. XLA flags: `{xla}`.
+
+| m = μ/μ0 | FD reference | estimator | estimate | runs | cost per member | agrees |
+|---|---|---|---|---|---|---|
+"""
+
+
+def report(data, path):
+    """The markdown table of a results JSON (``data``) into ``path``."""
+    res = data["results"]
+    if not res:
+        return
+    a = data["args"]
+    head = HEADER.format(rows=a["rows"], particles=res[0]["particles"], periods=a["periods"],
+                         steps=res[0]["steps"], h=a["h"], fd_members=a["fd_members"],
+                         members=a["members"], xla=data["xla_flags"] or "default")  # fmt: skip
+    lines = []
+    for r in res:
+        for e in r["estimates"]:
+            lines.append(
+                f"| {r['m']:g} | {r['fd']:.4f} ± {r['fd_se']:.4f} | {e['estimator']} "
+                f"| {e['grad']:.4f} ± {e['grad_se']:.4f} | {e['runs']} "
+                f"| {e['cost_per_member_run']:.2f} | {'yes' if e['agrees'] else 'no'} |"
+            )
+    with open(path + ".tmp", "w") as f:
+        f.write(head + "\n".join(lines) + "\n")
+    os.replace(path + ".tmp", path)
+
+
 def timed(f, *args):
     """(f(*args), wall seconds, seconds of it spent compiling)."""
     from sphjax.run import _COMPILE_SECONDS
@@ -130,7 +172,12 @@ def main(argv=None):
     ap.add_argument("--records-per-period", type=int, default=100)
     ap.add_argument("--json", default=str(Path(__file__).resolve().parents[1] / "docs" /
                                           "ensemble-gradient.json"))  # fmt: skip
+    ap.add_argument("--report", default=None, help="only rewrite the table of this JSON")
     a = ap.parse_args(argv)
+    if a.report:
+        with open(a.report) as f:
+            report(json.load(f), os.path.splitext(a.report)[0] + ".md")
+        return
     estimators = parse_estimators(a.estimators)
     out = dict(command="python benchmarks/ensemble_gradient.py", args=vars(a),
                xla_flags=os.environ.get("XLA_FLAGS", ""), results=[])  # fmt: skip
@@ -180,6 +227,7 @@ def main(argv=None):
         with open(tmp, "w") as fh:
             json.dump(out, fh, indent=1)
         os.replace(tmp, a.json)
+        report(out, os.path.splitext(a.json)[0] + ".md")
 
 
 if __name__ == "__main__":

@@ -332,7 +332,7 @@ class EnsembleObjective:
     def value_and_grad(self, values=None):
         """(⟨L⟩, {name: estimate of d⟨L⟩/dname}); the records of the runs (2M with
         "perturbation": the θ·e^(σξ) runs first) in ``last_records``."""
-        losses, g, rec, _ = self._retry(self._grad, values)
+        losses, g, rec, _ = self._retry(lambda v: self._grad(v), values)  # the current one
         self.last_records = jax.tree.map(np.asarray, rec)
         self.last_losses = np.asarray(losses, np.float64)
         self.last_grads = np.asarray(g, np.float64)

@@ -177,6 +177,21 @@ def test_twin_recovers_alpha_within_one_percent():
     assert fit.history[-1]["loss"] < 1e-2 * fit.history[0]["loss"]
 
 
+def test_twin_recovers_alpha_with_the_ensemble_perturbation_estimator():
+    """The same twin fitted as whole records are (estimator="perturbation": the loss
+    averaged over 2 starts perturbed by 1e-3 dx, each run at α·e^(±0.1)): the reference's
+    start is none of the members', so it is a statistical twin. Recovers α* within 3 % in
+    20 iterations (measured: 0.2972, 0.9 % off)."""
+    scene, params = _tank(alpha=0.1)
+    ref = _twin_reference(scene, params)
+    fit = calibrate(scene, params, ref, names=("alpha",), iterations=20, records_per_period=200,
+                    estimator="perturbation", members=2)  # fmt: skip
+    alpha = fit.values["alpha"]
+    assert fit.estimator == "perturbation" and fit.members == 2
+    assert abs(alpha / ALPHA_TRUE - 1) < 0.03, (alpha, [e["alpha"] for e in fit.history])
+    assert fit.history[-1]["loss"] < 0.1 * fit.history[0]["loss"]
+
+
 # ---- the CLI -----------------------------------------------------------------------------
 
 

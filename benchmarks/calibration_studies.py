@@ -1,0 +1,191 @@
+"""Calibration of the viscosity factor over whole records: a synthetic twin and interFoam.
+
+Both fit the factor m = μ/μ_liquid of the paper's tank (no-slip walls, tank-rest start) to
+the per-period maxima of the elevation at 1, 5 and 50 cm from the left wall over 10 periods,
+with ``sphjax.calibrate`` and its ensemble perturbation estimator (``estimator=
+"perturbation"``: ``--members`` pairs of runs at m·e^(±σ) from starts perturbed by 10⁻³ dx).
+
+    python benchmarks/calibration_studies.py twin       # glycerine, H/dx = 6, ω/ω1 = 1.0
+    python benchmarks/calibration_studies.py interfoam  # glycerine 1.0 → 1.1, oil 0.9
+    python benchmarks/calibration_studies.py twin --rows 3 --seeds 1   # a quicker look
+
+``twin``: the reference is the same scene at m = 1 from a start of its own (perturbed by
+10⁻³ dx, seeds 101, 102, 103: a statistical twin, not a bit-identical one); the fit starts
+at m = 3. Reported: the fitted m per reference, its spread, iterations, cost.
+
+``interfoam``: glycerine fitted to the interFoam maxima at ω/ω1 = 1.0
+(tests/data/interfoam_glycerine_noslip_w1.0.csv), the misfit before and after; then a run
+at ω/ω1 = 1.1 with the fitted m and its misfit against the 1.1 data (not fitted to it);
+then oil at ω/ω1 = 0.9 fitted the same way (``--oil-rows``).
+
+Each fit appends its iterations to ``OUT/<name>.jsonl`` as they come and its summary to the
+JSON (``--json``, default docs/calibration-studies.json), so an interrupted study keeps what
+it measured. Costs: wall seconds of each fit and of one gradient against one forward run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT / "tests" / "data"
+PROBES = {"eta_1cm": 0.01, "eta_5cm": 0.05, "eta_50cm": 0.5}
+PROBE_X = (0.01, 0.05, 0.5)
+
+
+def tank(liquid, rows, ratio):
+    from sphjax import scenes
+    from sphjax.theory import liquid as table
+
+    lq = table(liquid)
+    return scenes.sloshing_tank(rows=rows, omega_ratio=ratio, rho0=lq.rho, mu=lq.mu)
+
+
+def twin_reference(scene, params, periods, seed, out):
+    """Per-period maxima of one run of ``scene`` from a start perturbed by 10⁻³ dx."""
+    import jax
+    import jax.numpy as jnp
+
+    from sphjax.calibrate import Reference, _still_depth
+    from sphjax.ensemble import perturbed_states
+    from sphjax.probes import depth_at, period_maxima
+    from sphjax.run import run
+
+    period = 2 * math.pi / float(params.omega)
+    state = jax.tree.map(lambda a: a[0], perturbed_states(scene, params, 1, 1e-3, seed))
+    px = jnp.asarray(PROBE_X, params.dtype)
+
+    def observe(sc, p, s):
+        return {"depth": depth_at(sc, s.x, px)}
+
+    r = run(scene, params, t_end=periods * period, state=state, observe=observe,
+            record_every=50, dt_factor=0.9)  # fmt: skip
+    eta = r.records["depth"] - _still_depth(scene)
+    m, _, _ = period_maxima(r.records["t"], eta, period)
+    k = np.arange(len(m), dtype=float)
+    cols = tuple(f"{x:g}" for x in PROBE_X)
+    return Reference(
+        f"twin(seed={seed})", "maxima", k, np.asarray(m, float), np.asarray(PROBE_X), cols
+    )
+
+
+def fit(name, scene, params, ref, m0, a, out):
+    from sphjax.calibrate import calibrate
+
+    log_path = os.path.join(out, name + ".jsonl")
+    mu_liquid = float(params.mu)
+
+    def log(entry):
+        entry = dict(entry, m=entry["mu"] / mu_liquid, t_wall=time.perf_counter() - t0)
+        with open(log_path, "a") as f:
+            f.write(json.dumps(entry) + "\n")
+        print(f"  {name} iter {entry['iteration']}: m = {entry['m']:.4f}, loss "
+              f"{entry['loss']:.4g} ({entry['t_wall']:.0f} s)", flush=True)  # fmt: skip
+
+    t0 = time.perf_counter()
+    res = calibrate(
+        scene, params.replace(mu=mu_liquid * m0), ref, names=("mu",), iterations=a.iterations,
+        learning_rate=a.learning_rate, estimator="perturbation", members=a.members,
+        sigma=a.sigma, log=log, tol=a.tol,
+    )  # fmt: skip
+    return res, time.perf_counter() - t0
+
+
+def misfit(scene, params, ref, members):
+    """Ensemble-mean rms misfit [m] of the per-period maxima at ``params`` (no fit)."""
+    from sphjax.calibrate import calibrate
+
+    r = calibrate(scene, params, ref, names=("mu",), iterations=1, learning_rate=1e-9,
+                  estimator="perturbation", members=members)  # fmt: skip
+    return r.rms, r.loss
+
+
+def save(path, key, value):
+    data = {}
+    if os.path.exists(path):
+        with open(path) as f:
+            data = json.load(f)
+    data.setdefault("command", "python benchmarks/calibration_studies.py")
+    data["xla_flags"] = os.environ.get("XLA_FLAGS", "")
+    data[key] = value
+    with open(path + ".tmp", "w") as f:
+        json.dump(data, f, indent=1)
+    os.replace(path + ".tmp", path)
+
+
+def twin(a):
+    scene, params = tank("glycerine", a.rows, 1.0)
+    rows = []
+    for seed in range(101, 101 + a.seeds):
+        ref = twin_reference(scene, params, a.periods, seed, a.out)
+        res, wall = fit(f"twin-rows{a.rows}-seed{seed}", scene, params, ref, 3.0, a, a.out)
+        m = res.values["mu"] / float(params.mu)
+        rows.append(dict(seed=seed, m_fitted=m, error=m - 1.0, iterations=len(res.history) - 1,
+                         loss_initial=res.history[0]["loss"], loss=res.loss, rms_m=res.rms,
+                         wall_s=wall, steps=res.n_steps, members=a.members))  # fmt: skip
+        print(f"twin seed {seed}: m = {m:.4f} ({(m - 1) * 100:+.1f} %)", flush=True)
+        ms = [r["m_fitted"] for r in rows]
+        save(a.json, f"twin_rows{a.rows}", dict(rows=rows, mean=float(np.mean(ms)),
+             spread=float(np.std(ms)), periods=a.periods, particles=scene.n_particles))  # fmt: skip
+
+
+def interfoam(a):
+    from sphjax.calibrate import load_reference
+
+    out = {}
+    g10 = DATA / "interfoam_glycerine_noslip_w1.0.csv"
+    g11 = DATA / "interfoam_glycerine_noslip_w1.1.csv"
+    oil = DATA / "interfoam_oil_noslip_w0.9.csv"
+    for key, path, liquid, ratio, rows in (("glycerine_1.0", g10, "glycerine", 1.0, a.rows),
+                                           ("oil_0.9", oil, "oil", 0.9, a.oil_rows)):  # fmt: skip
+        scene, params = tank(liquid, rows, ratio)
+        period = 2 * math.pi / float(params.omega)
+        ref = load_reference(path, probes=PROBES, scene=scene).maxima(period)
+        res, wall = fit(f"interfoam-{key}-rows{rows}", scene, params, ref, 1.0, a, a.out)
+        m = res.values["mu"] / float(params.mu)
+        first = res.history[0]
+        out[key] = dict(rows=rows, m_fitted=m, loss_initial=first["loss"], loss=res.loss,
+                        rms_m=res.rms, iterations=len(res.history) - 1, wall_s=wall,
+                        members=a.members)  # fmt: skip
+        if key == "glycerine_1.0":
+            s11, p11 = tank("glycerine", rows, 1.1)
+            r11 = load_reference(g11, probes=PROBES, scene=s11).maxima(
+                2 * math.pi / float(p11.omega)
+            )
+            out["glycerine_1.1_transfer"] = dict(
+                zip(("rms_m_at_1", "loss_at_1"), misfit(s11, p11, r11, a.members)),
+                **dict(zip(("rms_m_fitted", "loss_fitted"),
+                           misfit(s11, p11.replace(mu=res.values["mu"]), r11, a.members))),
+            )  # fmt: skip
+        save(a.json, "interfoam", out)
+        print(json.dumps(out, indent=1), flush=True)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("what", choices=["twin", "interfoam"])
+    ap.add_argument("--rows", type=int, default=6)
+    ap.add_argument("--oil-rows", type=int, default=6)
+    ap.add_argument("--periods", type=float, default=10.0)
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--members", type=int, default=4)
+    ap.add_argument("--sigma", type=float, default=0.1)
+    ap.add_argument("--iterations", type=int, default=20)
+    ap.add_argument("--learning-rate", type=float, default=0.2)
+    ap.add_argument("--tol", type=float, default=0.0)
+    ap.add_argument("--out", default="sphjax-out/calibration")
+    ap.add_argument("--json", default=str(ROOT / "docs" / "calibration-studies.json"))
+    a = ap.parse_args(argv)
+    os.makedirs(a.out, exist_ok=True)
+    (twin if a.what == "twin" else interfoam)(a)
+
+
+if __name__ == "__main__":
+    main()
