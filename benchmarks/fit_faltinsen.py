@@ -18,6 +18,8 @@ the liquid moving with the tank; lab-rest: liquid at rest in the laboratory) and
     python benchmarks/fit_faltinsen.py --t-end 9.8 --iterations 0 \
         --grid 0.02,0.03,0.045,0.06,0.08,0.1          # ~6 min: the α grid (the result)
     python benchmarks/fit_faltinsen.py --t-end 9.8 --iterations 10   # Adam, ~10 min
+    python benchmarks/fit_faltinsen.py --t-end 9.8 --iterations 15 --estimator perturbation \
+        --members 4                                    # Adam on the ensemble-averaged loss
 
 Measured (2-core CPU, 290 particles, 13 300 steps): the per-period maxima fit best with the
 tank-rest start and the probe 0.05 m from the left wall (normalised misfit 0.103 at α = 0.1
@@ -189,6 +191,14 @@ def main(argv=None):
         default="",
         help="first evaluate the loss at these α, e.g. '0.02,0.05,0.1' (--iterations 0: only)",
     )
+    ap.add_argument(
+        "--estimator",
+        choices=["auto", "exact", "perturbation", "tangent"],
+        default="auto",
+        help="calibrate's gradient estimator (auto: the ensemble perturbation estimate over "
+        "records of more than 3000 steps)",
+    )
+    ap.add_argument("--members", type=int, default=4, help="ensemble members (pairs of runs)")
     ap.add_argument("--output", default="sphjax-out/faltinsen-fit.h5")
     a = ap.parse_args(argv)
     t0 = time.perf_counter()
@@ -224,6 +234,8 @@ def main(argv=None):
         records_per_period=50,
         log=log,
         temperature=2e-3,
+        estimator=a.estimator,
+        members=a.members,
     )
     write_fit(a.output, fit, scene, params)
     plot_fit(os.path.splitext(a.output)[0] + ".png", fit)
@@ -250,6 +262,8 @@ def main(argv=None):
         "steps": fit.n_steps,
         "t_end": a.t_end,
         "wall_time_s": time.perf_counter() - t0,
+        "estimator": fit.estimator,
+        "members": fit.members,
     }
     print(json.dumps(summary, indent=2))
 

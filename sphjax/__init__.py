@@ -12,6 +12,7 @@ from .config import Scene as Scene
 from .config import Viscosity as Viscosity
 from .config import Wall as Wall
 from .config import WallCondition as WallCondition
+from .ensemble import EnsembleObjective as EnsembleObjective
 from .grad import Objective as Objective
 from .integrate import dt_limits as dt_limits
 from .integrate import stable_dt as stable_dt

@@ -1,35 +1,33 @@
-"""Gradients of losses over whole, chaotic runs: ensembles of perturbed starts and filtered
-tangents.
+"""Gradients of losses over whole, chaotic runs: ensembles of perturbed starts.
 
-The pointwise derivative of a long SPH run is no use: the particles' trajectories are chaotic,
-the exact tangent grows by ~e⁴⁸ over 10⁴ steps (:mod:`sphjax.grad`), and over the 10-period
-records that calibration needs it overflows. What a fit needs is the derivative of the
-*expected* loss, ⟨L⟩(θ): the loss averaged over the runs that differ only in what the
-experiment does not control (here the particles' start, perturbed by ``scale`` · dx). Its
-estimator here:
+The pointwise derivative of a long SPH run is no use for a fit: the particles' trajectories
+are chaotic, and the exact tangent grows without bound (in the paper's tank at H/dx = 3 with
+glycerine, d η/d log μ reaches 10²¹ mm in the second period and overflows in the third).
+What a fit needs is the derivative of the *expected* loss, ⟨L⟩(θ): the loss averaged over
+runs that differ only in what an experiment does not control, here the particles' start,
+perturbed by ``scale`` · dx (:func:`perturbed_states`). :class:`EnsembleObjective` evaluates
+⟨L⟩ over M members advanced in one program (vmapped, one rebuild decision for the batch) and
+estimates its gradient in one of two ways.
 
-- **an ensemble of M perturbed starts**, advanced in one program (vmapped, one rebuild
-  decision for the batch): ⟨L⟩ ≈ the mean of the members' losses, and the spread of the
-  members gives its standard error;
-- **a filtered tangent** (forward mode, one jvp per parameter): within a window of W steps
-  the tangent is exact; at the end of each window it is filtered (:func:`tangent_filter`).
-  ``"smooth"`` replaces each particle's tangent of position, velocity and density by its
-  kernel average over the fluid neighbours (``passes`` times): the part of the tangent that
-  varies from particle to particle, where the chaotic growth lives (neighbours trading
-  places), is removed, and the part that varies on the scale of the flow (the wave's
-  sensitivity: the surface displaced, the velocity field changed) is kept and carried on to
-  the next window. ``"reset"`` zeroes the tangent instead (the truncated, windowed
-  sensitivity: only the effect of θ within the last window); ``"none"`` is the exact tangent.
-
-What it estimates and its bias. With ``"none"`` and W = ∞ the estimator is the mean of the
-members' exact gradients, which is unbiased for d⟨L⟩/dθ only while the tangent is not chaotic
-(≲ 10³ steps here). ``"reset"`` drops every effect of θ older than W: over a record that
-remembers its forcing for a damping time τ ≫ W (a wave's amplitude), it is biased towards
-zero by about W/τ. ``"smooth"`` drops only the particle-scale part of the tangent at every
-window end; its bias is that of the smoothing on the flow-scale part (a kernel average
-per pass: O(h²) against the wave length, larger in the boundary layer, whose profile it
-blurs) plus whatever of the chaotic growth is not removed. These are measured against
-central differences of ⟨L⟩ (``benchmarks/ensemble_gradient.py``; ``docs/gradients.md``).
+- ``"perturbation"`` (the default; Gaussian smoothing, the estimator evolution strategies use
+  on chaotic unrolled systems): each member runs at θ·e^(σξ) and θ·e^(−σξ) from its own start
+  (common random numbers), and (1/M) Σ (L⁺ − L⁻) ξ / 2σ estimates d⟨L⟩/dlog θ. It is
+  unbiased for the gradient of ⟨L⟩ smoothed over log θ, which differs from the gradient of
+  ⟨L⟩ itself by about σ²/6 times its third derivative, and its variance is the members'
+  spread of L⁺ − L⁻ (lowered by the common starts). It differentiates nothing: the trajectory
+  is never linearised, so its chaos costs variance, not blow-up. For one parameter it is a
+  paired central difference on random starts; for d parameters a random direction per
+  member (E[ξξᵀ] = I), still 2M runs.
+- ``"tangent"``: one run per member, with a forward-mode tangent that is filtered every
+  ``window`` steps (:func:`tangent_filter`): ``"reset"`` zeroes it (a truncated, windowed
+  sensitivity: only the effect of θ over the last window), ``"smooth"`` replaces each
+  particle's tangent by its kernel average over its neighbours (meant to remove the
+  particle-scale part where neighbours trading places make the chaos). Measured
+  (benchmarks/ensemble_gradient.py; docs/gradients.md): "smooth" does not contain the
+  growth (10¹¹ after 2 periods with 0.1-period windows); "reset" stays finite but is biased
+  towards zero by about the window over the record's memory (30× too small over one period
+  with 0.1-period windows). Kept for short records and for study; "none" is the exact
+  tangent, which matches the exact :class:`sphjax.grad.Objective`.
 """
 
 from __future__ import annotations

@@ -25,7 +25,9 @@ Limits (measured, benchmarks/fd_check.py and fit_faltinsen.py): over 10³ steps 
 glycerine tank AD matches central differences (Wendland C2: ≤ 2e-6); over 10⁴ steps the
 tangent of the particle system grows ~e⁴⁸ (|∂loss/∂μ| ~ 1e21 against a finite-difference
 slope of 2e7, and reverse and forward mode no longer agree): pointwise gradients of long runs
-are not a useful descent direction. Fit over windows of ≲ 10³-10⁴ steps.
+are not a useful descent direction. For whole records, differentiate the loss averaged over
+an ensemble of perturbed starts instead (:class:`sphjax.ensemble.EnsembleObjective`;
+``sphjax.calibrate(estimator="auto")`` switches to it beyond 3000 steps).
 """
 
 from __future__ import annotations
