@@ -43,11 +43,11 @@ import numpy as np
 from .checks import check_run
 from .config import ConfigError, Params, Scene
 from .forces import rates
-from .grad import _check_names, parameter_vector, stable_ratio
+from .grad import _check_names, fixed_steps, parameter_vector, stable_ratio
 from .integrate import prime
 from .kernels import kernel_w
 from .neighbours import Neighbours, allocate, enlarged
-from .run import choose_dt, simulate
+from .run import simulate
 from .state import State, initial_state
 
 __all__ = ["ESTIMATORS", "FILTERS", "perturbed_states", "tangent_filter", "EnsembleObjective"]
@@ -204,15 +204,11 @@ class EnsembleObjective:
             )
         if not (math.isfinite(self.sigma) and 0 < self.sigma <= 1):
             raise ConfigError(f"sigma={self.sigma!r} must be in (0, 1] (a log-parameter step)")
-        if not (isinstance(self.record_every, int) and self.record_every > 0):
-            raise ConfigError(f"record_every={self.record_every!r} must be an int > 0")
-        n, dt = choose_dt(
-            self.scene, self.params, self.t_end, self.n_steps, self.dt, self.dt_factor
-        )
-        n = int(math.ceil(n / self.record_every)) * self.record_every
-        if n <= 0:
-            raise ConfigError(f"n_steps={n} must be > 0")
-        self.n_steps, self.dt = n, float(np.asarray(dt))
+        self.n_steps, self.dt = fixed_steps(
+            self.scene, self.params, self.t_end, self.n_steps, self.dt, self.dt_factor,
+            self.record_every,
+        )  # fmt: skip
+        n = self.n_steps
         if self.window is None:
             self.window = self.record_every
         if self.window % self.record_every:

@@ -212,22 +212,17 @@ class Objective:
 
     def __post_init__(self):
         from .checks import check_run
-        from .run import choose_dt
 
         self.names = _check_names(self.params, self.names)
         remat_levels(self.remat)
         check_run(self.scene, self.params, allow_unstable=self.allow_unstable)
         if self.params.rho0.ndim != 0:
             raise ConfigError("Objective takes one parameter set, not a batch (use jax.vmap)")
-        if not (isinstance(self.record_every, int) and self.record_every > 0):
-            raise ConfigError(f"record_every={self.record_every!r} must be an int > 0")
-        n, dt = choose_dt(
-            self.scene, self.params, self.t_end, self.n_steps, self.dt, self.dt_factor
-        )
-        n = int(math.ceil(n / self.record_every)) * self.record_every
-        if n <= 0:
-            raise ConfigError(f"n_steps={n} must be > 0")
-        self.n_steps, self.dt = n, float(np.asarray(dt))
+        self.n_steps, self.dt = fixed_steps(
+            self.scene, self.params, self.t_end, self.n_steps, self.dt, self.dt_factor,
+            self.record_every,
+        )  # fmt: skip
+        n = self.n_steps
         n_rec = n // self.record_every
         self.times = (np.arange(1, n_rec + 1) * self.record_every) * self.dt  # record t [s]
         from .neighbours import allocate
@@ -334,6 +329,21 @@ class Objective:
     def check_stable(self, values=None) -> float:
         """The ratio Δt / stable step at ``values`` (≤ 1: the fixed Δt is still stable)."""
         return stable_ratio(self.scene, self.params, self.names, self.vector(values), self.dt)
+
+
+def fixed_steps(scene, params, t_end, n_steps, dt, dt_factor, record_every):
+    """(n_steps, dt) of a gradient run: Δt fixed on the host (``dt``, or ``dt_factor`` of the
+    stable step of ``params``) for ``t_end`` or ``n_steps``, the count rounded up to whole
+    records of ``record_every`` steps."""
+    from .run import choose_dt
+
+    if not (isinstance(record_every, int) and record_every > 0):
+        raise ConfigError(f"record_every={record_every!r} must be an int > 0")
+    n, dt = choose_dt(scene, params, t_end, n_steps, dt, dt_factor)
+    n = int(math.ceil(n / record_every)) * record_every
+    if n <= 0:
+        raise ConfigError(f"n_steps={n} must be > 0")
+    return n, float(np.asarray(dt))
 
 
 def parameter_vector(params: Params, names, values=None):
