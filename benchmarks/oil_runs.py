@@ -190,6 +190,7 @@ def analyse(case: str, out: str) -> dict | None:
     res = dict(case=case, wall=wall, omega_ratio=ratio, periods=periods, status=status)
     res["t_reached"] = float(t[-1]) if len(t) else 0.0
     res["periods_reached"] = res["t_reached"] / period
+    res["n_steps"] = int(meta.get("n_steps") or meta.get("steps") or 0)  # of the whole run
     # per-period maxima, the first (start-up) period left out
     late = t > period * (1 - 1e-6)
     if np.any(late):
@@ -290,6 +291,11 @@ def _markdown(results) -> str:
         hours = "-"
         if tm:
             hours = f"{tm['wall_s'] / 3600:.2f} / " + ("-" if cpu is None else f"{cpu / 3600:.2f}")
+            timed = tm.get("timed_steps")
+            if tm.get("untimed_steps") and timed:  # part of the run was not timed
+                hours += f" over {timed} steps"
+            if cpu and timed and r["n_steps"]:  # the whole run at the measured cost per step
+                hours += f"; whole run ≈ {cpu / timed * r['n_steps'] / 3600:.1f} h CPU"
         share = r.get("rerun_share")
         lines.append(
             f"| {r['case']} | {r['status']} | {r['periods_reached']:.2f} of {r['periods']} "
