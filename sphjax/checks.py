@@ -8,9 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .config import ConfigError, Params, Scene, Viscosity
+from .config import ConfigError, Params, Scene, Viscosity, batch_size
 from .kernels import Kernel
-from .run import batch_size
 
 __all__ = [
     "ALPHA_MIN",

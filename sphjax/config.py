@@ -342,3 +342,8 @@ class Params(eqx.Module):
         """A copy with some fields changed (values converted to this set's dtype)."""
         new = {k: jnp.asarray(v, dtype=self.dtype) for k, v in changes.items()}
         return dataclasses.replace(self, **new)  # re-runs the validation
+
+
+def batch_size(params: Params) -> int | None:
+    """Leading batch size of a stacked parameter set, or None for a single one."""
+    return params.rho0.shape[0] if params.rho0.ndim == 1 else None

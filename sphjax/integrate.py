@@ -28,9 +28,10 @@ from .config import Params, Scene, Viscosity, Wall
 from .forces import concentration, rates
 from .motion import max_body_force
 from .neighbours import Neighbours, needs_rebuild, rebuild
+from .rezone import rezone
 from .state import State
 
-__all__ = ["stable_dt", "dt_limits", "prime", "prime_checked", "drift", "kick", "step"]
+__all__ = ["stable_dt", "dt_limits", "prime", "prime_checked", "drift", "kick", "step", "rezoned"]
 
 CFL_ACOUSTIC = 0.25
 # Morris et al. (1997) give 0.125 h²/ν for their viscous term. The Cleary/Monaghan term also
@@ -160,8 +161,6 @@ def step(scene: Scene, params: Params, state: State, nb: Neighbours, dt):
     nb = jax.lax.cond(need, lambda n: rebuild(scene, x1, n), lambda n: n, nb)
     state, nb = kick(scene, params, state, x1, vh, dh, nb, dt)
     if scene.rezone_every:
-        from .rezone import rezoned
-
         state, nb = jax.lax.cond(
             state.step % scene.rezone_every == 0,
             lambda s, n: rezoned(scene, params, s, n),
@@ -170,3 +169,12 @@ def step(scene: Scene, params: Params, state: State, nb: Neighbours, dt):
             nb,
         )
     return state, nb, need
+
+
+def rezoned(scene: Scene, params: Params, state, nb):
+    """The state rezoned (:func:`sphjax.rezone.rezone`), with the neighbour list rebuilt for the new
+    positions and the rates evaluated there: (state, nb)."""
+    x, v, d = rezone(scene, params, state.x, state.v, state.delta, state.t)
+    nb = rebuild(scene, x, nb)
+    s = dataclasses.replace(state, x=x, v=v, delta=d)
+    return prime_checked(scene, params, s, nb)

@@ -16,12 +16,11 @@ lattice ((i + ½) dx, (j + ½) dx):
    zero ghosts and 0.6 % with free slip) and, for density, the hydrostatic head.
 
 The lattice scatter is O(n (2R + 1)²) with R = ⌈support/dx⌉, done once per rezoning; the
-neighbour list is rebuilt and the rates re-evaluated after it (:func:`rezoned`).
+neighbour list is rebuilt and the rates re-evaluated after it (:func:`sphjax.integrate.rezoned`).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import jax
@@ -33,7 +32,7 @@ from .kernels import kernel_w
 from .motion import body_force
 from .walls import image_map, images
 
-__all__ = ["rezone", "rezoned", "lattice_shape", "with_rezoning"]
+__all__ = ["rezone", "lattice_shape", "with_rezoning"]
 
 
 def with_rezoning(scene: Scene, interval: float | None, dt) -> Scene:
@@ -105,15 +104,3 @@ def rezone(scene: Scene, params: Params, x, v, delta, t):
     new_x = jnp.stack([(i + 0.5) * scene.dx, (j + 0.5) * scene.dx], axis=-1).astype(x.dtype)
     vals = wv[pick] / wsum[pick][:, None]
     return new_x, vals[:, :2], vals[:, 2]
-
-
-def rezoned(scene: Scene, params: Params, state, nb):
-    """The state rezoned (:func:`rezone`), with the neighbour list rebuilt for the new
-    positions and the rates evaluated there: (state, nb)."""
-    from .integrate import prime_checked
-    from .neighbours import rebuild
-
-    x, v, d = rezone(scene, params, state.x, state.v, state.delta, state.t)
-    nb = rebuild(scene, x, nb)
-    s = dataclasses.replace(state, x=x, v=v, delta=d)
-    return prime_checked(scene, params, s, nb)

@@ -25,9 +25,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .config import ConfigError, Params, Scene
-from .integrate import drift, kick, prime_checked, stable_dt, step
+from .checks import check_run
+from .config import ConfigError, Params, Scene, batch_size
+from .integrate import drift, kick, prime_checked, rezoned, stable_dt, step
+from .io import read_checkpoint, scene_to_dict, write_checkpoint
 from .neighbours import Neighbours, allocate, enlarged, needs_rebuild, rebuild
+from .remat import nested_scan, remat_levels
 from .state import State, initial_state
 
 __all__ = [
@@ -77,11 +80,6 @@ class SimulationError(RuntimeError):
         self.result = result
 
 
-def batch_size(params: Params) -> int | None:
-    """Leading batch size of a stacked parameter set, or None for a single one."""
-    return params.rho0.shape[0] if params.rho0.ndim == 1 else None
-
-
 def stack_params(params_list) -> Params:
     """Stack parameter sets into one batched :class:`Params` (leading axis)."""
     return jax.tree.map(lambda *a: jnp.stack(a), *params_list)
@@ -127,7 +125,7 @@ def simulate(
     - ``"auto"`` (default): ``"steps"`` when the carries of all steps fit in
       ``sphjax.grad.AUTO_STEPS_BYTES`` (1 GiB), else ``"nested"``;
     - ``"nested"`` (= 2) or an int L ≥ 2: the run is split into L nested,
-      rematerialised scans of ≈ n_steps^(1/L) steps (:func:`sphjax.grad.nested_scan`),
+      rematerialised scans of ≈ n_steps^(1/L) steps (:func:`sphjax.remat.nested_scan`),
       the innermost block keeping the carry of each of its steps as ``"steps"`` does: memory
       ∝ L n_steps^(1/L) carries, for L extra forward passes. Records are grouped into the
       blocks; a record longer than ``RECORD_GROUPING`` blocks is itself nested (memory
@@ -135,8 +133,6 @@ def simulate(
     """
     if n_steps % record_every:
         raise ValueError(f"n_steps={n_steps} is not a multiple of record_every={record_every}")
-    from .grad import nested_scan, remat_levels
-
     carry_bytes = sum(leaf.size * leaf.dtype.itemsize for leaf in jax.tree.leaves((state, nb)))
     levels = remat_levels(remat, n_steps, carry_bytes)
 
@@ -162,8 +158,6 @@ def simulate(
                 params, s, x1, vh, dh, n, dt
             )
             if scene.rezone_every:  # every member rezones at the same step: one decision
-                from .rezone import rezoned
-
                 s, n = jax.lax.cond(
                     s.step[0] % scene.rezone_every == 0,
                     lambda s_, n_: jax.vmap(lambda p, a, b: rezoned(scene, p, a, b))(
@@ -428,8 +422,6 @@ def run(
     the blocks one after another in the same program (default: all of a device's members);
     smaller blocks keep a large system's working set in cache.
     """
-    from .checks import check_run
-
     t0, compiled0 = time.perf_counter(), _COMPILE_SECONDS[0]
     b = batch_size(params)
     check_run(scene, params, allow_unstable=allow_unstable)
@@ -598,8 +590,6 @@ def _save_checkpoint(
     rerun_steps=0,
     longest_chunk=0,
 ):
-    from .io import write_checkpoint
-
     recs = _concat(records, b)
     arrays = {
         "state": {f.name: np.asarray(getattr(state, f.name)) for f in dataclasses.fields(state)},
@@ -627,8 +617,6 @@ def _save_checkpoint(
 
 
 def _load_checkpoint(path, scene, params, n_steps, record_every, b):
-    from .io import read_checkpoint, scene_to_dict
-
     ck = read_checkpoint(path)
     meta = ck["meta"]
     if ck["scene"] != scene_to_dict(scene):
