@@ -7,7 +7,6 @@ minutes on 2 CPU cores). Other subcommands register themselves from ``COMMAND_MO
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import math
 import os
@@ -15,8 +14,9 @@ import sys
 
 import numpy as np
 
-from . import __version__
+from . import __version__, cli_calibrate, cli_sweep
 from .config import ConfigError, Start
+from .figures import run_figures
 from .progress import Progress
 from .run import SimulationError
 from .sloshing import add_case_arguments
@@ -24,7 +24,7 @@ from .theory import LIQUIDS, max_stable_dx, omega1, reynolds
 
 # Subcommands living in their own modules: each has register(subparsers), which adds its
 # parser and sets ``func`` (args -> exit code).
-COMMAND_MODULES: tuple[str, ...] = ("cli_calibrate", "cli_sweep")
+COMMAND_MODULES = (cli_calibrate, cli_sweep)
 
 
 def _parser():
@@ -87,8 +87,8 @@ def _parser():
     )
     m.add_argument("--fps", type=float, default=4.0, help="frames (snapshots) per second")
     m.set_defaults(func=cmd_animate)
-    for name in COMMAND_MODULES:
-        importlib.import_module(f"sphjax.{name}").register(sub)
+    for module in COMMAND_MODULES:
+        module.register(sub)
     return p
 
 
@@ -193,7 +193,8 @@ def cmd_run(a) -> int:
     )
     os.remove(ck)
     if not a.no_figures:
-        _figures(a.output, scene, t, eta, probes, snaps, a)
+        run_figures(a.output, scene.length, a.depth, t, eta, probes, snaps,
+                    title=f"{a.liquid}, {a.wall}, ω/ω1 = {a.omega_ratio}")  # fmt: skip
     if a.vtk:
         from .vtk import export_result
 
@@ -214,37 +215,6 @@ def cmd_run(a) -> int:
                 f"{v['std'] * 1e3:.2f} mm"
             )
     return 0
-
-
-def _figures(out, scene, t, eta, probes, snaps, a):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    base = os.path.splitext(out)[0]
-    fig, ax = plt.subplots(figsize=(8, 3.5))
-    for j, xp in enumerate(probes):
-        ax.plot(t, eta[:, j] * 1e3, label=f"{xp * 100:g} cm from the wall")
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("elevation [mm]")
-    ax.set_title(f"{a.liquid}, {a.wall}, ω/ω1 = {a.omega_ratio}")
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(base + "-probes.png", dpi=120)
-    plt.close(fig)
-    x, w = snaps["x"][-1], snaps["vort"][-1]
-    fig, ax = plt.subplots(figsize=(10, 2.6))
-    lim = float(np.percentile(np.abs(w), 98)) or 1.0
-    sc = ax.scatter(x[:, 0], x[:, 1], c=w, s=4, cmap="RdBu_r", vmin=-lim, vmax=lim)
-    ax.set_aspect("equal")
-    ax.set_xlim(0, scene.length)
-    ax.set_ylim(0, max(3 * a.depth, float(x[:, 1].max()) * 1.1))
-    ax.set_title(f"vorticity [1/s] at t = {float(snaps['t'][-1]):.2f} s")
-    fig.colorbar(sc, ax=ax, fraction=0.02)
-    fig.tight_layout()
-    fig.savefig(base + "-vorticity.png", dpi=120)
-    plt.close(fig)
 
 
 def cmd_export(a) -> int:

@@ -16,6 +16,7 @@ import numpy as np
 
 from . import __version__
 from .config import ConfigError
+from .figures import run_figures
 from .sloshing import add_case_arguments
 from .sweep import DEFAULT_RATIOS, DURATIONS
 
@@ -278,7 +279,6 @@ def cmd_sweep(a) -> int:
 
 
 def cmd_plot(a) -> int:
-    from types import SimpleNamespace
 
     from .sweep import is_sweep_file, read_sweep, response_figure
 
@@ -295,7 +295,7 @@ def cmd_plot(a) -> int:
             response_figure(read_sweep(a.result), path)
             written = [path]
         else:
-            written = _plot_run(a.result, base, SimpleNamespace)
+            written = _plot_run(a.result, base)
     except ValueError as e:  # another format version, or not a sphjax file
         raise ConfigError(str(e)) from None
     for w in written:
@@ -303,8 +303,7 @@ def cmd_plot(a) -> int:
     return 0
 
 
-def _plot_run(path, base, ns):
-    from .cli import _figures
+def _plot_run(path, base):
     from .io import read_result
 
     res = read_result(path)
@@ -312,14 +311,10 @@ def _plot_run(path, base, ns):
     if not rec or "elevation" not in rec or not snaps:
         raise ValueError(f"{path}: no probe records or snapshots to plot (a checkpoint?)")
     block = scene["fluid"][0]
-    args = ns(
-        liquid=meta.get("liquid", "?"),
-        wall=meta.get("wall", scene.get("wall_condition", "?")),
-        omega_ratio=meta.get("omega_ratio", "?"),
-        depth=block["y1"] - block["y0"],
-    )
+    liquid = meta.get("liquid", "?")
+    wall = meta.get("wall", scene.get("wall_condition", "?"))
     probes = tuple(float(x) for x in rec["probe_x"])
-    _figures(
-        base + ".h5", ns(length=scene["length"]), rec["t"], rec["elevation"], probes, snaps, args
-    )
-    return [base + "-probes.png", base + "-vorticity.png"]
+    return run_figures(
+        base + ".h5", scene["length"], block["y1"] - block["y0"], rec["t"], rec["elevation"],
+        probes, snaps, title=f"{liquid}, {wall}, ω/ω1 = {meta.get('omega_ratio', '?')}",
+    )  # fmt: skip
