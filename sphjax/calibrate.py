@@ -35,6 +35,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from .config import ConfigError, Params, Scene
+from .ensemble import EnsembleObjective
+from .grad import Objective, period_masks, period_soft_maxima
+from .io import _write_params, atomic_h5, scene_to_dict
+from .probes import depth_at, period_maxima
+from .rezone import with_rezoning
+from .run import choose_dt
 
 __all__ = ["Reference", "load_reference", "FitResult", "calibrate", "write_fit", "plot_fit"]
 
@@ -64,8 +70,6 @@ class Reference:
         statistic, :func:`sphjax.probes.period_maxima`); maxima are returned as they are."""
         if self.kind == "maxima":
             return self
-        from .probes import period_maxima
-
         m, _, _ = period_maxima(self.t, self.values, period)
         if len(m) == 0:
             raise ConfigError(
@@ -275,8 +279,6 @@ def _loss_fn(ref: Reference, times, depth, fit_from, period, temperature):
             return sim - jnp.asarray(target, eta.dtype)
 
     else:
-        from .grad import period_masks, period_soft_maxima
-
         ks = ref.t.astype(int)
         n_avail = len(period_masks(times, period))
         keep = ks[ks < n_avail]
@@ -351,10 +353,6 @@ def calibrate(
     """
     import optax
 
-    from .grad import Objective
-    from .probes import depth_at
-    from .rezone import with_rezoning
-
     t0 = time.perf_counter()
     names = tuple(names)
     for n in names:
@@ -400,8 +398,6 @@ def calibrate(
         raise ConfigError(f"fit_from = {fit_from} s is after the last reference time")
     if temperature is None:
         temperature = 0.02 * float(np.max(np.abs(reference.values))) or 1e-4
-    from .run import choose_dt
-
     n0, dt0 = choose_dt(scene, params, t_end=t_end, dt_factor=dt_factor)
     record_every = max(1, round(period / records_per_period / float(np.asarray(dt0))))
     n_steps = int(math.ceil(n0 / record_every)) * record_every
@@ -430,8 +426,6 @@ def calibrate(
         grad_fn = obj.value_and_grad if mode == "reverse" else obj.forward_grad
         member0 = lambda r: r
     else:
-        from .ensemble import EnsembleObjective
-
         window = max(1, round(window_periods * period / (record_every * dt))) * record_every
         obj = EnsembleObjective(
             scene, params, loss, members=members, estimator=estimator, sigma=sigma,
@@ -530,8 +524,6 @@ def write_fit(path, fit: FitResult, scene: Scene, params: Params) -> None:
     """The fit as HDF5 (atomic): fitted values, history, fitted/first/reference series."""
     import json
 
-    from .io import _write_params, atomic_h5, scene_to_dict
-
     fitted = params.replace(**fit.values)
     with atomic_h5(path) as f:
         f.attrs["kind"] = "calibration"
@@ -588,8 +580,6 @@ def plot_fit(path, fit: FitResult) -> None:
             a1.set_xlabel("t [s]")
         else:
             a1.plot(ref.t, ref.values[:, j] * 1e3, "ko", label=f"reference x = {x:g} m")
-            from .probes import period_maxima
-
             for series, lab in ((fit.first, "start"), (fit.fitted, "fitted")):
                 m, _, _ = period_maxima(fit.t, series[:, j], fit.period)
                 a1.plot(np.arange(len(m)), m * 1e3, "s-", label=lab)

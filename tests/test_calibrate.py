@@ -120,13 +120,14 @@ def test_good_references_load(tmp_path):
 
 def test_refusals_come_before_any_compute(tmp_path, monkeypatch):
     """calibrate refuses a parameter the scene cannot fit and a reference longer than the
-    run before it builds anything: the run functions are never called."""
-    import sphjax.grad as grad_module
+    run before it builds anything: neither objective is built, no step is chosen."""
+    import sphjax.calibrate as calibrate_module
 
     def boom(*a, **k):
         raise AssertionError("compute started")
 
-    monkeypatch.setattr(grad_module, "Objective", boom)
+    for name in ("Objective", "EnsembleObjective", "choose_dt"):
+        monkeypatch.setattr(calibrate_module, name, boom)
     scene, params = _tank()
     ref = load_reference(_write(tmp_path, "ok.csv", GOOD), scene=scene)
     with pytest.raises(ConfigError, match="cannot fit 'rho0'"):
