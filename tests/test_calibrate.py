@@ -121,7 +121,11 @@ def test_good_references_load(tmp_path):
 def test_refusals_come_before_any_compute(tmp_path, monkeypatch):
     """calibrate refuses a parameter the scene cannot fit and a reference longer than the
     run before it builds anything: neither objective is built, no step is chosen."""
-    import sphjax.calibrate as calibrate_module
+    import importlib
+
+    calibrate_module = importlib.import_module(
+        "sphjax.calibrate"
+    )  # (sphjax.calibrate is the function)
 
     def boom(*a, **k):
         raise AssertionError("compute started")

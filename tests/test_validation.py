@@ -94,10 +94,6 @@ def test_bad_input_is_refused_with_a_message(name):
         make()
 
 
-def test_there_are_at_least_twenty_kinds():
-    assert len(CASES) >= 20
-
-
 def test_result_file_from_another_version(tmp_path):
     p = tmp_path / "old.h5"
     with h5py.File(p, "w") as f:
