@@ -89,12 +89,13 @@ def _smooth(scene: Scene, x, idx, fields):
 
 
 def tangent_filter(scene: Scene, every: int, mode: str = "smooth", passes: int = 1):
-    """A function ``(state, nb) -> state`` for :func:`sphjax.simulate`'s ``between_records``:
-    the identity on values; on derivatives (jvp and its transpose, so forward and reverse
-    mode), at steps that are multiples of ``every``, ``"smooth"`` replaces the tangents of
-    x, v and δ by ``passes`` kernel averages over the fluid neighbours, ``"reset"`` zeroes
-    them, ``"none"`` leaves them; the rates' tangents follow (the rates are evaluated once
-    more at the filtered state, their values kept bit for bit)."""
+    """A function ``(params, state, nb) -> state`` for :func:`sphjax.simulate`'s
+    ``between_records``: the identity on values. On derivatives (jvp and its transpose, so
+    forward and reverse mode), at steps that are multiples of ``every``: ``"smooth"``
+    replaces the tangents of x, v and δ by ``passes`` kernel averages over the fluid
+    neighbours, ``"reset"`` zeroes them, ``"none"`` leaves them; the rates' tangents follow
+    (the rates are evaluated once more at the filtered state, their values kept bit for
+    bit)."""
     if mode not in FILTERS:
         raise ConfigError(f"filter={mode!r} must be one of {', '.join(map(repr, FILTERS))}")
     if not (isinstance(every, int) and every >= 1):
