@@ -125,13 +125,18 @@ def tangent_filter(scene: Scene, every: int, mode: str = "smooth", passes: int =
         fields = [state.x, state.v, state.delta]
         x = jax.lax.stop_gradient(state.x)
         xs, v, d = filt(fields, x, nb.idx, state.step)
-        # the rates' tangents made consistent with the filtered state: their values are kept
-        # exactly, their tangents are those of the rates evaluated at the filtered state
-        a, dd, _ = rates(scene, params, xs, v, d, state.t, nb)
+        # at a window end, the rates' tangents made consistent with the filtered state: their
+        # values are kept exactly, their tangents are those of the rates evaluated there (one
+        # force evaluation per window, none at the other records)
         sg = jax.lax.stop_gradient
-        on = state.step % every == 0
-        a = jnp.where(on, sg(state.dvdt) + (a - sg(a)), state.dvdt)
-        dd = jnp.where(on, sg(state.ddelta) + (dd - sg(dd)), state.ddelta)
+
+        def refreshed(_):
+            a, dd, _ = rates(scene, params, xs, v, d, state.t, nb)
+            return sg(state.dvdt) + (a - sg(a)), sg(state.ddelta) + (dd - sg(dd))
+
+        a, dd = jax.lax.cond(
+            state.step % every == 0, refreshed, lambda _: (state.dvdt, state.ddelta), None
+        )
         return dataclasses.replace(state, x=xs, v=v, delta=d, dvdt=a, ddelta=dd)
 
     return between
