@@ -22,6 +22,16 @@ At each m, the script computes
 
 Writes the JSON (``--json``, default docs/ensemble-gradient.json) and its table beside it
 (docs/ensemble-gradient.md) after each m; ``--report FILE.json`` rewrites the table only.
+More members for an m already measured: run again with another ``--seed`` (and
+``--fd-from`` the first JSON, to reuse its reference), then pool the files:
+
+    python benchmarks/ensemble_gradient.py --m 2 --seed 1 --members 12 \
+        --fd-from docs/ensemble-gradient.json --json more.json
+    python benchmarks/ensemble_gradient.py --merge docs/ensemble-gradient.json more.json \
+        --json docs/ensemble-gradient.json
+
+Pooling uses the members' counts, means and standard deviations, so it is exact: the pooled
+standard error is the one the union of the members would have.
 """
 
 from __future__ import annotations
@@ -114,12 +124,12 @@ Glycerine, no-slip, ω/ω1 = 1.0, H/dx = {rows} ({particles} particles), {period
 ({steps} steps), tank-rest start; the loss of a member is the calibration loss against the
 interFoam per-period maxima at 1, 5 and 50 cm. d⟨L⟩/dlog m: the reference is the paired
 central difference of ⟨L⟩ (step {h:g} in log m, {fd_members} members on starts of their own);
-each estimate uses {members} members (seed 0). ± one standard error over the members.
+each estimate pools the members of its seeds ({seeds}). ± one standard error over the members.
 "agrees": the sign matches and the two differ by at most 2 combined standard errors. Cost:
 seconds of one estimate per member over seconds of one forward run of one member, in the same
 process. XLA flags: `{xla}`.
 
-| m = μ/μ0 | FD reference | estimator | estimate | runs | cost per member | agrees |
+| m = μ/μ0 | FD reference | estimator | estimate | members | cost per member | agrees |
 |---|---|---|---|---|---|---|
 """
 
@@ -130,20 +140,67 @@ def report(data, path):
     if not res:
         return
     a = data["args"]
+    seeds = sorted({s for r in res for e in r["estimates"] for s in e.get("seeds", [0])})
     head = HEADER.format(rows=a["rows"], particles=res[0]["particles"], periods=a["periods"],
                          steps=res[0]["steps"], h=a["h"], fd_members=a["fd_members"],
-                         members=a["members"], xla=data["xla_flags"] or "default")  # fmt: skip
+                         seeds=", ".join(map(str, seeds)),
+                         xla=data["xla_flags"] or "default")  # fmt: skip
     lines = []
-    for r in res:
+    for r in sorted(res, key=lambda r: r["m"]):
         for e in r["estimates"]:
             lines.append(
                 f"| {r['m']:g} | {r['fd']:.4f} ± {r['fd_se']:.4f} | {e['estimator']} "
-                f"| {e['grad']:.4f} ± {e['grad_se']:.4f} | {e['runs']} "
+                f"| {e['grad']:.4f} ± {e['grad_se']:.4f} | {e['members']} "
                 f"| {e['cost_per_member_run']:.2f} | {'yes' if e['agrees'] else 'no'} |"
             )
     with open(path + ".tmp", "w") as f:
         f.write(head + "\n".join(lines) + "\n")
     os.replace(path + ".tmp", path)
+
+
+def agrees(grad, se, fd, fd_se):
+    """The sign matches and the two differ by at most 2 combined standard errors."""
+    return bool(np.sign(grad) == np.sign(fd) and abs(grad - fd) <= 2 * math.hypot(se, fd_se))
+
+
+def pooled(parts):
+    """(n, mean, standard error) of the union of groups given as (n, mean, standard error)."""
+    n = sum(k for k, _, _ in parts)
+    mean = sum(k * g for k, g, _ in parts) / n
+    # each group's sum of squares about its mean, (k − 1) s², with s = se √k
+    ss = sum((k - 1) * k * se**2 + k * (g - mean) ** 2 for k, g, se in parts)
+    return n, mean, math.sqrt(ss / (n - 1) / n)
+
+
+def merge(files):
+    """The results of several JSON files, pooled: per m, the estimates of one estimator over
+    their seeds (a seed counted once); the reference of the first file that computed it."""
+    datas = [json.load(open(f)) for f in files]
+    rows = {}
+    for d in datas:
+        for r in d["results"]:
+            row = rows.setdefault(r["m"], {k: v for k, v in r.items() if k != "estimates"})
+            if "fd_from" in row and "fd_from" not in r:
+                row.update({k: v for k, v in r.items() if k != "estimates"})
+            for e in r["estimates"]:
+                row.setdefault("parts", {}).setdefault(e["estimator"], {})
+                for s in e.get("seeds", [0]):
+                    row["parts"][e["estimator"]].setdefault(s, e)
+    out = dict(datas[0], results=[])
+    for _, row in sorted(rows.items()):
+        row["estimates"] = []
+        for name, by_seed in row.pop("parts", {}).items():
+            es = list({id(e): e for e in by_seed.values()}.values())
+            n, g, se = pooled([(e["members"], e["grad"], e["grad_se"]) for e in es])
+            cost = sum(e["cost_per_member_run"] * e["members"] for e in es) / n
+            row["estimates"].append(dict(
+                estimator=name, members=n, grad=g, grad_se=se, cost_per_member_run=cost,
+                seeds=sorted(by_seed), runs=sum(e["runs"] for e in es),
+                agrees=agrees(g, se, row["fd"], row["fd_se"]), parts=es,
+            ))  # fmt: skip
+        out["results"].append(row)
+    out["merged_from"] = [os.path.relpath(f) for f in files]
+    return out
 
 
 def timed(f, *args):
@@ -173,11 +230,25 @@ def main(argv=None):
     ap.add_argument("--json", default=str(Path(__file__).resolve().parents[1] / "docs" /
                                           "ensemble-gradient.json"))  # fmt: skip
     ap.add_argument("--report", default=None, help="only rewrite the table of this JSON")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the estimates' members")
+    ap.add_argument("--fd-from", default=None, help="reuse the references of this JSON")
+    ap.add_argument("--merge", nargs="+", default=None, help="pool these JSON into --json")
     a = ap.parse_args(argv)
     if a.report:
         with open(a.report) as f:
             report(json.load(f), os.path.splitext(a.report)[0] + ".md")
         return
+    if a.merge:
+        out = merge(a.merge)
+        with open(a.json + ".tmp", "w") as fh:
+            json.dump(out, fh, indent=1)
+        os.replace(a.json + ".tmp", a.json)
+        report(out, os.path.splitext(a.json)[0] + ".md")
+        return
+    known = {}
+    if a.fd_from:
+        with open(a.fd_from) as f:
+            known = {r["m"]: r for r in json.load(f)["results"]}
     estimators = parse_estimators(a.estimators)
     out = dict(command="python benchmarks/ensemble_gradient.py", args=vars(a),
                xla_flags=os.environ.get("XLA_FLAGS", ""), results=[])  # fmt: skip
@@ -185,39 +256,28 @@ def main(argv=None):
     nb = None
     for m in (float(v) for v in a.m.split(",")):
         row = {"m": m}
-        # the reference: paired central differences on starts of their own (seed 1000)
-        fd, mu0 = build(*case, a.fd_members, 1000, a.records_per_period, nb)
-        lp, t_p, c_p = timed(fd.values, [mu0 * m * math.exp(a.h)])
-        lm, t_m, c_m = timed(fd.values, [mu0 * m * math.exp(-a.h)])
-        t_fwd = min(t_p - c_p, t_m - c_m)  # one forward ensemble of fd_members runs
-        nb = fd.first_list()
-        d = (lp - lm) / (2 * a.h)
-        row.update(
-            steps=fd.n_steps, particles=fd.scene.n_particles, fd_members=a.fd_members,
-            fd=float(d.mean()), fd_se=float(d.std(ddof=1) / math.sqrt(a.fd_members)),
-            fd_h=a.h, loss_at_plus_h=float(lp.mean()), loss_at_minus_h=float(lm.mean()),
-            forward_s_per_run=t_fwd / a.fd_members, compile_s=c_p + c_m,
-        )  # fmt: skip
-        print(f"m = {m}: FD d<L>/dlog m = {row['fd']:.4f} ± {row['fd_se']:.4f} "
-              f"({a.fd_members} pairs, {fd.n_steps} steps, {t_fwd / a.fd_members:.1f} s a run)",
-              flush=True)  # fmt: skip
+        if m in known:  # the reference computed before, with its timing
+            row.update({k: v for k, v in known[m].items() if k != "estimates"})
+            row["fd_from"] = os.path.relpath(a.fd_from)
+        else:
+            nb = reference(row, a, case, m, nb)
         row["estimates"] = []
         for name, kw, only in estimators:
             if only is not None and m not in only:
                 continue
-            obj, _ = build(*case, a.members, 0, a.records_per_period, nb, **kw)
+            obj, mu0 = build(*case, a.members, a.seed, a.records_per_period, nb, **kw)
             (val, g), t_g, c_g = timed(obj.value_and_grad, [mu0 * m])
+            nb = obj.first_list()
             t_g -= c_g  # an overflow re-run, if any, is counted
             se = obj.standard_error()
+            t_fwd = row["forward_s_per_run"]
             # d/dlog m = μ d/dμ
-            est = dict(estimator=name, members=a.members, runs=obj.runs, loss=val,
-                       grad=g["mu"] * mu0 * m, grad_se=se["mu"] * mu0 * m, cost_s=t_g,
+            est = dict(estimator=name, members=a.members, seeds=[a.seed], runs=obj.runs,
+                       loss=val, grad=g["mu"] * mu0 * m, grad_se=se["mu"] * mu0 * m,
+                       samples=(obj.last_grads[:, 0] * mu0 * m).tolist(), cost_s=t_g,
                        compile_s=c_g,
-                       cost_per_member_run=t_g / (a.members * t_fwd / a.fd_members))  # fmt: skip
-            est["agrees"] = bool(
-                np.sign(est["grad"]) == np.sign(row["fd"])
-                and abs(est["grad"] - row["fd"]) <= 2 * math.hypot(est["grad_se"], row["fd_se"])
-            )
+                       cost_per_member_run=t_g / (a.members * t_fwd))  # fmt: skip
+            est["agrees"] = agrees(est["grad"], est["grad_se"], row["fd"], row["fd_se"])
             row["estimates"].append(est)
             print(f"   {name}: {est['grad']:.4f} ± {est['grad_se']:.4f} ({obj.runs} runs, "
                   f"{est['cost_per_member_run']:.2f} × a forward run per member; agrees "
@@ -228,6 +288,26 @@ def main(argv=None):
             json.dump(out, fh, indent=1)
         os.replace(tmp, a.json)
         report(out, os.path.splitext(a.json)[0] + ".md")
+
+
+def reference(row, a, case, m, nb):
+    """The paired central difference of ⟨L⟩ at m into ``row``, on starts of their own
+    (seed 1000); returns the neighbour list its runs left."""
+    fd, mu0 = build(*case, a.fd_members, 1000, a.records_per_period, nb)
+    lp, t_p, c_p = timed(fd.values, [mu0 * m * math.exp(a.h)])
+    lm, t_m, c_m = timed(fd.values, [mu0 * m * math.exp(-a.h)])
+    t_fwd = min(t_p - c_p, t_m - c_m)  # one forward ensemble of fd_members runs
+    d = (lp - lm) / (2 * a.h)
+    row.update(
+        steps=fd.n_steps, particles=fd.scene.n_particles, fd_members=a.fd_members,
+        fd=float(d.mean()), fd_se=float(d.std(ddof=1) / math.sqrt(a.fd_members)),
+        fd_h=a.h, loss_at_plus_h=float(lp.mean()), loss_at_minus_h=float(lm.mean()),
+        forward_s_per_run=t_fwd / a.fd_members, compile_s=c_p + c_m, fd_samples=d.tolist(),
+    )  # fmt: skip
+    print(f"m = {m}: FD d<L>/dlog m = {row['fd']:.4f} ± {row['fd_se']:.4f} "
+          f"({a.fd_members} pairs, {fd.n_steps} steps, {t_fwd / a.fd_members:.1f} s a run)",
+          flush=True)  # fmt: skip
+    return fd.first_list()
 
 
 if __name__ == "__main__":
