@@ -4,6 +4,7 @@ from ._version import __version__ as __version__
 from .calibrate import Reference as Reference
 from .calibrate import calibrate as calibrate
 from .calibrate import load_reference as load_reference
+from .compile_cache import enable as enable_compilation_cache  # noqa: F401 (public)
 from .config import Block as Block
 from .config import ConfigError as ConfigError
 from .config import GhostPressure as GhostPressure

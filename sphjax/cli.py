@@ -14,7 +14,7 @@ import sys
 
 import numpy as np
 
-from . import __version__, cli_calibrate, cli_sweep
+from . import __version__, cli_calibrate, cli_sweep, compile_cache
 from .config import ConfigError, Start
 from .figures import run_figures
 from .progress import Progress
@@ -281,6 +281,7 @@ def cmd_theory(a) -> int:
 
 def main(argv=None) -> int:
     a = _parser().parse_args(argv)
+    compile_cache.enable()  # $SPHJAX_COMPILE_CACHE=off disables it
     try:
         return a.func(a)
     except ConfigError as e:
