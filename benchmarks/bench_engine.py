@@ -3,6 +3,7 @@
     python benchmarks/bench_engine.py            # the docs/benchmarks.md table (several minutes)
     python benchmarks/bench_engine.py --quick    # N = 2k only
     python benchmarks/bench_engine.py --terms    # only the cost of each optional term
+    python benchmarks/bench_engine.py --first-step --json FILE   # only the time to first step
 
 Prints, for a dam-break column (walls on all four sides) of N ≈ 2k, 8k, 16k particles:
 particle-evaluations/s and pair-interactions/s of one force evaluation (fluid pairs + ghost
@@ -18,8 +19,13 @@ ratios within one run rather than absolute figures across runs.
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import resource
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 
 import jax
@@ -183,12 +189,71 @@ def terms_table(rows=15):
         print(f"| {name} | {t_f * 1e3:.3f} | {t_f / ref:.2f} | {cost['flops']:.3g} |")
 
 
+FIRST_STEP = ["run", "--periods", "0.05", "--no-figures", "--json"]
+
+
+def _child_cpu(cmd, env):
+    """(completed process, CPU seconds of the child, wall seconds)."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    w0 = time.perf_counter()
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
+    wall = time.perf_counter() - w0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return out, cpu, wall
+
+
+def first_step_table(repeat=2):
+    """The default case's ``sphjax run --periods 0.05`` in fresh processes: with the
+    persistent compilation cache off, cold (an empty directory) and warm (the directory the
+    cold run filled). Each row: CPU and wall seconds of the whole process, the seconds the
+    run reports for compilation (tracing, lowering, XLA, or loading from the cache), and
+    for comparison the CPU seconds of ``import sphjax`` alone. Medians of ``repeat``."""
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        base = dict(os.environ)
+        imp = [_child_cpu([sys.executable, "-c", "import sphjax"], base)[1] for _ in range(repeat)]
+        cases = [("off", "off"), ("cold", None), ("warm", os.path.join(tmp, "xla"))]
+        for name, where in cases:
+            got = []
+            for i in range(repeat):
+                cache = where or os.path.join(tmp, f"cold{i}")
+                env = dict(base, SPHJAX_COMPILE_CACHE=cache)
+                cmd = [sys.executable, "-m", "sphjax.cli", *FIRST_STEP,
+                       "--output", os.path.join(tmp, f"{name}{i}.h5")]  # fmt: skip
+                out, cpu, wall = _child_cpu(cmd, env)
+                rep = json.loads(out.stdout)
+                got.append((cpu, wall, rep["compile_time_s"], rep["wall_time_s"], rep["steps"]))
+                if name == "cold" and i == 0:  # the warm runs read what this one wrote
+                    os.rename(cache, os.path.join(tmp, "xla"))
+            med = [statistics.median(g[k] for g in got) for k in range(4)]
+            rows.append(dict(cache=name, cpu_s=med[0], wall_s=med[1], compile_s=med[2],
+                             run_wall_s=med[3], steps=got[0][4],
+                             import_cpu_s=statistics.median(imp)))  # fmt: skip
+    print("\n## Time to the first step: `sphjax run --periods 0.05` (default case)\n")
+    print("| compilation cache | process CPU [s] | process wall [s] | compile [s] "
+          "| run wall [s] | steps | `import sphjax` CPU [s] |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['cache']} | {r['cpu_s']:.1f} | {r['wall_s']:.1f} | {r['compile_s']:.1f} "
+              f"| {r['run_wall_s']:.1f} | {r['steps']} | {r['import_cpu_s']:.1f} |")  # fmt: skip
+    return rows
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="N = 2k only")
     ap.add_argument("--skins", action="store_true", help="also the skin/capacity study")
     ap.add_argument("--terms", action="store_true", help="only the cost of each optional term")
+    ap.add_argument("--first-step", action="store_true", help="only the time to first step")
+    ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
     args = ap.parse_args()
+    if args.first_step:
+        print(f"jax {jax.__version__}, devices {jax.devices()}")
+        rows = first_step_table()
+        if args.json:
+            _write_json(args.json, {"first_step": rows})
+        return
     if args.terms:
         print(f"jax {jax.__version__}, devices {jax.devices()}")
         terms_table()
@@ -215,6 +280,19 @@ def main():
             for kernel in (Kernel.GAUSSIAN, Kernel.WENDLAND_C2):
                 for skin in (0.3, 0.5, 0.75, 1.0):
                     full_step(n_target, kernel, skin=skin)
+
+
+def _write_json(path, figures):
+    """The figures with what they were measured on, written whole (a temporary file
+    renamed over the target)."""
+    data = dict(command="python benchmarks/bench_engine.py " + " ".join(sys.argv[1:]),
+                jax_version=jax.__version__, xla_flags=os.environ.get("XLA_FLAGS", ""),
+                cores=len(os.sched_getaffinity(0)), devices=[str(d) for d in jax.devices()],
+                **figures)  # fmt: skip
+    with open(path + ".tmp", "w") as f:
+        json.dump(data, f, indent=1)
+    os.replace(path + ".tmp", path)
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":
