@@ -32,3 +32,18 @@ def test_calibrate_alpha_notebook(tmp_path, monkeypatch):
     assert abs(math.log(fit.values["alpha"] / 0.3)) < 0.5 * start, fit.values
     assert fit.loss < 0.1 * fit.history[0]["loss"]
     assert os.path.getsize(tmp_path / "sphjax-out" / "calibrate_alpha.png") > 1000
+
+
+def test_calibrate_interfoam_notebook(tmp_path, monkeypatch):
+    """The interFoam calibration notebook at small size (H/dx = 3, 2 periods, one member, 2
+    iterations): it loads the shared record, fits μ with the ensemble estimator, and draws
+    its figure. At that size it shows the workflow: the fitted value and the losses are
+    finite and the fit moved μ from its start, within Adam's first two steps."""
+    ns = _run("calibrate_interfoam.ipynb", tmp_path, monkeypatch)
+    fit, mu0 = ns["fit"], ns["mu0"]
+    assert fit.estimator == "perturbation" and fit.members == 1
+    assert len(fit.reference.t) == 2 and fit.reference.kind == "maxima"
+    assert all(math.isfinite(e["loss"]) for e in fit.history)
+    m = fit.values["mu"] / mu0
+    assert math.isfinite(m) and m != 3.0 and 3.0 * math.exp(-0.5) < m < 3.0 * math.exp(0.5)
+    assert os.path.getsize(tmp_path / "sphjax-out" / "calibrate_interfoam.png") > 1000
