@@ -48,6 +48,7 @@ CASES = {
     "no-slip-1.0": ("no-slip", 1.0, 5),
 }
 DEPTH, LENGTH, DX = 0.06, 1.0, 0.002
+WALL_BAND = 0.02  # [m]: overhangs closer than this to a side wall are counted as at the wall
 PROBES = (0.01, 0.05, 0.5)
 SNAPSHOTS_PER_PERIOD = 16
 ONE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
@@ -199,9 +200,18 @@ def analyse(case: str, out: str) -> dict | None:
         res["probes"] = {f"{p:g}": {"per_period_max": []} for p in PROBES}
     st, sx, sv, sd, sw = (np.asarray(snaps[k]) for k in ("t", "x", "v", "delta", "vort"))
     res["snapshots"] = len(st)
-    over = [float(st[i]) for i in range(len(st)) if any(f[4] for f in overhangs(sx[i], DX))]
+    found = [[f for f in overhangs(sx[i], DX) if f[4]] for i in range(len(st))]  # attached
+    over = [float(st[i]) for i in range(len(st)) if found[i]]
     res["overturning_snapshots"] = len(over)
     res["overturning_periods"] = [round(s / period, 2) for s in over]
+    # an overhang in a column next to a side wall is the run-up jet folding back onto the
+    # wall; one further in is a crest curling over (or the air it traps)
+    crest = [i for i in range(len(st)) if any(WALL_BAND < f[0] < LENGTH - WALL_BAND
+                                               for f in found[i])]  # fmt: skip
+    res["crest_overturning_snapshots"] = len(crest)
+    res["crest_overturning_periods"] = [round(float(st[i]) / period, 2) for i in crest]
+    res["_crests"] = [(i, [f[0] for f in found[i] if WALL_BAND < f[0] < LENGTH - WALL_BAND])
+                      for i in crest]  # fmt: skip
     volume = DX * DX * np.sum(1.0 / (1.0 + sd), axis=-1)
     res["volume_error_max"] = float(np.max(np.abs(volume / (LENGTH * DEPTH) - 1.0)))
     outside = (sx[..., 0] < 0) | (sx[..., 0] > LENGTH) | (sx[..., 1] < 0)
@@ -268,11 +278,41 @@ def _vorticity_figure(results, path):
     return True
 
 
+def _crest_figure(results, path, per_case=3):
+    """Close-ups of the first crests that curl over, per run: the particles within 12 cm
+    of the overhanging columns, so that a reader can see what the count counts."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [(r, i, xs) for r in results for i, xs in r["_crests"][:per_case]]
+    if not rows:
+        return False
+    fig, axes = plt.subplots(len(rows), 1, figsize=(7, 1.9 * len(rows)), squeeze=False)
+    for ax, (r, i, xs) in zip(axes[:, 0], rows, strict=True):
+        d = r["_draw"]
+        x = d["x"][i]
+        lo, hi = max(0.0, min(xs) - 0.12), min(LENGTH, max(xs) + 0.12)
+        m = (x[:, 0] > lo) & (x[:, 0] < hi)
+        ax.scatter(x[m, 0], x[m, 1], c=d["w"][i][m], s=1.5, cmap="RdBu_r", vmin=-40, vmax=40)
+        ax.set_aspect("equal")
+        ax.set_xlim(lo, hi)
+        ax.set_ylim(0, 0.13)
+        ax.set_title(f"{r['case']}, t/T = {d['t'][i] / d['period']:.2f}", fontsize=8)
+        ax.tick_params(labelsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
 def _markdown(results) -> str:
     lines = [
         "| case | status | periods | η max 1 / 5 / 50 cm [mm] (mean ± std) | overturning "
-        "snapshots | δ99 / δ* at 4H [mm] (left, right) | eq. 9 at 4H [mm] | max volume error "
-        "| particles outside | re-run share | longest chunk [steps] | wall / CPU [h] |",
+        "snapshots (crests) | δ99 / δ* at 4H [mm] (left, right) | eq. 9 at 4H [mm] "
+        "| max volume error | particles outside | re-run share | longest chunk [steps] "
+        "| wall / CPU [h] |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
@@ -300,7 +340,8 @@ def _markdown(results) -> str:
         lines.append(
             f"| {r['case']} | {r['status']} | {r['periods_reached']:.2f} of {r['periods']} "
             f"| {eta or '- (under 2 periods)'} "
-            f"| {r['overturning_snapshots']}/{r['snapshots']} | {bl or '-'} "
+            f"| {r['overturning_snapshots']}/{r['snapshots']} "
+            f"({r['crest_overturning_snapshots']}) | {bl or '-'} "
             f"| {r['blasius_eq9_4H'] * 1e3:.1f} | {r['volume_error_max'] * 100:.3f} % "
             f"| {r['particles_outside_max']} | {'-' if share is None else f'{share:.3f}'} "
             f"| {r.get('longest_chunk_steps', '-')} (bound {r['chunk_bound_steps_max']}) "
@@ -321,15 +362,24 @@ per-period maxima of the elevation after the first period. δ99 / δ*: the botto
 from the left and the right wall, medians over the snapshots after 2 periods with a strong
 outer flow. Volume error: the largest |V0 Σ 1/(1 + δ) / (L H) − 1| over the snapshots
 (the hydrostatic compression alone is 0.125 %). Re-run share: steps advanced again after a
-neighbour overflow or to locate a blow-up, of all steps advanced.
+neighbour overflow or to locate a blow-up, of all steps advanced. Overturning snapshots: those
+with liquid attached to the main body above air (`sphjax.fields.overhangs`); in brackets,
+those where this happens more than 2 cm from a side wall (a crest curling over, not the
+run-up jet folding back onto the wall).
 
 """
 FOOTER = """
 The paper (§VI-B/C): no-slip oil does not overturn, free-slip oil does; the no-slip boundary
 layer is 8 mm thick at 4H, against 7 mm from Blasius (eq. 9 here is the scale √(2xH/Re);
-a Blasius layer's δ99 is ≈ 4.9 √(νx/U)).
+a Blasius layer's δ99 is ≈ 4.9 √(νx/U)). Here the no-slip run's crests do curl over (the
+close-ups below): on that point sphjax disagrees with the paper.
 """
 FIGURE = "\n![vorticity, free-slip beside no-slip at the same times](oil-vorticity.png)\n"
+CRESTS = """
+The first crests counted as overturning, per run (particles coloured by vorticity):
+
+![crests curling over](oil-crests.png)
+"""
 
 
 def report(out: str, docs: str) -> None:
@@ -341,8 +391,11 @@ def report(out: str, docs: str) -> None:
                        runs=clean), f, indent=1)  # fmt: skip
     table = _markdown(results)
     figure = _vorticity_figure(results, os.path.join(docs, "oil-vorticity.png"))
-    with open(os.path.join(docs, "oil-runs.md"), "w") as f:
-        f.write(HEADER + table + FOOTER + (FIGURE if figure else ""))
+    crests = _crest_figure(results, os.path.join(docs, "oil-crests.png"))
+    text = HEADER + table + FOOTER + (FIGURE if figure else "") + (CRESTS if crests else "")
+    with open(os.path.join(docs, "oil-runs.md.tmp"), "w") as f:
+        f.write(text)
+    os.replace(os.path.join(docs, "oil-runs.md.tmp"), os.path.join(docs, "oil-runs.md"))
     print(table)
     if figure:
         print(f"figure: {os.path.join(docs, 'oil-vorticity.png')}")
