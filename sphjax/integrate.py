@@ -153,17 +153,31 @@ def kick(scene: Scene, params: Params, state: State, x1, vh, dh, nb: Neighbours,
     return new, dataclasses.replace(nb, band_overflow=nb.band_overflow | overflow)
 
 
-def step(scene: Scene, params: Params, state: State, nb: Neighbours, dt):
-    """One step of one system: (state', nb', rebuilt). The list is rebuilt (``rebuilt`` True)
-    when some particle has used up half the skin."""
-    x1, vh, dh = drift(scene, state, dt)
-    need = needs_rebuild(scene, x1, nb)
-    nb = jax.lax.cond(need, lambda n: rebuild(scene, x1, n), lambda n: n, nb)
-    state, nb = kick(scene, params, state, x1, vh, dh, nb, dt)
+def step(scene: Scene, params: Params, state: State, nb: Neighbours, dt, *, batched=False):
+    """One step: (state', nb', rebuilt). The list is rebuilt (``rebuilt`` True) when some
+    particle has used up half the skin.
+
+    ``batched``: params, state, nb and dt carry a leading member axis; the members advance
+    together (vmapped) and the rebuild and rezoning decisions are taken once for the batch,
+    outside the vmap (under vmap a per-member decision becomes a select that rebuilds every
+    member at every step): all rebuild when one needs to, and all rezone at the same step.
+    """
+    each = jax.vmap if batched else (lambda f: f)  # a function of one system, over the batch
+    x1, vh, dh = each(lambda s, d: drift(scene, s, d))(state, dt)
+    need = each(lambda x, n: needs_rebuild(scene, x, n))(x1, nb)
+    if batched:
+        need = jnp.any(need)
+    nb = jax.lax.cond(
+        need, lambda n: each(lambda x, m: rebuild(scene, x, m))(x1, n), lambda n: n, nb
+    )
+    state, nb = each(lambda p, s, x, v, d, n, h: kick(scene, p, s, x, v, d, n, h))(
+        params, state, x1, vh, dh, nb, dt
+    )
     if scene.rezone_every:
+        steps = state.step[0] if batched else state.step  # the members step together
         state, nb = jax.lax.cond(
-            state.step % scene.rezone_every == 0,
-            lambda s, n: rezoned(scene, params, s, n),
+            steps % scene.rezone_every == 0,
+            lambda s, n: each(lambda p, a, b: rezoned(scene, p, a, b))(params, s, n),
             lambda s, n: (s, n),
             state,
             nb,

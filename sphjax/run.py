@@ -27,9 +27,9 @@ import numpy as np
 
 from .checks import check_run
 from .config import ConfigError, Params, Scene, batch_size
-from .integrate import drift, kick, prime_checked, rezoned, stable_dt, step
+from .integrate import prime_checked, stable_dt, step
 from .io import read_checkpoint, scene_to_dict, write_checkpoint
-from .neighbours import Neighbours, allocate, enlarged, needs_rebuild, rebuild
+from .neighbours import Neighbours, allocate, enlarged
 from .remat import nested_scan, remat_levels
 from .state import State, initial_state
 
@@ -142,45 +142,13 @@ def simulate(
             out.update(observe(scene, p, s))
         return out
 
-    if batched:
+    def one_step(carry, _):
+        s, n, count = carry
+        s, n, need = step(scene, params, s, n, dt, batched=batched)
+        return (s, n, count + need.astype(jnp.int32)), None
 
-        def one_step(carry, _):
-            s, n, count = carry
-            x1, vh, dh = jax.vmap(lambda st, d: drift(scene, st, d))(s, dt)
-            need = jnp.any(jax.vmap(lambda x, nn: needs_rebuild(scene, x, nn))(x1, n))
-            n = jax.lax.cond(
-                need,
-                lambda nn: jax.vmap(lambda x, m: rebuild(scene, x, m))(x1, nn),
-                lambda nn: nn,
-                n,
-            )
-            s, n = jax.vmap(lambda p, st, x, v, d, m, h: kick(scene, p, st, x, v, d, m, h))(
-                params, s, x1, vh, dh, n, dt
-            )
-            if scene.rezone_every:  # every member rezones at the same step: one decision
-                s, n = jax.lax.cond(
-                    s.step[0] % scene.rezone_every == 0,
-                    lambda s_, n_: jax.vmap(lambda p, a, b: rezoned(scene, p, a, b))(
-                        params, s_, n_
-                    ),
-                    lambda s_, n_: (s_, n_),
-                    s,
-                    n,
-                )
-            return (s, n, count + need.astype(jnp.int32)), None
-
-        def record(s):
-            return jax.vmap(observe_one, out_axes=0)(params, s)
-
-    else:
-
-        def one_step(carry, _):
-            s, n, count = carry
-            s, n, need = step(scene, params, s, n, dt)
-            return (s, n, count + need.astype(jnp.int32)), None
-
-        def record(s):
-            return observe_one(params, s)
+    def record(s):
+        return jax.vmap(observe_one)(params, s) if batched else observe_one(params, s)
 
     if levels >= 1:  # keep a step's carry, not its intermediates: recompute the step
         one_step = jax.checkpoint(one_step, prevent_cse=False)
