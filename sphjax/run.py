@@ -1,15 +1,7 @@
-"""The run driver: a jit-compiled ``lax.scan`` over steps that records only what is asked.
-
-Two layers:
-
-- :func:`simulate` is pure (no host checks): jittable, differentiable, and usable under
-  ``jax.vmap``. With ``batched=True`` it advances a batch of systems (leading axis on params,
-  state, neighbours and dt) and takes the neighbour-rebuild decision once for the batch,
-  outside the vmap (a per-member decision under vmap becomes a select that rebuilds every
-  member at every step).
-- :func:`run` is the host driver: it chooses Δt, builds the lists, runs the scan in chunks,
-  checks overflow between chunks (an overflowed chunk is re-run with larger lists, never
-  continued), checks for blow-up, and returns numpy records.
+"""The run driver: :func:`run` chooses Δt, builds the lists, advances the scan of
+:mod:`sphjax.scan` in chunks, checks overflow between chunks (an overflowed chunk is re-run
+with larger lists, never continued), checks for blow-up, writes checkpoints and returns numpy
+records. :func:`simulate` and :func:`stack_params` are the scan's, re-exported.
 """
 
 from __future__ import annotations
@@ -19,7 +11,6 @@ import functools
 import math
 import time
 from collections.abc import Callable
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -27,10 +18,14 @@ import numpy as np
 
 from .checks import check_run
 from .config import ConfigError, Params, Scene, batch_size
-from .integrate import prime_checked, stable_dt, step
+from .integrate import stable_dt
 from .io import read_checkpoint, scene_to_dict, write_checkpoint
 from .neighbours import Neighbours, allocate, enlarged
-from .remat import nested_scan, remat_levels
+from .scan import RECORD_GROUPING as RECORD_GROUPING
+from .scan import Observe, chunk_runner, simulate, stack_params
+from .scan import prime_jit as _prime
+from .scan import simulate_jit as _simulate_jit
+from .scan import simulate_members as _simulate_members  # noqa: F401 (the benchmarks' name)
 from .state import State, initial_state
 
 __all__ = [
@@ -43,7 +38,6 @@ __all__ = [
     "chunk_bound",
 ]
 
-Observe = Callable[[Scene, Params, State], Any]
 MAX_ENLARGEMENTS = 8  # list enlargements (×1.5 each) within one chunk before giving up
 # The most particle-steps (particles × members × steps) one chunk of :func:`run` advances:
 # about 20-60 s of one core at 0.5-1.5M particle-steps per CPU-second. A chunk is the unit
@@ -78,182 +72,6 @@ class SimulationError(RuntimeError):
     def __init__(self, message, result=None):
         super().__init__(message)
         self.result = result
-
-
-def stack_params(params_list) -> Params:
-    """Stack parameter sets into one batched :class:`Params` (leading axis)."""
-    return jax.tree.map(lambda *a: jnp.stack(a), *params_list)
-
-
-# A record of up to this many balanced blocks (n_steps^(1/L) steps) is kept whole in the
-# innermost block of reverse mode (its steps' carries stored) rather than nested within
-# itself, which costs one forward pass more of the ≈ 6 a nested gradient takes.
-RECORD_GROUPING = 8
-
-
-def simulate(
-    scene: Scene,
-    params: Params,
-    state: State,
-    nb: Neighbours,
-    *,
-    n_steps: int,
-    dt,
-    observe: Observe | None = None,
-    record_every: int = 1,
-    batched: bool = False,
-    remat: str | int = "auto",
-    between_records: Callable[[Params, State, Neighbours], State] | None = None,
-):
-    """Advance ``n_steps`` steps of size ``dt``; record ``observe`` every ``record_every``.
-
-    Returns (state, nb, records, n_rebuilds). ``records`` is the pytree returned by
-    ``observe(scene, params, state)`` plus ``"t"``, stacked over the n_steps // record_every
-    records (axis 0; axis 1 when batched). ``state`` must have its rates evaluated
-    (:func:`sphjax.integrate.prime`). Overflow is data: ``nb.overflowed``.
-    ``between_records(params, state, nb) -> state``, of one system (vmapped over a batch), is
-    applied
-    to the carry after each record is taken (the tangent filters of :mod:`sphjax.ensemble`:
-    the identity on values, acting on derivatives only).
-
-    ``remat`` is the checkpoint policy of reverse-mode differentiation (it changes nothing
-    else: the forward computation is the same for every policy):
-
-    - ``"none"``: every step's intermediates are kept (memory ∝ n_steps × a step's residuals);
-    - ``"steps"``: only the carry of each step is kept, a step is recomputed in the backward
-      pass (memory ∝ n_steps × the carry; one extra forward pass);
-    - ``"auto"`` (default): ``"steps"`` when the carries of all steps fit in
-      ``sphjax.grad.AUTO_STEPS_BYTES`` (1 GiB), else ``"nested"``;
-    - ``"nested"`` (= 2) or an int L ≥ 2: the run is split into L nested,
-      rematerialised scans of ≈ n_steps^(1/L) steps (:func:`sphjax.remat.nested_scan`),
-      the innermost block keeping the carry of each of its steps as ``"steps"`` does: memory
-      ∝ L n_steps^(1/L) carries, for L extra forward passes. Records are grouped into the
-      blocks; a record longer than ``RECORD_GROUPING`` blocks is itself nested (memory
-      then ∝ n_records + L record_every^(1/L), for L + 1 extra passes).
-    """
-    if n_steps % record_every:
-        raise ValueError(f"n_steps={n_steps} is not a multiple of record_every={record_every}")
-    carry_bytes = sum(leaf.size * leaf.dtype.itemsize for leaf in jax.tree.leaves((state, nb)))
-    levels = remat_levels(remat, n_steps, carry_bytes)
-
-    def observe_one(p, s):
-        out = {"t": s.t}
-        if observe is not None:
-            out.update(observe(scene, p, s))
-        return out
-
-    def one_step(carry, _):
-        s, n, count = carry
-        s, n, need = step(scene, params, s, n, dt, batched=batched)
-        return (s, n, count + need.astype(jnp.int32)), None
-
-    def record(s):
-        return jax.vmap(observe_one)(params, s) if batched else observe_one(params, s)
-
-    if levels >= 1:  # keep a step's carry, not its intermediates: recompute the step
-        one_step = jax.checkpoint(one_step, prevent_cse=False)
-    n_records = n_steps // record_every
-    # Records up to RECORD_GROUPING × the balanced block length n^(1/L) are grouped into the
-    # blocks (the innermost block, one record at least, stores the carry of each of its
-    # steps); longer ones are nested within themselves, for one more forward pass.
-    long_records = levels >= 2 and record_every > RECORD_GROUPING * n_steps ** (1.0 / levels)
-    inner = levels if long_records else 1
-
-    def one_record(carry, _):
-        carry, _ = nested_scan(one_step, carry, record_every, inner)
-        out = record(carry[0])
-        if between_records is not None:
-            s, n, count = carry
-            s = (
-                jax.vmap(between_records)(params, s, n)
-                if batched
-                else between_records(params, s, n)
-            )
-            carry = (s, n, count)
-        return carry, out
-
-    carry = (state, nb, jnp.zeros((), jnp.int32))
-    if inner > 1:  # keep each record's carry (fewer than n^(1 − 1/L) / RECORD_GROUPING)
-        outer = jax.lax.scan(jax.checkpoint(one_record, prevent_cse=False), carry, None, n_records)
-    else:
-        outer = nested_scan(one_record, carry, n_records, levels, unit=record_every)
-    (state, nb, count), records = outer
-    if batched:  # records stacked as [n_records, B, ...]: put the batch first
-        records = jax.tree.map(lambda r: jnp.swapaxes(r, 0, 1), records)
-    return state, nb, records, count
-
-
-_simulate_jit = jax.jit(
-    simulate, static_argnames=("scene", "n_steps", "observe", "record_every", "batched")
-)
-
-
-@functools.partial(
-    jax.jit,
-    static_argnames=("scene", "n_steps", "observe", "record_every", "batched", "mesh", "block"),
-)
-def _simulate_members(
-    scene, params, state, nb, *, n_steps, dt, observe, record_every, batched, mesh, block
-):
-    """:func:`simulate` of a batch split over the devices of ``mesh`` (``shard_map`` over its
-    one axis: each device advances its own members, with its own rebuild decision and no
-    communication) and, on each device, into blocks of ``block`` members that are vmapped
-    together, the blocks one after another (``lax.map``) in the same program. Returns what
-    ``simulate(batched=True)`` returns, the rebuild count summed over devices and blocks.
-    Blocks of one run the unbatched step (no vmap at all: its gathers are the single-system
-    ones, and each member rebuilds only when it needs to)."""
-    assert batched
-
-    def local(params, state, nb, dt):
-        b = dt.shape[0]
-        m = block or b
-
-        def one(args):
-            p, s, n, d = args
-            kw = dict(n_steps=n_steps, observe=observe, record_every=record_every)
-            return simulate(scene, p, s, n, dt=d, batched=m > 1, **kw)
-
-        if m == 1:
-            s, n, rec, count = jax.lax.map(one, (params, state, nb, dt))
-            return s, n, rec, jnp.sum(count)[None]
-        if m == b:
-            s, n, rec, count = one((params, state, nb, dt))
-            return s, n, rec, count[None]
-        split = lambda t: jax.tree.map(lambda a: a.reshape((b // m, m) + a.shape[1:]), t)
-        join = lambda t: jax.tree.map(lambda a: a.reshape((b,) + a.shape[2:]), t)
-        s, n, rec, count = jax.lax.map(one, split((params, state, nb, dt)))
-        return join(s), join(n), join(rec), jnp.sum(count)[None]
-
-    if mesh is not None:
-        spec = jax.sharding.PartitionSpec(mesh.axis_names[0])
-        local = jax.shard_map(local, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
-    s, n, rec, count = local(params, state, nb, dt)
-    return s, n, rec, jnp.sum(count)
-
-
-def _advance_fn(b, mesh, member_block):
-    """The chunk runner of :func:`run`: plain, or split over devices and member blocks."""
-    if mesh is None and member_block is None:
-        return _simulate_jit
-    if b is None:
-        raise ConfigError("mesh and member_block apply to a batch (params from stack_params)")
-    d = 1 if mesh is None else mesh.size
-    if mesh is not None and len(mesh.axis_names) != 1:
-        raise ConfigError(f"mesh must have one axis (the members), not {mesh.axis_names}")
-    m = member_block or b // d
-    if m <= 0 or b % (d * m):
-        raise ConfigError(
-            f"a batch of {b} members does not split into {d} device(s) × blocks of {m}: pad "
-            "the batch (sphjax.sweep pads with copies of its last member)"
-        )
-    return functools.partial(_simulate_members, mesh=mesh, block=member_block)
-
-
-@functools.partial(jax.jit, static_argnames=("scene", "batched"))
-def _prime(scene, params, state, nb, batched):
-    if batched:
-        return jax.vmap(lambda p, s, n: prime_checked(scene, p, s, n))(params, state, nb)
-    return prime_checked(scene, params, state, nb)
 
 
 @dataclasses.dataclass
@@ -407,7 +225,7 @@ def run(
             f"{record_every}"
         )
     dt_arr = jnp.asarray(dt_np, dtype=params.dtype)
-    advance = _advance_fn(b, mesh, member_block)
+    advance = chunk_runner(b, mesh, member_block)
 
     if state is None:
         state = (
