@@ -7,7 +7,6 @@ records. :func:`simulate` and :func:`stack_params` are the scan's, re-exported.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import time
 from collections.abc import Callable
@@ -18,15 +17,25 @@ import numpy as np
 
 from .checks import check_run
 from .config import ConfigError, Params, Scene, batch_size
+from .forensics import diagnose as _diagnose
+from .forensics import locate as _locate
 from .integrate import stable_dt
 from .io import read_checkpoint, scene_to_dict, write_checkpoint
 from .neighbours import Neighbours, allocate, enlarged
 from .scan import RECORD_GROUPING as RECORD_GROUPING
-from .scan import Observe, chunk_runner, simulate, stack_params
-from .scan import prime_jit as _prime
-from .scan import simulate_jit as _simulate_jit
-from .scan import simulate_members as _simulate_members  # noqa: F401 (the benchmarks' name)
+from .scan import (
+    Observe,
+    chunk_runner,
+    prime_jit,
+    simulate,
+    simulate_jit,
+    simulate_members,
+    stack_params,
+)
 from .state import State, initial_state
+
+# The scan's programs under the names that tests and benchmarks reach through this module.
+_prime, _simulate_jit, _simulate_members = prime_jit, simulate_jit, simulate_members
 
 __all__ = [
     "simulate",
@@ -244,7 +253,7 @@ def run(
     def primed(state, nb):
         """Rates at the chunk start, with a list large enough for them (enlarged if not)."""
         while True:
-            s, checked = _prime(scene, params, state, nb, b is not None)
+            s, checked = prime_jit(scene, params, state, nb, b is not None)
             if not bool(jnp.any(checked.overflowed)):
                 return s, nb
             enlargements[0] += 1
@@ -471,54 +480,3 @@ def _concat(records, b) -> dict:
 def _first(tree, b):
     """Member 0 of a batch (all members share one lattice and one list capacity)."""
     return jax.tree.map(lambda a: a[0], tree) if b else tree
-
-
-def _causes(scene: Scene, x, v, d, xp=np):
-    """(cause, bad [..., n]) pairs in order of report: non-finite position or velocity, a
-    particle outside the domain (by two supports), density outside 0.5-1.5 ρ0."""
-    m = 2.0 * scene.support
-    outside = (x[..., 1] < -m) | (x[..., 1] > scene.height + m)
-    if not scene.periodic_x:
-        outside |= (x[..., 0] < -m) | (x[..., 0] > scene.length + m)
-    return (
-        (
-            "non-finite position or velocity",
-            ~xp.all(xp.isfinite(x), axis=-1) | ~xp.all(xp.isfinite(v), axis=-1),
-        ),
-        ("particle left the domain", outside),
-        ("density outside 0.5-1.5 ρ0", ~xp.isfinite(d) | (xp.abs(d) > 0.5)),
-    )
-
-
-def _blown_up(scene: Scene, params: Params, s: State) -> dict:
-    """Observable: has this member blown up (any cause of :func:`_causes`)?"""
-    bad = [jnp.any(b) for _, b in _causes(scene, s.x, s.v, s.delta, xp=jnp)]
-    return {"bad": jnp.any(jnp.stack(bad))}
-
-
-def _locate(scene, params, state, nb, dt, k, done, b) -> str | None:
-    """Re-run a chunk that blew up from its start (deterministic) to find the first bad
-    step, and describe the state there."""
-    run_ = functools.partial(_simulate_jit, scene, params, dt=dt, batched=b is not None)
-    _, _, rec, _ = run_(state, nb, n_steps=k, observe=_blown_up, record_every=1)
-    bad = np.asarray(rec["bad"]).reshape(-1, k).any(axis=0)
-    if not bad.any():
-        return None
-    j = int(np.argmax(bad)) + 1  # steps into the chunk
-    s, *_ = run_(state, nb, n_steps=j, observe=None, record_every=j)
-    return _diagnose(scene, s, f"at step {done + j}", b)
-
-
-def _diagnose(scene: Scene, state: State, when: str, b) -> str | None:
-    """A message when the state has blown up, else None (causes: :func:`_causes`)."""
-    x, v, d = (np.asarray(a) for a in (state.x, state.v, state.delta))
-    for cause, bad in _causes(scene, x, v, d):
-        if np.any(bad):
-            where = np.argwhere(bad)[0]
-            member = f"member {where[0]}, " if b else ""
-            t = float(np.asarray(state.t)[where[0]] if b else state.t)
-            return (
-                f"blow-up: {cause} {when} (t = {t:.6g} s): "
-                f"{member}particle {where[-1]} at {x[tuple(where)]}"
-            )
-    return None
