@@ -143,7 +143,8 @@ def _group_to_tree(g) -> dict:
 
 
 def write_checkpoint(path, scene: Scene, params: Params, arrays: dict, meta: dict) -> None:
-    """A resumable snapshot of a run: nested dicts of arrays plus JSON metadata (atomic)."""
+    """A resumable snapshot of a run: nested dicts of arrays plus JSON metadata (atomic);
+    :mod:`sphjax.checkpoint` lays a run's carry out in them."""
     with atomic_h5(path) as f:
         f.attrs["kind"] = "checkpoint"
         f.attrs["scene"] = json.dumps(scene_to_dict(scene))

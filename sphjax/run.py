@@ -15,12 +15,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .checkpoint import Checkpoint
+from .checkpoint import load as _load_checkpoint
+from .checkpoint import save as _save_checkpoint
 from .checks import check_run
 from .config import ConfigError, Params, Scene, batch_size
 from .forensics import diagnose as _diagnose
 from .forensics import locate as _locate
 from .integrate import stable_dt
-from .io import read_checkpoint, scene_to_dict, write_checkpoint
 from .neighbours import Neighbours, allocate, enlarged
 from .scan import RECORD_GROUPING as RECORD_GROUPING
 from .scan import (
@@ -261,13 +263,13 @@ def run(
 
     records, snaps, done, rebuilds = [], [], 0, 0
     if resume is not None:
-        state, nb, (done, rebuilds, reruns[0], longest[0]), prev, prev_snaps = _load_checkpoint(
-            resume, scene, params, n_steps, record_every, b
-        )
-        if prev:
-            records.append(prev)
-        if prev_snaps:
-            snaps.append(prev_snaps)
+        ck = _load_checkpoint(resume, scene, params, n_steps, record_every, b)
+        state, nb, done, rebuilds = ck.state, ck.nbrs, ck.done, ck.rebuilds
+        reruns[0], longest[0] = ck.rerun_steps, ck.longest_chunk
+        if ck.records:
+            records.append(ck.records)
+        if ck.snapshots:
+            snaps.append(ck.snapshots)
     else:
         state, nb = primed(state, nb)
 
@@ -348,108 +350,23 @@ def run(
         n_chunks += 1
         due = checkpoint is not None and (n_chunks % checkpoint_every == 0 or done == n_steps)
         if due and jax.process_index() == 0:  # one writer when several processes run
-            _save_checkpoint(
-                checkpoint,
-                scene,
-                params,
-                state,
-                nb,
-                done,
-                n_steps,
-                record_every,
-                rebuilds,
-                records,
-                snaps,
-                b,
+            ck = Checkpoint(
+                n_steps=n_steps,
+                record_every=record_every,
+                batch=b,
+                done=done,
+                rebuilds=rebuilds,
+                state=state,
+                nbrs=nb,
+                records=_concat(records, b),
+                snapshots=_concat(snaps, None),
                 rerun_steps=reruns[0],
                 longest_chunk=longest[0],
             )
+            _save_checkpoint(checkpoint, scene, params, ck)
         if progress is not None:
             progress(done, n_steps)
     return result()
-
-
-def _save_checkpoint(
-    path,
-    scene,
-    params,
-    state,
-    nb,
-    done,
-    n_steps,
-    record_every,
-    rebuilds,
-    records,
-    snaps,
-    b,
-    rerun_steps=0,
-    longest_chunk=0,
-):
-    recs = _concat(records, b)
-    arrays = {
-        "state": {f.name: np.asarray(getattr(state, f.name)) for f in dataclasses.fields(state)},
-        "nbrs": {
-            "idx": np.asarray(nb.idx),
-            "reference_position": np.asarray(nb.reference_position),
-            "longest": np.asarray(nb.longest),
-            "fullest": np.asarray(nb.fullest),
-        },
-        "records": recs,
-        "snapshots": _concat(snaps, None),
-    }
-    meta = {
-        "done": done,
-        "n_steps": n_steps,
-        "record_every": record_every,
-        "rebuilds": rebuilds,
-        "rerun_steps": rerun_steps,
-        "longest_chunk": longest_chunk,
-        "band_capacity": list(nb.band_capacity),
-        "cell_depth": nb.cell_depth,
-        "batch": b,
-    }
-    write_checkpoint(path, scene, params, arrays, meta)
-
-
-def _load_checkpoint(path, scene, params, n_steps, record_every, b):
-    ck = read_checkpoint(path)
-    meta = ck["meta"]
-    if ck["scene"] != scene_to_dict(scene):
-        raise ConfigError(f"{path}: checkpoint of another scene")
-    for f in dataclasses.fields(params):
-        if not np.array_equal(ck["params"][f.name], np.asarray(getattr(params, f.name))):
-            raise ConfigError(f"{path}: checkpoint has another value of parameter {f.name}")
-    if (meta["n_steps"], meta["record_every"], meta["batch"]) != (n_steps, record_every, b):
-        raise ConfigError(
-            f"{path}: checkpoint of a run with n_steps={meta['n_steps']}, record_every="
-            f"{meta['record_every']}, batch={meta['batch']}; this run has {n_steps}, "
-            f"{record_every}, {b}"
-        )
-    if "cell_depth" not in meta:
-        raise ConfigError(
-            f"{path}: checkpoint from sphjax {ck['sphjax_version']}, whose neighbour lists this "
-            "version does not read; rerun from the start"
-        )
-    a = ck["arrays"]
-    state = State(**{k: jnp.asarray(v) for k, v in a["state"].items()})
-    ref = jnp.asarray(a["nbrs"]["reference_position"])
-    nb = Neighbours(
-        idx=jnp.asarray(a["nbrs"]["idx"]),
-        reference_position=ref,
-        longest=jnp.asarray(a["nbrs"]["longest"]),
-        fullest=jnp.asarray(a["nbrs"]["fullest"]),
-        band_overflow=jnp.zeros(ref.shape[:-2], bool),
-        cell_depth=int(meta["cell_depth"]),
-        band_capacity=tuple(meta["band_capacity"]),
-    )
-    snaps = a.get("snapshots") or None
-    done = (
-        meta["done"],
-        meta["rebuilds"],
-        meta.get("rerun_steps", 0),
-        meta.get("longest_chunk", 0),
-    )
-    return state, nb, done, a["records"] or None, snaps
 
 
 def _gathered(tree):

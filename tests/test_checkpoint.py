@@ -1,5 +1,8 @@
 """Checkpoint and resume: a resumed run ends bit for bit as the uninterrupted one."""
 
+import json
+
+import h5py
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -69,3 +72,29 @@ def test_blow_up_keeps_what_was_recorded_before(tank):
     assert res is not None and res.n_steps > 0
     assert res.records["ymax"].shape[0] == res.n_steps // 10
     assert np.all(np.isfinite(res.records["ymax"]))
+
+
+def test_checkpoint_of_the_earlier_layout_resumes(tank, tmp_path):
+    """A checkpoint in the layout of earlier versions (the list's static fields at the top of
+    the metadata, no band-overflow flag) resumes as one of the present layout."""
+    scene, params = tank
+    kw = dict(n_steps=90, chunk_steps=30, record_every=10, observe=_obs)
+    ck = tmp_path / "ck.h5"
+
+    def stop_after_two(done, total):
+        if done == 60:
+            raise Interrupt
+
+    with pytest.raises(Interrupt):
+        sj.run(scene, params, checkpoint=ck, progress=stop_after_two, **kw)
+    ref = sj.run(scene, params, resume=ck, **kw)
+    with h5py.File(ck, "r+") as f:
+        meta = json.loads(f.attrs["meta"])
+        meta.update(meta.pop("nbrs"))
+        del meta["state"]
+        f.attrs["meta"] = json.dumps(meta)
+        del f["arrays/nbrs/band_overflow"]
+    res = sj.run(scene, params, resume=ck, **kw)
+    assert res.neighbours.band_capacity == ref.neighbours.band_capacity
+    np.testing.assert_array_equal(np.asarray(res.state.x), np.asarray(ref.state.x))
+    np.testing.assert_array_equal(res.records["ymax"], ref.records["ymax"])
