@@ -150,6 +150,8 @@ def simulate(
     return state, nb, records, count
 
 
+# simulate compiled, one program per scene, chunk length, observable, record interval and
+# batching (the driver's chunks, and the re-runs that locate a blow-up).
 simulate_jit = jax.jit(
     simulate, static_argnames=("scene", "n_steps", "observe", "record_every", "batched")
 )
