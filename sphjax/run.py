@@ -14,6 +14,7 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental import multihost_utils
 
 from .checkpoint import Checkpoint
 from .checkpoint import load as _load_checkpoint
@@ -222,151 +223,274 @@ def run(
     t0, compiled0 = time.perf_counter(), _COMPILE_SECONDS[0]
     b = batch_size(params)
     check_run(scene, params, allow_unstable=allow_unstable)
-    n_steps, dt_np = choose_dt(scene, params, t_end, n_steps, dt, dt_factor, allow_unstable_dt)
-    if n_steps <= 0:
-        raise ConfigError(f"n_steps={n_steps} must be > 0")
-    # Without observables, record only t once per chunk so that the run is still chunked
-    # (overflow re-runs, blow-up checks and checkpoints happen between chunks).
-    record_every = min(n_steps, chunk_steps) if record_every is None else int(record_every)
-    if record_every <= 0:
-        raise ConfigError(f"record_every={record_every} must be > 0")
-    if snapshot_every is not None and (snapshot_every <= 0 or snapshot_every % record_every):
-        raise ConfigError(
-            f"snapshot_every={snapshot_every} must be a positive multiple of record_every="
-            f"{record_every}"
-        )
-    dt_arr = jnp.asarray(dt_np, dtype=params.dtype)
+    plan = RunPlan.make(
+        scene,
+        params,
+        t_end=t_end,
+        n_steps=n_steps,
+        dt=dt,
+        dt_factor=dt_factor,
+        allow_unstable_dt=allow_unstable_dt,
+        record_every=record_every,
+        chunk_steps=chunk_steps,
+        snapshot_every=snapshot_every,
+        checkpoint_every=checkpoint_every,
+    )
     advance = chunk_runner(b, mesh, member_block)
+    driver = _Driver(scene, params, plan, observe, advance, t0=t0, compiled0=compiled0)
+    if resume is not None:
+        driver.resume(resume)
+    else:
+        driver.start(state, neighbours)
+    while driver.done < plan.n_steps:
+        k, rec_every = plan.chunk(driver.done)
+        new_state, new_nb, rec, count = driver.advance_chunk(k, rec_every)
+        driver.check(new_state, k)
+        driver.accept(k, rec_every, new_state, new_nb, rec, count)
+        if snapshot is not None and plan.snapshot_due(driver.done):
+            taken = snapshot(driver.state, driver.nb)
+            driver.snapshots.append(jax.tree.map(lambda a: np.asarray(a)[None], taken))
+        driver.n_chunks += 1
+        due = checkpoint is not None and plan.checkpoint_due(driver.n_chunks, driver.done)
+        if due and jax.process_index() == 0:  # one writer when several processes run
+            _save_checkpoint(checkpoint, scene, params, driver.checkpoint())
+        if progress is not None:
+            progress(driver.done, plan.n_steps)
+    return driver.result()
 
-    if state is None:
-        state = (
-            jax.vmap(lambda p: initial_state(scene, p))(params)
-            if b
-            else initial_state(scene, params)
+
+@dataclasses.dataclass(frozen=True)
+class RunPlan:
+    """How :func:`run` advances: ``n_steps`` steps of ``dt`` [s] (one per member of a batch
+    of ``batch`` members; None: one system), a record every ``record_every`` steps, chunks
+    of at most ``chunk_steps`` (a whole number of records) that also end at every
+    ``snapshot_every``-th step, and a checkpoint every ``checkpoint_every`` chunks and at the
+    end."""
+
+    n_steps: int
+    dt: np.ndarray
+    record_every: int
+    chunk_steps: int
+    snapshot_every: int | None
+    checkpoint_every: int
+    batch: int | None
+
+    @classmethod
+    def make(
+        cls,
+        scene: Scene,
+        params: Params,
+        *,
+        t_end,
+        n_steps,
+        dt,
+        dt_factor,
+        allow_unstable_dt,
+        record_every,
+        chunk_steps,
+        snapshot_every,
+        checkpoint_every,
+    ) -> RunPlan:
+        """The plan of :func:`run`'s arguments (refused as :func:`run` documents)."""
+        n_steps, dt = choose_dt(scene, params, t_end, n_steps, dt, dt_factor, allow_unstable_dt)
+        if n_steps <= 0:
+            raise ConfigError(f"n_steps={n_steps} must be > 0")
+        # Without observables, record only t once per chunk so that the run is still chunked
+        # (overflow re-runs, blow-up checks and checkpoints happen between chunks).
+        record_every = min(n_steps, chunk_steps) if record_every is None else int(record_every)
+        if record_every <= 0:
+            raise ConfigError(f"record_every={record_every} must be > 0")
+        if snapshot_every is not None and (snapshot_every <= 0 or snapshot_every % record_every):
+            raise ConfigError(
+                f"snapshot_every={snapshot_every} must be a positive multiple of record_every="
+                f"{record_every}"
+            )
+        return cls(
+            n_steps=n_steps,
+            dt=dt,
+            record_every=record_every,
+            chunk_steps=max(record_every, (chunk_steps // record_every) * record_every),
+            snapshot_every=snapshot_every,
+            checkpoint_every=checkpoint_every,
+            batch=batch_size(params),
         )
 
-    def broadcast(n):
-        return jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + a.shape), n) if b else n
+    @property
+    def batched(self) -> bool:
+        return self.batch is not None
 
-    nb = neighbours if neighbours is not None else broadcast(allocate(scene, _first(state.x, b)))
+    def chunk(self, done: int) -> tuple[int, int]:
+        """(steps, record interval) of the chunk after ``done`` steps: at most
+        ``chunk_steps``, ending at the next snapshot, a whole number of records. A tail
+        shorter than one record interval is a chunk of its own, recorded once at its end (a
+        record of another interval, not kept)."""
+        k = min(self.chunk_steps, self.n_steps - done)
+        if self.snapshot_every is not None:  # a chunk ends at the next snapshot
+            k = min(k, self.snapshot_every - done % self.snapshot_every)
+        k -= k % self.record_every
+        if k == 0:  # a tail shorter than one record interval
+            return self.n_steps - done, self.n_steps - done
+        return k, self.record_every
 
-    enlargements, reruns, longest = [0], [0], [0]
+    def snapshot_due(self, done: int) -> bool:
+        """Is a snapshot taken after ``done`` steps (a chunk's end)?"""
+        return (
+            self.snapshot_every is None or done % self.snapshot_every == 0 or done == self.n_steps
+        )
 
-    def primed(state, nb):
+    def checkpoint_due(self, n_chunks: int, done: int) -> bool:
+        """Is a checkpoint written after the ``n_chunks``-th chunk, ``done`` steps in?"""
+        return n_chunks % self.checkpoint_every == 0 or done == self.n_steps
+
+
+class _Driver:
+    """One :func:`run` on the host: its plan, the program that advances a chunk, and the
+    carry between chunks: state and lists after ``done`` steps, the records and snapshots
+    so far (numpy, one entry per chunk) and the tallies that :class:`RunResult` reports."""
+
+    def __init__(self, scene, params, plan: RunPlan, observe, advance, *, t0, compiled0):
+        self.scene, self.params, self.plan = scene, params, plan
+        self.observe, self.advance = observe, advance  # advance: a chunk_runner program
+        self.dt = jnp.asarray(plan.dt, dtype=params.dtype)
+        self.t0, self.compiled0 = t0, compiled0  # the run's start: clock, compile seconds
+        self.state: State | None = None
+        self.nb: Neighbours | None = None
+        self.done = self.rebuilds = self.n_chunks = 0
+        self.enlargements = self.rerun_steps = self.longest_chunk = 0
+        self.records: list = []
+        self.snapshots: list = []
+
+    def broadcast(self, nb: Neighbours) -> Neighbours:
+        """One system's list, as every member's in a batch."""
+        b = self.plan.batch
+        return jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + a.shape), nb) if b else nb
+
+    def primed(self, state: State, nb: Neighbours) -> tuple[State, Neighbours]:
         """Rates at the chunk start, with a list large enough for them (enlarged if not)."""
         while True:
-            s, checked = prime_jit(scene, params, state, nb, b is not None)
+            s, checked = prime_jit(self.scene, self.params, state, nb, self.plan.batched)
             if not bool(jnp.any(checked.overflowed)):
                 return s, nb
-            enlargements[0] += 1
-            nb = broadcast(enlarged(scene, _first(state.x, b), checked))
+            self.enlargements += 1
+            nb = self.broadcast(enlarged(self.scene, _first(state.x, self.plan.batch), checked))
 
-    records, snaps, done, rebuilds = [], [], 0, 0
-    if resume is not None:
-        ck = _load_checkpoint(resume, scene, params, n_steps, record_every, b)
-        state, nb, done, rebuilds = ck.state, ck.nbrs, ck.done, ck.rebuilds
-        reruns[0], longest[0] = ck.rerun_steps, ck.longest_chunk
-        if ck.records:
-            records.append(ck.records)
-        if ck.snapshots:
-            snaps.append(ck.snapshots)
-    else:
-        state, nb = primed(state, nb)
+    def start(self, state: State | None, nb: Neighbours | None) -> None:
+        """The carry at the run's start: ``state`` (default: the scene's initial state) with
+        its rates evaluated, and ``nb`` (default: lists allocated for it)."""
+        scene, params, b = self.scene, self.params, self.plan.batch
+        if state is None:
+            state = (
+                jax.vmap(lambda p: initial_state(scene, p))(params)
+                if b
+                else initial_state(scene, params)
+            )
+        if nb is None:
+            nb = self.broadcast(allocate(scene, _first(state.x, b)))
+        self.state, self.nb = self.primed(state, nb)
 
-    def result():
-        return RunResult(
-            state=state,
-            neighbours=nb,
-            records=_concat(records, b),
-            dt=np.asarray(dt_np),
-            n_steps=done,
-            wall_time=time.perf_counter() - t0,
-            n_rebuilds=rebuilds,
-            n_retries=enlargements[0],
-            snapshots=_concat(snaps, None),
-            rerun_steps=reruns[0],
-            longest_chunk=longest[0],
-            compile_time=_COMPILE_SECONDS[0] - compiled0,
+    def resume(self, path) -> None:
+        """Take the carry and the tallies from the checkpoint at ``path``."""
+        plan = self.plan
+        ck = _load_checkpoint(
+            path, self.scene, self.params, plan.n_steps, plan.record_every, plan.batch
         )
+        self.state, self.nb = ck.state, ck.nbrs
+        self.done, self.rebuilds = ck.done, ck.rebuilds
+        self.rerun_steps, self.longest_chunk = ck.rerun_steps, ck.longest_chunk
+        if ck.records:
+            self.records.append(ck.records)
+        if ck.snapshots:
+            self.snapshots.append(ck.snapshots)
 
-    per_chunk = max(record_every, (chunk_steps // record_every) * record_every)
-    n_chunks = 0
-    while done < n_steps:
-        k = min(per_chunk, n_steps - done)
-        if snapshot_every is not None:  # a chunk ends at the next snapshot
-            k = min(k, snapshot_every - done % snapshot_every)
-        if k % record_every:
-            k -= k % record_every
-        if k == 0:  # a tail shorter than one record interval
-            k = n_steps - done
-            rec_every = k
-        else:
-            rec_every = record_every
+    def advance_chunk(self, k: int, record_every: int):
+        """(state, nb, records, rebuilds) ``k`` steps after the carry, recorded every
+        ``record_every``. A chunk whose lists overflow is re-run from its start with lists
+        enlarged to what it needed (the carry takes them, its rates re-evaluated), up to
+        :data:`MAX_ENLARGEMENTS` times; then :class:`SimulationError`."""
         tries = 0
         while True:
-            out = advance(
-                scene,
-                params,
-                state,
-                nb,
+            out = self.advance(
+                self.scene,
+                self.params,
+                self.state,
+                self.nb,
                 n_steps=k,
-                dt=dt_arr,
-                observe=observe,
-                record_every=rec_every,
-                batched=b is not None,
+                dt=self.dt,
+                observe=self.observe,
+                record_every=record_every,
+                batched=self.plan.batched,
             )
-            new_state, new_nb, rec, count = _gathered(out)
-            if not bool(jnp.any(new_nb.overflowed)):
-                break
+            state, nb, rec, count = _gathered(out)
+            if not bool(jnp.any(nb.overflowed)):
+                return state, nb, rec, count
             tries += 1
-            reruns[0] += k
+            self.rerun_steps += k
             if tries > MAX_ENLARGEMENTS:
                 raise SimulationError(
-                    f"blow-up: neighbour overflow between steps {done} and {done + k} not "
-                    f"cured by {MAX_ENLARGEMENTS} enlargements of the lists (particles "
-                    f"clustering); the result holds the run up to step {done}",
-                    result(),
+                    f"blow-up: neighbour overflow between steps {self.done} and "
+                    f"{self.done + k} not cured by {MAX_ENLARGEMENTS} enlargements of the lists "
+                    f"(particles clustering); the result holds the run up to step {self.done}",
+                    self.result(),
                 )
-            enlargements[0] += 1
+            self.enlargements += 1
             # Sized from what the overflowed run needed (its lists' longest and fullest).
-            nb = broadcast(enlarged(scene, _first(state.x, b), new_nb))
-            state, nb = primed(state, nb)
-        problem = _diagnose(scene, new_state, f"between steps {done} and {done + k}", b)
+            nb = self.broadcast(enlarged(self.scene, _first(self.state.x, self.plan.batch), nb))
+            self.state, self.nb = self.primed(self.state, nb)
+
+    def check(self, state: State, k: int) -> None:
+        """Raise :class:`SimulationError` if ``state``, ``k`` steps after the carry, has blown
+        up, naming the first bad step (the chunk re-run from the carry to find it)."""
+        done, b = self.done, self.plan.batch
+        problem = _diagnose(self.scene, state, f"between steps {done} and {done + k}", b)
         if problem:
-            reruns[0] += k
-            problem = _locate(scene, params, state, nb, dt_arr, k, done, b) or problem
+            self.rerun_steps += k
+            located = _locate(self.scene, self.params, self.state, self.nb, self.dt, k, done, b)
             raise SimulationError(
-                problem + f"; the result holds the run up to step {done}", result()
+                (located or problem) + f"; the result holds the run up to step {done}",
+                self.result(),
             )
-        state, nb = new_state, new_nb
-        if rec_every == record_every:
-            records.append(jax.device_get(rec))
-        rebuilds += int(count)
-        done += k
-        longest[0] = max(longest[0], k)
-        at_snapshot = snapshot_every is None or done % snapshot_every == 0 or done == n_steps
-        if snapshot is not None and at_snapshot:
-            snaps.append(jax.tree.map(lambda a: np.asarray(a)[None], snapshot(state, nb)))
-        n_chunks += 1
-        due = checkpoint is not None and (n_chunks % checkpoint_every == 0 or done == n_steps)
-        if due and jax.process_index() == 0:  # one writer when several processes run
-            ck = Checkpoint(
-                n_steps=n_steps,
-                record_every=record_every,
-                batch=b,
-                done=done,
-                rebuilds=rebuilds,
-                state=state,
-                nbrs=nb,
-                records=_concat(records, b),
-                snapshots=_concat(snaps, None),
-                rerun_steps=reruns[0],
-                longest_chunk=longest[0],
-            )
-            _save_checkpoint(checkpoint, scene, params, ck)
-        if progress is not None:
-            progress(done, n_steps)
-    return result()
+
+    def accept(self, k: int, record_every: int, state, nb, rec, count) -> None:
+        """Carry on from a chunk of ``k`` steps that ended sane (its records kept when they
+        are of the run's interval)."""
+        self.state, self.nb = state, nb
+        if record_every == self.plan.record_every:
+            self.records.append(jax.device_get(rec))
+        self.rebuilds += int(count)
+        self.done += k
+        self.longest_chunk = max(self.longest_chunk, k)
+
+    def result(self) -> RunResult:
+        return RunResult(
+            state=self.state,
+            neighbours=self.nb,
+            records=_concat(self.records, self.plan.batch),
+            dt=np.asarray(self.plan.dt),
+            n_steps=self.done,
+            wall_time=time.perf_counter() - self.t0,
+            n_rebuilds=self.rebuilds,
+            n_retries=self.enlargements,
+            snapshots=_concat(self.snapshots, None),
+            rerun_steps=self.rerun_steps,
+            longest_chunk=self.longest_chunk,
+            compile_time=_COMPILE_SECONDS[0] - self.compiled0,
+        )
+
+    def checkpoint(self) -> Checkpoint:
+        plan = self.plan
+        return Checkpoint(
+            n_steps=plan.n_steps,
+            record_every=plan.record_every,
+            batch=plan.batch,
+            done=self.done,
+            rebuilds=self.rebuilds,
+            state=self.state,
+            nbrs=self.nb,
+            records=_concat(self.records, plan.batch),
+            snapshots=_concat(self.snapshots, None),
+            rerun_steps=self.rerun_steps,
+            longest_chunk=self.longest_chunk,
+        )
 
 
 def _gathered(tree):
@@ -376,7 +500,6 @@ def _gathered(tree):
     arrays a process holds whole, nothing is copied."""
     if jax.process_count() == 1:
         return tree
-    from jax.experimental import multihost_utils
 
     def one(a):
         if not isinstance(a, jax.Array) or a.is_fully_addressable:
