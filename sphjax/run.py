@@ -1,37 +1,44 @@
-"""The run driver: a jit-compiled ``lax.scan`` over steps that records only what is asked.
-
-Two layers:
-
-- :func:`simulate` is pure (no host checks): jittable, differentiable, and usable under
-  ``jax.vmap``. With ``batched=True`` it advances a batch of systems (leading axis on params,
-  state, neighbours and dt) and takes the neighbour-rebuild decision once for the batch,
-  outside the vmap (a per-member decision under vmap becomes a select that rebuilds every
-  member at every step).
-- :func:`run` is the host driver: it chooses Δt, builds the lists, runs the scan in chunks,
-  checks overflow between chunks (an overflowed chunk is re-run with larger lists, never
-  continued), checks for blow-up, and returns numpy records.
+"""The run driver: :func:`run` chooses Δt, builds the lists, advances the scan of
+:mod:`sphjax.scan` in chunks, checks overflow between chunks (an overflowed chunk is re-run
+with larger lists, never continued), checks for blow-up, writes checkpoints and returns numpy
+records. :func:`simulate` and :func:`stack_params` are the scan's, re-exported.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import time
 from collections.abc import Callable
-from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental import multihost_utils
 
+from .checkpoint import Checkpoint
+from .checkpoint import load as _load_checkpoint
+from .checkpoint import save as _save_checkpoint
 from .checks import check_run
 from .config import ConfigError, Params, Scene, batch_size
-from .integrate import drift, kick, prime_checked, rezoned, stable_dt, step
-from .io import read_checkpoint, scene_to_dict, write_checkpoint
-from .neighbours import Neighbours, allocate, enlarged, needs_rebuild, rebuild
-from .remat import nested_scan, remat_levels
+from .forensics import diagnose as _diagnose
+from .forensics import locate as _locate
+from .integrate import stable_dt
+from .neighbours import Neighbours, allocate, enlarged
+from .scan import RECORD_GROUPING as RECORD_GROUPING
+from .scan import (
+    Observe,
+    chunk_runner,
+    prime_jit,
+    simulate,
+    simulate_jit,
+    simulate_members,
+    stack_params,
+)
 from .state import State, initial_state
+
+# The scan's programs under the names that tests and benchmarks reach through this module.
+_prime, _simulate_jit, _simulate_members = prime_jit, simulate_jit, simulate_members
 
 __all__ = [
     "simulate",
@@ -43,7 +50,6 @@ __all__ = [
     "chunk_bound",
 ]
 
-Observe = Callable[[Scene, Params, State], Any]
 MAX_ENLARGEMENTS = 8  # list enlargements (×1.5 each) within one chunk before giving up
 # The most particle-steps (particles × members × steps) one chunk of :func:`run` advances:
 # about 20-60 s of one core at 0.5-1.5M particle-steps per CPU-second. A chunk is the unit
@@ -78,214 +84,6 @@ class SimulationError(RuntimeError):
     def __init__(self, message, result=None):
         super().__init__(message)
         self.result = result
-
-
-def stack_params(params_list) -> Params:
-    """Stack parameter sets into one batched :class:`Params` (leading axis)."""
-    return jax.tree.map(lambda *a: jnp.stack(a), *params_list)
-
-
-# A record of up to this many balanced blocks (n_steps^(1/L) steps) is kept whole in the
-# innermost block of reverse mode (its steps' carries stored) rather than nested within
-# itself, which costs one forward pass more of the ≈ 6 a nested gradient takes.
-RECORD_GROUPING = 8
-
-
-def simulate(
-    scene: Scene,
-    params: Params,
-    state: State,
-    nb: Neighbours,
-    *,
-    n_steps: int,
-    dt,
-    observe: Observe | None = None,
-    record_every: int = 1,
-    batched: bool = False,
-    remat: str | int = "auto",
-    between_records: Callable[[Params, State, Neighbours], State] | None = None,
-):
-    """Advance ``n_steps`` steps of size ``dt``; record ``observe`` every ``record_every``.
-
-    Returns (state, nb, records, n_rebuilds). ``records`` is the pytree returned by
-    ``observe(scene, params, state)`` plus ``"t"``, stacked over the n_steps // record_every
-    records (axis 0; axis 1 when batched). ``state`` must have its rates evaluated
-    (:func:`sphjax.integrate.prime`). Overflow is data: ``nb.overflowed``.
-    ``between_records(params, state, nb) -> state``, of one system (vmapped over a batch), is
-    applied
-    to the carry after each record is taken (the tangent filters of :mod:`sphjax.ensemble`:
-    the identity on values, acting on derivatives only).
-
-    ``remat`` is the checkpoint policy of reverse-mode differentiation (it changes nothing
-    else: the forward computation is the same for every policy):
-
-    - ``"none"``: every step's intermediates are kept (memory ∝ n_steps × a step's residuals);
-    - ``"steps"``: only the carry of each step is kept, a step is recomputed in the backward
-      pass (memory ∝ n_steps × the carry; one extra forward pass);
-    - ``"auto"`` (default): ``"steps"`` when the carries of all steps fit in
-      ``sphjax.grad.AUTO_STEPS_BYTES`` (1 GiB), else ``"nested"``;
-    - ``"nested"`` (= 2) or an int L ≥ 2: the run is split into L nested,
-      rematerialised scans of ≈ n_steps^(1/L) steps (:func:`sphjax.remat.nested_scan`),
-      the innermost block keeping the carry of each of its steps as ``"steps"`` does: memory
-      ∝ L n_steps^(1/L) carries, for L extra forward passes. Records are grouped into the
-      blocks; a record longer than ``RECORD_GROUPING`` blocks is itself nested (memory
-      then ∝ n_records + L record_every^(1/L), for L + 1 extra passes).
-    """
-    if n_steps % record_every:
-        raise ValueError(f"n_steps={n_steps} is not a multiple of record_every={record_every}")
-    carry_bytes = sum(leaf.size * leaf.dtype.itemsize for leaf in jax.tree.leaves((state, nb)))
-    levels = remat_levels(remat, n_steps, carry_bytes)
-
-    def observe_one(p, s):
-        out = {"t": s.t}
-        if observe is not None:
-            out.update(observe(scene, p, s))
-        return out
-
-    if batched:
-
-        def one_step(carry, _):
-            s, n, count = carry
-            x1, vh, dh = jax.vmap(lambda st, d: drift(scene, st, d))(s, dt)
-            need = jnp.any(jax.vmap(lambda x, nn: needs_rebuild(scene, x, nn))(x1, n))
-            n = jax.lax.cond(
-                need,
-                lambda nn: jax.vmap(lambda x, m: rebuild(scene, x, m))(x1, nn),
-                lambda nn: nn,
-                n,
-            )
-            s, n = jax.vmap(lambda p, st, x, v, d, m, h: kick(scene, p, st, x, v, d, m, h))(
-                params, s, x1, vh, dh, n, dt
-            )
-            if scene.rezone_every:  # every member rezones at the same step: one decision
-                s, n = jax.lax.cond(
-                    s.step[0] % scene.rezone_every == 0,
-                    lambda s_, n_: jax.vmap(lambda p, a, b: rezoned(scene, p, a, b))(
-                        params, s_, n_
-                    ),
-                    lambda s_, n_: (s_, n_),
-                    s,
-                    n,
-                )
-            return (s, n, count + need.astype(jnp.int32)), None
-
-        def record(s):
-            return jax.vmap(observe_one, out_axes=0)(params, s)
-
-    else:
-
-        def one_step(carry, _):
-            s, n, count = carry
-            s, n, need = step(scene, params, s, n, dt)
-            return (s, n, count + need.astype(jnp.int32)), None
-
-        def record(s):
-            return observe_one(params, s)
-
-    if levels >= 1:  # keep a step's carry, not its intermediates: recompute the step
-        one_step = jax.checkpoint(one_step, prevent_cse=False)
-    n_records = n_steps // record_every
-    # Records up to RECORD_GROUPING × the balanced block length n^(1/L) are grouped into the
-    # blocks (the innermost block, one record at least, stores the carry of each of its
-    # steps); longer ones are nested within themselves, for one more forward pass.
-    long_records = levels >= 2 and record_every > RECORD_GROUPING * n_steps ** (1.0 / levels)
-    inner = levels if long_records else 1
-
-    def one_record(carry, _):
-        carry, _ = nested_scan(one_step, carry, record_every, inner)
-        out = record(carry[0])
-        if between_records is not None:
-            s, n, count = carry
-            s = (
-                jax.vmap(between_records)(params, s, n)
-                if batched
-                else between_records(params, s, n)
-            )
-            carry = (s, n, count)
-        return carry, out
-
-    carry = (state, nb, jnp.zeros((), jnp.int32))
-    if inner > 1:  # keep each record's carry (fewer than n^(1 − 1/L) / RECORD_GROUPING)
-        outer = jax.lax.scan(jax.checkpoint(one_record, prevent_cse=False), carry, None, n_records)
-    else:
-        outer = nested_scan(one_record, carry, n_records, levels, unit=record_every)
-    (state, nb, count), records = outer
-    if batched:  # records stacked as [n_records, B, ...]: put the batch first
-        records = jax.tree.map(lambda r: jnp.swapaxes(r, 0, 1), records)
-    return state, nb, records, count
-
-
-_simulate_jit = jax.jit(
-    simulate, static_argnames=("scene", "n_steps", "observe", "record_every", "batched")
-)
-
-
-@functools.partial(
-    jax.jit,
-    static_argnames=("scene", "n_steps", "observe", "record_every", "batched", "mesh", "block"),
-)
-def _simulate_members(
-    scene, params, state, nb, *, n_steps, dt, observe, record_every, batched, mesh, block
-):
-    """:func:`simulate` of a batch split over the devices of ``mesh`` (``shard_map`` over its
-    one axis: each device advances its own members, with its own rebuild decision and no
-    communication) and, on each device, into blocks of ``block`` members that are vmapped
-    together, the blocks one after another (``lax.map``) in the same program. Returns what
-    ``simulate(batched=True)`` returns, the rebuild count summed over devices and blocks.
-    Blocks of one run the unbatched step (no vmap at all: its gathers are the single-system
-    ones, and each member rebuilds only when it needs to)."""
-    assert batched
-
-    def local(params, state, nb, dt):
-        b = dt.shape[0]
-        m = block or b
-
-        def one(args):
-            p, s, n, d = args
-            kw = dict(n_steps=n_steps, observe=observe, record_every=record_every)
-            return simulate(scene, p, s, n, dt=d, batched=m > 1, **kw)
-
-        if m == 1:
-            s, n, rec, count = jax.lax.map(one, (params, state, nb, dt))
-            return s, n, rec, jnp.sum(count)[None]
-        if m == b:
-            s, n, rec, count = one((params, state, nb, dt))
-            return s, n, rec, count[None]
-        split = lambda t: jax.tree.map(lambda a: a.reshape((b // m, m) + a.shape[1:]), t)
-        join = lambda t: jax.tree.map(lambda a: a.reshape((b,) + a.shape[2:]), t)
-        s, n, rec, count = jax.lax.map(one, split((params, state, nb, dt)))
-        return join(s), join(n), join(rec), jnp.sum(count)[None]
-
-    if mesh is not None:
-        spec = jax.sharding.PartitionSpec(mesh.axis_names[0])
-        local = jax.shard_map(local, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
-    s, n, rec, count = local(params, state, nb, dt)
-    return s, n, rec, jnp.sum(count)
-
-
-def _advance_fn(b, mesh, member_block):
-    """The chunk runner of :func:`run`: plain, or split over devices and member blocks."""
-    if mesh is None and member_block is None:
-        return _simulate_jit
-    if b is None:
-        raise ConfigError("mesh and member_block apply to a batch (params from stack_params)")
-    d = 1 if mesh is None else mesh.size
-    if mesh is not None and len(mesh.axis_names) != 1:
-        raise ConfigError(f"mesh must have one axis (the members), not {mesh.axis_names}")
-    m = member_block or b // d
-    if m <= 0 or b % (d * m):
-        raise ConfigError(
-            f"a batch of {b} members does not split into {d} device(s) × blocks of {m}: pad "
-            "the batch (sphjax.sweep pads with copies of its last member)"
-        )
-    return functools.partial(_simulate_members, mesh=mesh, block=member_block)
-
-
-@functools.partial(jax.jit, static_argnames=("scene", "batched"))
-def _prime(scene, params, state, nb, batched):
-    if batched:
-        return jax.vmap(lambda p, s, n: prime_checked(scene, p, s, n))(params, state, nb)
-    return prime_checked(scene, params, state, nb)
 
 
 @dataclasses.dataclass
@@ -425,236 +223,274 @@ def run(
     t0, compiled0 = time.perf_counter(), _COMPILE_SECONDS[0]
     b = batch_size(params)
     check_run(scene, params, allow_unstable=allow_unstable)
-    n_steps, dt_np = choose_dt(scene, params, t_end, n_steps, dt, dt_factor, allow_unstable_dt)
-    if n_steps <= 0:
-        raise ConfigError(f"n_steps={n_steps} must be > 0")
-    # Without observables, record only t once per chunk so that the run is still chunked
-    # (overflow re-runs, blow-up checks and checkpoints happen between chunks).
-    record_every = min(n_steps, chunk_steps) if record_every is None else int(record_every)
-    if record_every <= 0:
-        raise ConfigError(f"record_every={record_every} must be > 0")
-    if snapshot_every is not None and (snapshot_every <= 0 or snapshot_every % record_every):
-        raise ConfigError(
-            f"snapshot_every={snapshot_every} must be a positive multiple of record_every="
-            f"{record_every}"
+    plan = RunPlan.make(
+        scene,
+        params,
+        t_end=t_end,
+        n_steps=n_steps,
+        dt=dt,
+        dt_factor=dt_factor,
+        allow_unstable_dt=allow_unstable_dt,
+        record_every=record_every,
+        chunk_steps=chunk_steps,
+        snapshot_every=snapshot_every,
+        checkpoint_every=checkpoint_every,
+    )
+    advance = chunk_runner(b, mesh, member_block)
+    driver = _Driver(scene, params, plan, observe, advance, t0=t0, compiled0=compiled0)
+    if resume is not None:
+        driver.resume(resume)
+    else:
+        driver.start(state, neighbours)
+    while driver.done < plan.n_steps:
+        k, rec_every = plan.chunk(driver.done)
+        new_state, new_nb, rec, count = driver.advance_chunk(k, rec_every)
+        driver.check(new_state, k)
+        driver.accept(k, rec_every, new_state, new_nb, rec, count)
+        if snapshot is not None and plan.snapshot_due(driver.done):
+            taken = snapshot(driver.state, driver.nb)
+            driver.snapshots.append(jax.tree.map(lambda a: np.asarray(a)[None], taken))
+        driver.n_chunks += 1
+        due = checkpoint is not None and plan.checkpoint_due(driver.n_chunks, driver.done)
+        if due and jax.process_index() == 0:  # one writer when several processes run
+            _save_checkpoint(checkpoint, scene, params, driver.checkpoint())
+        if progress is not None:
+            progress(driver.done, plan.n_steps)
+    return driver.result()
+
+
+@dataclasses.dataclass(frozen=True)
+class RunPlan:
+    """How :func:`run` advances: ``n_steps`` steps of ``dt`` [s] (one per member of a batch
+    of ``batch`` members; None: one system), a record every ``record_every`` steps, chunks
+    of at most ``chunk_steps`` (a whole number of records) that also end at every
+    ``snapshot_every``-th step, and a checkpoint every ``checkpoint_every`` chunks and at the
+    end."""
+
+    n_steps: int
+    dt: np.ndarray
+    record_every: int
+    chunk_steps: int
+    snapshot_every: int | None
+    checkpoint_every: int
+    batch: int | None
+
+    @classmethod
+    def make(
+        cls,
+        scene: Scene,
+        params: Params,
+        *,
+        t_end,
+        n_steps,
+        dt,
+        dt_factor,
+        allow_unstable_dt,
+        record_every,
+        chunk_steps,
+        snapshot_every,
+        checkpoint_every,
+    ) -> RunPlan:
+        """The plan of :func:`run`'s arguments (refused as :func:`run` documents)."""
+        n_steps, dt = choose_dt(scene, params, t_end, n_steps, dt, dt_factor, allow_unstable_dt)
+        if n_steps <= 0:
+            raise ConfigError(f"n_steps={n_steps} must be > 0")
+        # Without observables, record only t once per chunk so that the run is still chunked
+        # (overflow re-runs, blow-up checks and checkpoints happen between chunks).
+        record_every = min(n_steps, chunk_steps) if record_every is None else int(record_every)
+        if record_every <= 0:
+            raise ConfigError(f"record_every={record_every} must be > 0")
+        if snapshot_every is not None and (snapshot_every <= 0 or snapshot_every % record_every):
+            raise ConfigError(
+                f"snapshot_every={snapshot_every} must be a positive multiple of record_every="
+                f"{record_every}"
+            )
+        return cls(
+            n_steps=n_steps,
+            dt=dt,
+            record_every=record_every,
+            chunk_steps=max(record_every, (chunk_steps // record_every) * record_every),
+            snapshot_every=snapshot_every,
+            checkpoint_every=checkpoint_every,
+            batch=batch_size(params),
         )
-    dt_arr = jnp.asarray(dt_np, dtype=params.dtype)
-    advance = _advance_fn(b, mesh, member_block)
 
-    if state is None:
-        state = (
-            jax.vmap(lambda p: initial_state(scene, p))(params)
-            if b
-            else initial_state(scene, params)
+    @property
+    def batched(self) -> bool:
+        return self.batch is not None
+
+    def chunk(self, done: int) -> tuple[int, int]:
+        """(steps, record interval) of the chunk after ``done`` steps: at most
+        ``chunk_steps``, ending at the next snapshot, a whole number of records. A tail
+        shorter than one record interval is a chunk of its own, recorded once at its end (a
+        record of another interval, not kept)."""
+        k = min(self.chunk_steps, self.n_steps - done)
+        if self.snapshot_every is not None:  # a chunk ends at the next snapshot
+            k = min(k, self.snapshot_every - done % self.snapshot_every)
+        k -= k % self.record_every
+        if k == 0:  # a tail shorter than one record interval
+            return self.n_steps - done, self.n_steps - done
+        return k, self.record_every
+
+    def snapshot_due(self, done: int) -> bool:
+        """Is a snapshot taken after ``done`` steps (a chunk's end)?"""
+        return (
+            self.snapshot_every is None or done % self.snapshot_every == 0 or done == self.n_steps
         )
 
-    def broadcast(n):
-        return jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + a.shape), n) if b else n
+    def checkpoint_due(self, n_chunks: int, done: int) -> bool:
+        """Is a checkpoint written after the ``n_chunks``-th chunk, ``done`` steps in?"""
+        return n_chunks % self.checkpoint_every == 0 or done == self.n_steps
 
-    nb = neighbours if neighbours is not None else broadcast(allocate(scene, _first(state.x, b)))
 
-    enlargements, reruns, longest = [0], [0], [0]
+class _Driver:
+    """One :func:`run` on the host: its plan, the program that advances a chunk, and the
+    carry between chunks: state and lists after ``done`` steps, the records and snapshots
+    so far (numpy, one entry per chunk) and the tallies that :class:`RunResult` reports."""
 
-    def primed(state, nb):
+    def __init__(self, scene, params, plan: RunPlan, observe, advance, *, t0, compiled0):
+        self.scene, self.params, self.plan = scene, params, plan
+        self.observe, self.advance = observe, advance  # advance: a chunk_runner program
+        self.dt = jnp.asarray(plan.dt, dtype=params.dtype)
+        self.t0, self.compiled0 = t0, compiled0  # the run's start: clock, compile seconds
+        self.state: State | None = None
+        self.nb: Neighbours | None = None
+        self.done = self.rebuilds = self.n_chunks = 0
+        self.enlargements = self.rerun_steps = self.longest_chunk = 0
+        self.records: list = []
+        self.snapshots: list = []
+
+    def broadcast(self, nb: Neighbours) -> Neighbours:
+        """One system's list, as every member's in a batch."""
+        b = self.plan.batch
+        return jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + a.shape), nb) if b else nb
+
+    def primed(self, state: State, nb: Neighbours) -> tuple[State, Neighbours]:
         """Rates at the chunk start, with a list large enough for them (enlarged if not)."""
         while True:
-            s, checked = _prime(scene, params, state, nb, b is not None)
+            s, checked = prime_jit(self.scene, self.params, state, nb, self.plan.batched)
             if not bool(jnp.any(checked.overflowed)):
                 return s, nb
-            enlargements[0] += 1
-            nb = broadcast(enlarged(scene, _first(state.x, b), checked))
+            self.enlargements += 1
+            nb = self.broadcast(enlarged(self.scene, _first(state.x, self.plan.batch), checked))
 
-    records, snaps, done, rebuilds = [], [], 0, 0
-    if resume is not None:
-        state, nb, (done, rebuilds, reruns[0], longest[0]), prev, prev_snaps = _load_checkpoint(
-            resume, scene, params, n_steps, record_every, b
+    def start(self, state: State | None, nb: Neighbours | None) -> None:
+        """The carry at the run's start: ``state`` (default: the scene's initial state) with
+        its rates evaluated, and ``nb`` (default: lists allocated for it)."""
+        scene, params, b = self.scene, self.params, self.plan.batch
+        if state is None:
+            state = (
+                jax.vmap(lambda p: initial_state(scene, p))(params)
+                if b
+                else initial_state(scene, params)
+            )
+        if nb is None:
+            nb = self.broadcast(allocate(scene, _first(state.x, b)))
+        self.state, self.nb = self.primed(state, nb)
+
+    def resume(self, path) -> None:
+        """Take the carry and the tallies from the checkpoint at ``path``."""
+        plan = self.plan
+        ck = _load_checkpoint(
+            path, self.scene, self.params, plan.n_steps, plan.record_every, plan.batch
         )
-        if prev:
-            records.append(prev)
-        if prev_snaps:
-            snaps.append(prev_snaps)
-    else:
-        state, nb = primed(state, nb)
+        self.state, self.nb = ck.state, ck.nbrs
+        self.done, self.rebuilds = ck.done, ck.rebuilds
+        self.rerun_steps, self.longest_chunk = ck.rerun_steps, ck.longest_chunk
+        if ck.records:
+            self.records.append(ck.records)
+        if ck.snapshots:
+            self.snapshots.append(ck.snapshots)
 
-    def result():
-        return RunResult(
-            state=state,
-            neighbours=nb,
-            records=_concat(records, b),
-            dt=np.asarray(dt_np),
-            n_steps=done,
-            wall_time=time.perf_counter() - t0,
-            n_rebuilds=rebuilds,
-            n_retries=enlargements[0],
-            snapshots=_concat(snaps, None),
-            rerun_steps=reruns[0],
-            longest_chunk=longest[0],
-            compile_time=_COMPILE_SECONDS[0] - compiled0,
-        )
-
-    per_chunk = max(record_every, (chunk_steps // record_every) * record_every)
-    n_chunks = 0
-    while done < n_steps:
-        k = min(per_chunk, n_steps - done)
-        if snapshot_every is not None:  # a chunk ends at the next snapshot
-            k = min(k, snapshot_every - done % snapshot_every)
-        if k % record_every:
-            k -= k % record_every
-        if k == 0:  # a tail shorter than one record interval
-            k = n_steps - done
-            rec_every = k
-        else:
-            rec_every = record_every
+    def advance_chunk(self, k: int, record_every: int):
+        """(state, nb, records, rebuilds) ``k`` steps after the carry, recorded every
+        ``record_every``. A chunk whose lists overflow is re-run from its start with lists
+        enlarged to what it needed (the carry takes them, its rates re-evaluated), up to
+        :data:`MAX_ENLARGEMENTS` times; then :class:`SimulationError`."""
         tries = 0
         while True:
-            out = advance(
-                scene,
-                params,
-                state,
-                nb,
+            out = self.advance(
+                self.scene,
+                self.params,
+                self.state,
+                self.nb,
                 n_steps=k,
-                dt=dt_arr,
-                observe=observe,
-                record_every=rec_every,
-                batched=b is not None,
+                dt=self.dt,
+                observe=self.observe,
+                record_every=record_every,
+                batched=self.plan.batched,
             )
-            new_state, new_nb, rec, count = _gathered(out)
-            if not bool(jnp.any(new_nb.overflowed)):
-                break
+            state, nb, rec, count = _gathered(out)
+            if not bool(jnp.any(nb.overflowed)):
+                return state, nb, rec, count
             tries += 1
-            reruns[0] += k
+            self.rerun_steps += k
             if tries > MAX_ENLARGEMENTS:
                 raise SimulationError(
-                    f"blow-up: neighbour overflow between steps {done} and {done + k} not "
-                    f"cured by {MAX_ENLARGEMENTS} enlargements of the lists (particles "
-                    f"clustering); the result holds the run up to step {done}",
-                    result(),
+                    f"blow-up: neighbour overflow between steps {self.done} and "
+                    f"{self.done + k} not cured by {MAX_ENLARGEMENTS} enlargements of the lists "
+                    f"(particles clustering); the result holds the run up to step {self.done}",
+                    self.result(),
                 )
-            enlargements[0] += 1
+            self.enlargements += 1
             # Sized from what the overflowed run needed (its lists' longest and fullest).
-            nb = broadcast(enlarged(scene, _first(state.x, b), new_nb))
-            state, nb = primed(state, nb)
-        problem = _diagnose(scene, new_state, f"between steps {done} and {done + k}", b)
+            nb = self.broadcast(enlarged(self.scene, _first(self.state.x, self.plan.batch), nb))
+            self.state, self.nb = self.primed(self.state, nb)
+
+    def check(self, state: State, k: int) -> None:
+        """Raise :class:`SimulationError` if ``state``, ``k`` steps after the carry, has blown
+        up, naming the first bad step (the chunk re-run from the carry to find it)."""
+        done, b = self.done, self.plan.batch
+        problem = _diagnose(self.scene, state, f"between steps {done} and {done + k}", b)
         if problem:
-            reruns[0] += k
-            problem = _locate(scene, params, state, nb, dt_arr, k, done, b) or problem
+            self.rerun_steps += k
+            located = _locate(self.scene, self.params, self.state, self.nb, self.dt, k, done, b)
             raise SimulationError(
-                problem + f"; the result holds the run up to step {done}", result()
+                (located or problem) + f"; the result holds the run up to step {done}",
+                self.result(),
             )
-        state, nb = new_state, new_nb
-        if rec_every == record_every:
-            records.append(jax.device_get(rec))
-        rebuilds += int(count)
-        done += k
-        longest[0] = max(longest[0], k)
-        at_snapshot = snapshot_every is None or done % snapshot_every == 0 or done == n_steps
-        if snapshot is not None and at_snapshot:
-            snaps.append(jax.tree.map(lambda a: np.asarray(a)[None], snapshot(state, nb)))
-        n_chunks += 1
-        due = checkpoint is not None and (n_chunks % checkpoint_every == 0 or done == n_steps)
-        if due and jax.process_index() == 0:  # one writer when several processes run
-            _save_checkpoint(
-                checkpoint,
-                scene,
-                params,
-                state,
-                nb,
-                done,
-                n_steps,
-                record_every,
-                rebuilds,
-                records,
-                snaps,
-                b,
-                rerun_steps=reruns[0],
-                longest_chunk=longest[0],
-            )
-        if progress is not None:
-            progress(done, n_steps)
-    return result()
 
+    def accept(self, k: int, record_every: int, state, nb, rec, count) -> None:
+        """Carry on from a chunk of ``k`` steps that ended sane (its records kept when they
+        are of the run's interval)."""
+        self.state, self.nb = state, nb
+        if record_every == self.plan.record_every:
+            self.records.append(jax.device_get(rec))
+        self.rebuilds += int(count)
+        self.done += k
+        self.longest_chunk = max(self.longest_chunk, k)
 
-def _save_checkpoint(
-    path,
-    scene,
-    params,
-    state,
-    nb,
-    done,
-    n_steps,
-    record_every,
-    rebuilds,
-    records,
-    snaps,
-    b,
-    rerun_steps=0,
-    longest_chunk=0,
-):
-    recs = _concat(records, b)
-    arrays = {
-        "state": {f.name: np.asarray(getattr(state, f.name)) for f in dataclasses.fields(state)},
-        "nbrs": {
-            "idx": np.asarray(nb.idx),
-            "reference_position": np.asarray(nb.reference_position),
-            "longest": np.asarray(nb.longest),
-            "fullest": np.asarray(nb.fullest),
-        },
-        "records": recs,
-        "snapshots": _concat(snaps, None),
-    }
-    meta = {
-        "done": done,
-        "n_steps": n_steps,
-        "record_every": record_every,
-        "rebuilds": rebuilds,
-        "rerun_steps": rerun_steps,
-        "longest_chunk": longest_chunk,
-        "band_capacity": list(nb.band_capacity),
-        "cell_depth": nb.cell_depth,
-        "batch": b,
-    }
-    write_checkpoint(path, scene, params, arrays, meta)
-
-
-def _load_checkpoint(path, scene, params, n_steps, record_every, b):
-    ck = read_checkpoint(path)
-    meta = ck["meta"]
-    if ck["scene"] != scene_to_dict(scene):
-        raise ConfigError(f"{path}: checkpoint of another scene")
-    for f in dataclasses.fields(params):
-        if not np.array_equal(ck["params"][f.name], np.asarray(getattr(params, f.name))):
-            raise ConfigError(f"{path}: checkpoint has another value of parameter {f.name}")
-    if (meta["n_steps"], meta["record_every"], meta["batch"]) != (n_steps, record_every, b):
-        raise ConfigError(
-            f"{path}: checkpoint of a run with n_steps={meta['n_steps']}, record_every="
-            f"{meta['record_every']}, batch={meta['batch']}; this run has {n_steps}, "
-            f"{record_every}, {b}"
+    def result(self) -> RunResult:
+        return RunResult(
+            state=self.state,
+            neighbours=self.nb,
+            records=_concat(self.records, self.plan.batch),
+            dt=np.asarray(self.plan.dt),
+            n_steps=self.done,
+            wall_time=time.perf_counter() - self.t0,
+            n_rebuilds=self.rebuilds,
+            n_retries=self.enlargements,
+            snapshots=_concat(self.snapshots, None),
+            rerun_steps=self.rerun_steps,
+            longest_chunk=self.longest_chunk,
+            compile_time=_COMPILE_SECONDS[0] - self.compiled0,
         )
-    if "cell_depth" not in meta:
-        raise ConfigError(
-            f"{path}: checkpoint from sphjax {ck['sphjax_version']}, whose neighbour lists this "
-            "version does not read; rerun from the start"
+
+    def checkpoint(self) -> Checkpoint:
+        plan = self.plan
+        return Checkpoint(
+            n_steps=plan.n_steps,
+            record_every=plan.record_every,
+            batch=plan.batch,
+            done=self.done,
+            rebuilds=self.rebuilds,
+            state=self.state,
+            nbrs=self.nb,
+            records=_concat(self.records, plan.batch),
+            snapshots=_concat(self.snapshots, None),
+            rerun_steps=self.rerun_steps,
+            longest_chunk=self.longest_chunk,
         )
-    a = ck["arrays"]
-    state = State(**{k: jnp.asarray(v) for k, v in a["state"].items()})
-    ref = jnp.asarray(a["nbrs"]["reference_position"])
-    nb = Neighbours(
-        idx=jnp.asarray(a["nbrs"]["idx"]),
-        reference_position=ref,
-        longest=jnp.asarray(a["nbrs"]["longest"]),
-        fullest=jnp.asarray(a["nbrs"]["fullest"]),
-        band_overflow=jnp.zeros(ref.shape[:-2], bool),
-        cell_depth=int(meta["cell_depth"]),
-        band_capacity=tuple(meta["band_capacity"]),
-    )
-    snaps = a.get("snapshots") or None
-    done = (
-        meta["done"],
-        meta["rebuilds"],
-        meta.get("rerun_steps", 0),
-        meta.get("longest_chunk", 0),
-    )
-    return state, nb, done, a["records"] or None, snaps
 
 
 def _gathered(tree):
@@ -664,7 +500,6 @@ def _gathered(tree):
     arrays a process holds whole, nothing is copied."""
     if jax.process_count() == 1:
         return tree
-    from jax.experimental import multihost_utils
 
     def one(a):
         if not isinstance(a, jax.Array) or a.is_fully_addressable:
@@ -685,54 +520,3 @@ def _concat(records, b) -> dict:
 def _first(tree, b):
     """Member 0 of a batch (all members share one lattice and one list capacity)."""
     return jax.tree.map(lambda a: a[0], tree) if b else tree
-
-
-def _causes(scene: Scene, x, v, d, xp=np):
-    """(cause, bad [..., n]) pairs in order of report: non-finite position or velocity, a
-    particle outside the domain (by two supports), density outside 0.5-1.5 ρ0."""
-    m = 2.0 * scene.support
-    outside = (x[..., 1] < -m) | (x[..., 1] > scene.height + m)
-    if not scene.periodic_x:
-        outside |= (x[..., 0] < -m) | (x[..., 0] > scene.length + m)
-    return (
-        (
-            "non-finite position or velocity",
-            ~xp.all(xp.isfinite(x), axis=-1) | ~xp.all(xp.isfinite(v), axis=-1),
-        ),
-        ("particle left the domain", outside),
-        ("density outside 0.5-1.5 ρ0", ~xp.isfinite(d) | (xp.abs(d) > 0.5)),
-    )
-
-
-def _blown_up(scene: Scene, params: Params, s: State) -> dict:
-    """Observable: has this member blown up (any cause of :func:`_causes`)?"""
-    bad = [jnp.any(b) for _, b in _causes(scene, s.x, s.v, s.delta, xp=jnp)]
-    return {"bad": jnp.any(jnp.stack(bad))}
-
-
-def _locate(scene, params, state, nb, dt, k, done, b) -> str | None:
-    """Re-run a chunk that blew up from its start (deterministic) to find the first bad
-    step, and describe the state there."""
-    run_ = functools.partial(_simulate_jit, scene, params, dt=dt, batched=b is not None)
-    _, _, rec, _ = run_(state, nb, n_steps=k, observe=_blown_up, record_every=1)
-    bad = np.asarray(rec["bad"]).reshape(-1, k).any(axis=0)
-    if not bad.any():
-        return None
-    j = int(np.argmax(bad)) + 1  # steps into the chunk
-    s, *_ = run_(state, nb, n_steps=j, observe=None, record_every=j)
-    return _diagnose(scene, s, f"at step {done + j}", b)
-
-
-def _diagnose(scene: Scene, state: State, when: str, b) -> str | None:
-    """A message when the state has blown up, else None (causes: :func:`_causes`)."""
-    x, v, d = (np.asarray(a) for a in (state.x, state.v, state.delta))
-    for cause, bad in _causes(scene, x, v, d):
-        if np.any(bad):
-            where = np.argwhere(bad)[0]
-            member = f"member {where[0]}, " if b else ""
-            t = float(np.asarray(state.t)[where[0]] if b else state.t)
-            return (
-                f"blow-up: {cause} {when} (t = {t:.6g} s): "
-                f"{member}particle {where[-1]} at {x[tuple(where)]}"
-            )
-    return None
