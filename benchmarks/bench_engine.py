@@ -231,13 +231,50 @@ def first_step_table(repeat=2):
                              run_wall_s=med[3], steps=got[0][4],
                              import_cpu_s=statistics.median(imp)))  # fmt: skip
     print("\n## Time to the first step: `sphjax run --periods 0.05` (default case)\n")
-    print("| compilation cache | process CPU [s] | process wall [s] | compile [s] "
-          "| run wall [s] | steps | `import sphjax` CPU [s] |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|")
-    for r in rows:
-        print(f"| {r['cache']} | {r['cpu_s']:.1f} | {r['wall_s']:.1f} | {r['compile_s']:.1f} "
-              f"| {r['run_wall_s']:.1f} | {r['steps']} | {r['import_cpu_s']:.1f} |")  # fmt: skip
+    print(first_step_markdown(rows))
     return rows
+
+
+def first_step_markdown(rows) -> str:
+    """The table of :func:`first_step_table`'s rows."""
+    lines = [
+        "| compilation cache | process CPU [s] | process wall [s] | compile [s] "
+        "| run wall [s] | steps | `import sphjax` CPU [s] |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['cache']} | {r['cpu_s']:.1f} | {r['wall_s']:.1f} | {r['compile_s']:.1f} "
+            f"| {r['run_wall_s']:.1f} | {r['steps']} | {r['import_cpu_s']:.1f} |"
+        )
+    return "\n".join(lines)
+
+
+def report(path_json, page):
+    """Rewrite the generated regions of ``page`` from the JSON: each region lies between
+    ``<!-- bench_engine: NAME -->`` and ``<!-- /bench_engine -->`` lines."""
+    with open(path_json) as f:
+        data = json.load(f)
+    render = {"first_step": first_step_markdown}
+    with open(page) as f:
+        text = f.read()
+    for name, fn in render.items():
+        if name not in data:
+            continue
+        head, end = f"<!-- bench_engine: {name} -->", "<!-- /bench_engine -->"
+        a = text.index(head) + len(head)
+        b = text.index(end, a)
+        flags = data.get("xla_flags") or "default"
+        src = os.path.basename(path_json)
+        body = (
+            f"\n<!-- from {src} by `python benchmarks/bench_engine.py --report {src}`; "
+            f"XLA_FLAGS: {flags}; jax {data['jax_version']}, {data['cores']} cores -->\n"
+            f"{fn(data[name])}\n"
+        )
+        text = text[:a] + body + text[b:]
+    with open(page + ".tmp", "w") as f:
+        f.write(text)
+    os.replace(page + ".tmp", page)
 
 
 def main():
@@ -247,7 +284,13 @@ def main():
     ap.add_argument("--terms", action="store_true", help="only the cost of each optional term")
     ap.add_argument("--first-step", action="store_true", help="only the time to first step")
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    ap.add_argument("--report", default=None, help="rewrite the docs' tables from this JSON")
+    ap.add_argument("--page", default=os.path.join(os.path.dirname(__file__), "..", "docs",
+                                                   "benchmarks.md"))  # fmt: skip
     args = ap.parse_args()
+    if args.report:
+        report(args.report, args.page)
+        return
     if args.first_step:
         print(f"jax {jax.__version__}, devices {jax.devices()}")
         rows = first_step_table()
