@@ -12,6 +12,8 @@ import os
 import numpy as np
 
 from .config import ConfigError
+from .io import atomic_path
+from .vtk import load_run, point_data
 
 __all__ = ["FIELDS", "animate"]
 
@@ -19,8 +21,6 @@ FIELDS = ("vorticity", "pressure")
 
 
 def _frames(res: dict, field: str) -> np.ndarray:
-    from .vtk import point_data
-
     snaps, params = res["snapshots"], res["params"]
     return np.stack([point_data(snaps, params, k)[field] for k in range(len(snaps["t"]))])
 
@@ -29,14 +29,12 @@ def animate(path, field: str = "vorticity", out=None, *, fps: float = 4.0, dpi: 
     """Write the animation of the run result ``path`` to ``out`` (``.gif``, or ``.mp4`` with
     ffmpeg; default: the result path without ``.h5`` plus ``-FIELD.gif``). Returns ``out``.
     Bad input raises :class:`ConfigError` naming what is wrong."""
+    # matplotlib only here: `import sphjax` (and every command's start) stays without it
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib import animation
-
-    from .io import atomic_path
-    from .vtk import load_run
 
     if field not in FIELDS:
         raise ConfigError(f"--field {field}: one of {', '.join(FIELDS)}")

@@ -4,6 +4,7 @@ tangential velocity and a boundary-layer thickness estimate."""
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 
 from .config import Params, Scene, WallCondition
 from .eos import pressure_over_rho0
@@ -82,8 +83,6 @@ def displacement_thickness(heights, u, u_wall=0.0, slip=False):
     a flat profile has δ* = 0). NaN when the outer velocity is within 1e-6 m/s of the
     wall's (no outer flow to measure against). For u = U_e (1 − e^(−y/δ)) it is
     δ (1 − e^(−y_e/δ))."""
-    import numpy as np
-
     du = np.asarray(u, dtype=np.float64) - u_wall
     y = np.concatenate([[0.0], np.asarray(heights, dtype=np.float64)])
     du = np.concatenate([[du[0] if slip else 0.0], du])
@@ -109,8 +108,6 @@ def overhangs(x, dx, *, column=2.0, gap=3.0, min_above=3, link=2.0):
     Returns a list of (x_column [m], y_gap_bottom [m], y_gap_top [m], n_above, attached),
     one per overhanging column (its lowest such gap); empty for a single-valued surface.
     """
-    import numpy as np
-
     x = np.asarray(x, dtype=np.float64)
     n = x.shape[0]
     width = column * dx
@@ -141,8 +138,6 @@ def overhangs(x, dx, *, column=2.0, gap=3.0, min_above=3, link=2.0):
 def _largest_body(x, radius):
     """Mask [n] of the particles of the largest set connected by links shorter than
     ``radius`` (a cell-list flood fill; host-side numpy)."""
-    import numpy as np
-
     cells = {}
     keys = np.floor(x / radius).astype(np.int64)
     for i, k in enumerate(map(tuple, keys)):

@@ -16,8 +16,9 @@ from __future__ import annotations
 import math
 
 import jax.numpy as jnp
+import numpy as np
 
-from .config import Scene, Wall
+from .config import ConfigError, Scene, Wall
 
 __all__ = ["depth_at", "check_probes"]
 
@@ -29,8 +30,6 @@ _NORM = math.sqrt(math.pi) * math.erf(3.0) - 6.0 * _E9
 
 def check_probes(scene: Scene, xs) -> None:
     """Refuse probes outside the tank (before any compute)."""
-    from .config import ConfigError
-
     for x in xs:
         if not (0.0 <= float(x) <= scene.length):
             raise ConfigError(f"probe at x = {x} m lies outside the tank [0, {scene.length}] m")
@@ -58,8 +57,6 @@ def period_maxima(t, eta, period: float, n_periods: int | None = None):
     """The paper's statistic (§VI-B): the maximum of ``eta`` in each full period of length
     ``period`` (the last ``n_periods`` of them, default all), their mean and standard
     deviation. t [T], eta [T] or [T, P] (numpy). Returns (maxima [k(, P)], mean, std)."""
-    import numpy as np
-
     t = np.asarray(t)
     eta = np.asarray(eta)
     k_all = int(np.floor(t[-1] / period + 1e-9))

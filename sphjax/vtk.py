@@ -16,9 +16,13 @@ import contextlib
 import os
 from xml.sax.saxutils import quoteattr
 
+import h5py
+import jax
 import numpy as np
 
 from .config import ConfigError
+from .eos import pressure_over_rho0
+from .io import atomic_path, read_result
 
 __all__ = ["SNAPSHOT_FIELDS", "load_run", "point_data", "write_vtu", "write_pvd", "export_result"]
 
@@ -57,8 +61,6 @@ def _pad3(a: np.ndarray) -> np.ndarray:
 
 @contextlib.contextmanager
 def _atomic_text(path):
-    from .io import atomic_path
-
     with atomic_path(path, os.path.splitext(path)[1]) as tmp, open(tmp, "w", encoding="utf-8") as f:
         yield f
 
@@ -110,10 +112,6 @@ def write_pvd(path, files, times) -> None:
 
 def point_data(snaps: dict, params: dict, k: int) -> dict:
     """The point data of snapshot ``k``: velocity, pressure (eq. 6), density, vorticity."""
-    import jax
-
-    from .eos import pressure_over_rho0
-
     delta = np.asarray(snaps["delta"][k])
     rho0 = float(np.asarray(params["rho0"]))
     with jax.enable_x64(True):
@@ -128,10 +126,6 @@ def point_data(snaps: dict, params: dict, k: int) -> dict:
 
 def load_run(path) -> dict:
     """A run result's snapshots and parameters, or a ConfigError that names what is wrong."""
-    import h5py
-
-    from .io import read_result
-
     if not os.path.exists(path):
         raise ConfigError(f"{path}: no such file (give the .h5 that `sphjax run` wrote)")
     try:
