@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import os
+import pathlib
 
 import jax
 import numpy as np
 import pytest
+
+from sphjax import compile_cache
 
 if os.environ.get("PYTEST_XDIST_WORKER") and "XLA_FLAGS" not in os.environ:
     # One XLA thread per pytest-xdist worker (set before JAX starts its backend): two workers
@@ -14,6 +17,16 @@ if os.environ.get("PYTEST_XDIST_WORKER") and "XLA_FLAGS" not in os.environ:
     # thread bought nothing on the 16.5k dam break (benchmarks/bench_engine.py: 34.8 s one
     # thread against 34-49 s with two, at twice the CPU time).
     os.environ["XLA_FLAGS"] = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+
+# Compiled programs are shared through JAX's persistent cache, in the checkout's
+# .compile-cache/ unless $SPHJAX_COMPILE_CACHE says otherwise (a directory, or "off"): the
+# pytest-xdist workers and the tests that compile the same program in closures of their own
+# load it instead of compiling it again, and a second run of the suite starts warm. Set in
+# the environment, so that the commands the tests run in-process (sphjax.cli.main) use it too.
+os.environ.setdefault(
+    compile_cache.ENV, str(pathlib.Path(__file__).resolve().parents[1] / ".compile-cache")
+)
+compile_cache.enable()
 
 # Broadcasting between arrays of different ranks (say [n] against [n, 2]) is an error in the
 # tests: the library writes its broadcasts out ([:, None]), so that a shape mistake cannot
