@@ -265,7 +265,7 @@ def report(path_json, page):
         a = text.index(head) + len(head)
         b = text.index(end, a)
         flags = data.get("xla_flags") or "default"
-        src = os.path.basename(path_json)
+        src = os.path.relpath(path_json)
         body = (
             f"\n<!-- from {src} by `python benchmarks/bench_engine.py --report {src}`; "
             f"XLA_FLAGS: {flags}; jax {data['jax_version']}, {data['cores']} cores -->\n"
