@@ -228,12 +228,33 @@ def allocate(
     lid's, gets only that). ``width`` and ``cell_depth`` override the list's sizes.
     """
     x = jnp.asarray(x)
-    longest, fullest = _sizes(scene, x)
-    if width is None:
-        width = max(1, int(math.ceil(capacity_multiplier * longest)))
-    if cell_depth is None:
+    if width is None and cell_depth is None:
+        # One build at a width that holds any list near the lattice, cut to the width its
+        # longest list asks for: the same list as a build at that width (a row's slots are
+        # filled from the front), for one compiled program instead of two.
+        fullest = int(_fullest(scene, x))
         cell_depth = _depth_for(max(fullest, _lattice_cell(scene)))
+        guess = _wide(scene, capacity_multiplier)
+        idx, longest, full = _jit_build(scene, x, guess, cell_depth)
+        width = max(1, int(math.ceil(capacity_multiplier * int(longest))))
+        if width <= guess:
+            return _assemble(scene, x, width, cell_depth, band_capacity,
+                             built=(idx[:, :width], longest, full))  # fmt: skip
+    else:
+        longest, fullest = _sizes(scene, x)
+        if width is None:
+            width = max(1, int(math.ceil(capacity_multiplier * longest)))
+        if cell_depth is None:
+            cell_depth = _depth_for(max(fullest, _lattice_cell(scene)))
     return _assemble(scene, x, width, cell_depth, band_capacity)
+
+
+def _wide(scene: Scene, capacity_multiplier: float) -> int:
+    """A list width with room for 1.5× the lattice's neighbours: the cutoff circle's
+    π (r_c/dx)² sites, 1.13× for the strips' corners, times ``capacity_multiplier``; a
+    multiple of 8."""
+    sites = math.pi * (scene.cutoff / scene.dx) ** 2 * 1.13
+    return 8 * int(math.ceil(1.5 * capacity_multiplier * sites / 8))
 
 
 def _cell_max(starts):
@@ -254,11 +275,11 @@ def _sizes(scene: Scene, x) -> tuple[int, int]:
     return int(longest), fullest
 
 
-def _assemble(scene, x, width, cell_depth, band_capacity):
+def _assemble(scene, x, width, cell_depth, band_capacity, built=None):
     if band_capacity is None:
         room = int(np.ceil(scene.support / scene.dx)) * 8
         band_capacity = tuple(int(1.1 * c) + room for c in _band_counts(scene, x))
-    idx, longest, fullest = _jit_build(scene, x, width, cell_depth)
+    idx, longest, fullest = built or _jit_build(scene, x, width, cell_depth)
     return Neighbours(
         idx=idx,
         reference_position=x,
