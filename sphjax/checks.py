@@ -17,6 +17,7 @@ __all__ = [
     "alpha_min",
     "STABILITY_MARGIN",
     "UnstableResolution",
+    "RefusedValue",
     "check_run",
     "min_stable_nu",
     "max_stable_dx_for",
@@ -50,6 +51,19 @@ class UnstableResolution(ConfigError):
         self.dx_max = dx_max
 
 
+class RefusedValue(ConfigError):
+    """A parameter value :func:`check_run` refuses: ``field`` (the :class:`Params` field:
+    "mu", "alpha", "amplitude" or "omega"), ``value`` (its value, an array for a batch) and
+    ``reason`` (the message without its advice, which is ``advice``), so that a caller can
+    give its own advice (the command line's option names)."""
+
+    def __init__(self, reason: str, field: str, value, advice: str = ""):
+        super().__init__(reason + advice)
+        self.reason = reason
+        self.field = field
+        self.value = value
+
+
 def alpha_min(scene: Scene) -> float:
     """The smallest stable Monaghan factor for the scene's kernel (:data:`KERNEL_ALPHA_MIN`)."""
     return KERNEL_ALPHA_MIN[scene.kernel]
@@ -78,14 +92,20 @@ def below_eq7(scene: Scene, params: Params) -> bool:
 
 
 def check_run(scene: Scene, params: Params, *, allow_unstable: bool = False) -> None:
-    """Refuse a scene/parameter pair that cannot give a meaningful run."""
+    """Refuse a scene/parameter pair that cannot give a meaningful run: a resolution eq. 7
+    says cannot be stable for the viscosity (:class:`UnstableResolution`, with the run's own
+    sound speed) unless ``allow_unstable``, and values no run can use
+    (:class:`RefusedValue`)."""
     p = {k: np.asarray(getattr(params, k)) for k in ("mu", "rho0", "alpha", "amplitude", "omega")}
     who = " (some batch member)" if batch_size(params) else ""
     if scene.viscosity in (Viscosity.CLEARY, Viscosity.MORRIS):
         if np.any(p["mu"] <= 0):
-            raise ConfigError(
+            raise RefusedValue(
                 f"mu={p['mu']}{who}: the scene's {scene.viscosity.value} viscosity needs μ > 0 "
-                "[Pa s]; for an inviscid run use viscosity='none'"
+                "[Pa s]",
+                "mu",
+                p["mu"],
+                "; for an inviscid run use viscosity='none'",
             )
         nu = p["mu"] / p["rho0"]
         nu_min = min_stable_nu(scene, params)
@@ -99,11 +119,15 @@ def check_run(scene: Scene, params: Params, *, allow_unstable: bool = False) -> 
                 dx_max,
             )
     if scene.viscosity is Viscosity.ARTIFICIAL and np.any(p["alpha"] <= 0):
-        raise ConfigError(f"alpha={p['alpha']}{who}: artificial viscosity needs α > 0")
+        raise RefusedValue(
+            f"alpha={p['alpha']}{who}: artificial viscosity needs α > 0", "alpha", p["alpha"]
+        )
     if scene.sway:
         for k in ("amplitude", "omega"):
             if np.any(p[k] <= 0):
-                raise ConfigError(
-                    f"{k}={p[k]}{who}: a swaying scene needs {k} > 0 (set sway=False for a "
-                    "tank at rest)"
+                raise RefusedValue(
+                    f"{k}={p[k]}{who}: a swaying scene needs {k} > 0",
+                    k,
+                    p[k],
+                    " (set sway=False for a tank at rest)",
                 )
