@@ -53,7 +53,9 @@ What was measured (T ≤ 2.5; errors (Z_sim − Z_exp)/Z_exp; 40 rows unless sta
 - Walls: the ghost walls alone exert no force that keeps a particle above y = 0 (the
   pressure pair force with a particle's own image, ∝ F(r²) r with r = 2y, vanishes at the
   wall). Before the drift reflected crossing particles (``integrate._wrap``), particles
-  reached y = −2.1 dx by T = 2.6 here (−6.7 dx with no-slip ghosts); now none is below.
+  reached y = −2.1 dx by T = 2.6 here (−6.7 dx with no-slip ghosts); now none is below, by
+  construction, so the test asks what the floor's ghosts do: they hold the lowest row near
+  its starting height dx/2.
 
 The run takes ≈ 60-80 s on two cores: marked slow.
 """
@@ -193,5 +195,15 @@ def test_front_advances(front):
     assert z[-1] > 3.0
 
 
-def test_fluid_stays_above_floor(front):
-    assert np.min(front["y_over_dx"]) >= 0.0
+def test_the_floor_holds_the_layer_up(front):
+    """The floor's ghosts carry the liquid: at every record the particles of the lowest row
+    (y < dx) sit on average at least 0.35 dx above the floor (measured 0.435-0.559 dx; the
+    lattice starts them at 0.5 dx), and at most 40 of the 800 particles come within dx/4 of
+    it (measured at most 14: tip particles landing). Without the floor's ghosts the drift's
+    reflection still keeps every particle above y = 0, but the lowest row sinks to 0.15 dx
+    within T ≈ 0.4 and up to 98 particles lie within dx/4 of the floor."""
+    y = front["y_over_dx"]
+    lowest_row = np.asarray([yi[yi < 1.0].mean() for yi in y])
+    assert np.min(lowest_row) >= 0.35, np.round(lowest_row, 3)
+    near_floor = np.sum(y < 0.25, axis=1)
+    assert np.max(near_floor) <= 40, near_floor
