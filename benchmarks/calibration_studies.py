@@ -53,10 +53,11 @@ def twin_reference(scene, params, periods, seed, out):
     import jax
     import jax.numpy as jnp
 
-    from sphjax.calibrate import Reference, _still_depth
+    from sphjax.calibrate import Reference
     from sphjax.ensemble import perturbed_states
-    from sphjax.probes import depth_at, period_maxima
+    from sphjax.probes import depth_at
     from sphjax.run import run
+    from sphjax.tank import period_maxima, still_depth
 
     period = 2 * math.pi / float(params.omega)
     state = jax.tree.map(lambda a: a[0], perturbed_states(scene, params, 1, 1e-3, seed))
@@ -67,7 +68,7 @@ def twin_reference(scene, params, periods, seed, out):
 
     r = run(scene, params, t_end=periods * period, state=state, observe=observe,
             record_every=50, dt_factor=0.9)  # fmt: skip
-    eta = r.records["depth"] - _still_depth(scene)
+    eta = r.records["depth"] - still_depth(scene)
     m, _, _ = period_maxima(r.records["t"], eta, period)
     k = np.arange(len(m), dtype=float)
     cols = tuple(f"{x:g}" for x in PROBE_X)

@@ -102,7 +102,7 @@ def one(cfg: dict) -> dict:
 def _stats(row):
     """Per member and probe: mean per-period max after the first period, first-harmonic
     phase [fraction of a period] over the same periods."""
-    from sphjax.probes import period_maxima
+    from sphjax.tank import period_maxima
 
     t, eta = np.asarray(row["t"]), np.asarray(row["eta"])
     heights, phases = [], []

@@ -43,7 +43,7 @@ PROBES = {"eta_1cm": 0.01, "eta_5cm": 0.05, "eta_50cm": 0.5}
 def reference_maxima(path, period):
     """The interFoam series as per-period maxima (a :class:`Reference` of kind "maxima")."""
     from sphjax.calibrate import Reference, load_reference
-    from sphjax.probes import period_maxima
+    from sphjax.tank import period_maxima
 
     ref = load_reference(path, probes=PROBES)
     m, _, _ = period_maxima(ref.t, ref.values, period)
@@ -56,10 +56,11 @@ def build(rows, ratio, periods, members, seed, records_per_period, neighbours=No
     import jax.numpy as jnp
 
     from sphjax import scenes
-    from sphjax.calibrate import _loss_fn, _still_depth
+    from sphjax.calibrate import _loss_fn
     from sphjax.ensemble import EnsembleObjective
     from sphjax.probes import depth_at
     from sphjax.run import choose_dt
+    from sphjax.tank import still_depth
 
     scene, params = scenes.sloshing_tank(rows=rows, omega_ratio=ratio)
     period = 2 * math.pi / float(params.omega)
@@ -70,7 +71,7 @@ def build(rows, ratio, periods, members, seed, records_per_period, neighbours=No
     dt = t_end / n
     ref = reference_maxima(REFERENCE, period)
     probe_x = jnp.asarray(ref.probe_x, params.dtype)
-    depth = _still_depth(scene)
+    depth = still_depth(scene)
     times = np.arange(1, n // rec + 1) * rec * dt
     temperature = 0.02 * float(np.max(np.abs(ref.values)))
     loss, _, _ = _loss_fn(ref, times, depth, 0.0, period, temperature)

@@ -83,7 +83,8 @@ def scan(t, eta, a):
     import jax.numpy as jnp
 
     from sphjax.grad import Objective
-    from sphjax.probes import depth_at, period_maxima
+    from sphjax.probes import depth_at
+    from sphjax.tank import period_maxima
 
     out = []
     for start in ("tank-rest", "lab-rest"):
@@ -123,15 +124,16 @@ def grid_scan(scene, params, ref, a):
     is rough in α, so the gradient alone is not a reliable guide (see the report)."""
     import jax.numpy as jnp
 
-    from sphjax.calibrate import _loss_fn, _still_depth
+    from sphjax.calibrate import _loss_fn
     from sphjax.grad import Objective
     from sphjax.probes import depth_at
+    from sphjax.tank import still_depth
 
     n = _steps(scene, params, a.t_end)
     r = _record_every(scene, params)
     dt = a.t_end / n
     times = (np.arange(1, n // r + 1) * r) * dt
-    loss, _, _ = _loss_fn(ref, times, _still_depth(scene), 0.0, PERIOD, 2e-3)
+    loss, _, _ = _loss_fn(ref, times, still_depth(scene), 0.0, PERIOD, 2e-3)
     px = jnp.asarray(ref.probe_x, params.dtype)
     ob = Objective(
         scene,
@@ -170,7 +172,7 @@ def _steps(scene, params, t_end):
 
 def main(argv=None):
     from sphjax.calibrate import Reference, calibrate, plot_fit, write_fit
-    from sphjax.probes import period_maxima
+    from sphjax.tank import period_maxima
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--columns", type=int, default=29)

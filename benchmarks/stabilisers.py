@@ -24,7 +24,7 @@ def main():
     import sphjax as sj
     from sphjax import scenes
     from sphjax.probes import depth_at
-    from sphjax.sloshing import plan
+    from sphjax.tank import plan_case as plan
     from sphjax.theory import liquid
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

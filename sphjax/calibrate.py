@@ -25,22 +25,32 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 import math
 import os
 import time
 from collections.abc import Callable, Sequence
 
+import h5py
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 
 from .config import ConfigError, Params, Scene
 from .ensemble import EnsembleObjective
-from .grad import Objective, period_masks, period_soft_maxima
+from .figures import fit_figure
+from .grad import Objective, period_soft_maxima
 from .io import _write_params, atomic_h5, scene_to_dict
-from .probes import depth_at, period_maxima
 from .rezone import with_rezoning
-from .run import choose_dt
+from .tank import (
+    ProbeDepths,
+    excitation_period,
+    period_maxima,
+    period_windows,
+    plan_fit,
+    still_depth,
+)
 
 __all__ = ["Reference", "load_reference", "FitResult", "calibrate", "write_fit", "plot_fit"]
 
@@ -67,7 +77,7 @@ class Reference:
 
     def maxima(self, period: float) -> Reference:
         """A series as its per-period maxima over the windows (kT, (k+1)T] (the paper's
-        statistic, :func:`sphjax.probes.period_maxima`); maxima are returned as they are."""
+        statistic, :func:`sphjax.tank.period_maxima`); maxima are returned as they are."""
         if self.kind == "maxima":
             return self
         m, _, _ = period_maxima(self.t, self.values, period)
@@ -182,8 +192,6 @@ def _read_csv(path, probes):
 
 
 def _read_h5(path):
-    import h5py
-
     try:
         f = h5py.File(path, "r")
     except OSError as e:
@@ -280,7 +288,7 @@ def _loss_fn(ref: Reference, times, depth, fit_from, period, temperature):
 
     else:
         ks = ref.t.astype(int)
-        n_avail = len(period_masks(times, period))
+        n_avail = len(period_windows(times, period))
         keep = ks[ks < n_avail]
         target = ref.values[ks < n_avail]
 
@@ -351,8 +359,6 @@ def calibrate(
     cosine-decayed ``learning_rate`` and momentum ``b1`` = 0.5 (optax's 0.9 overshoots a
     near-quadratic minimum by tens of percent and needs ≫ 30 iterations to settle).
     """
-    import optax
-
     t0 = time.perf_counter()
     names = tuple(names)
     for n in names:
@@ -382,7 +388,7 @@ def calibrate(
     omega = float(params.omega)
     if not omega > 0:
         raise ConfigError("the fit needs a swaying tank with omega > 0")
-    period = 2 * math.pi / omega
+    period = float(excitation_period(params))
     if t_end is None:
         t_end = (
             float(reference.t[-1])
@@ -398,17 +404,10 @@ def calibrate(
         raise ConfigError(f"fit_from = {fit_from} s is after the last reference time")
     if temperature is None:
         temperature = 0.02 * float(np.max(np.abs(reference.values))) or 1e-4
-    n0, dt0 = choose_dt(scene, params, t_end=t_end, dt_factor=dt_factor)
-    record_every = max(1, round(period / records_per_period / float(np.asarray(dt0))))
-    n_steps = int(math.ceil(n0 / record_every)) * record_every
-    dt = t_end / n_steps
+    n_steps, dt, record_every = plan_fit(scene, params, t_end, records_per_period, dt_factor)
     scene = with_rezoning(scene, rezone_interval, dt)
-    probe_x = jnp.asarray(reference.probe_x, params.dtype)
-    depth = _still_depth(scene)
-
-    def observe(sc, p, s):
-        return {"depth": depth_at(sc, s.x, probe_x)}
-
+    depth = still_depth(scene)
+    observe = ProbeDepths(tuple(float(x) for x in reference.probe_x))
     times = (np.arange(1, n_steps // record_every + 1) * record_every) * dt
     loss, misfit, _ = _loss_fn(reference, times, depth, fit_from, period, temperature)
     if estimator == "auto":
@@ -515,15 +514,8 @@ def calibrate(
     )
 
 
-def _still_depth(scene: Scene) -> float:
-    """The still liquid depth [m] (the top of the highest block starting at the floor)."""
-    return max(b.y1 for b in scene.fluid if b.y0 == 0.0)
-
-
 def write_fit(path, fit: FitResult, scene: Scene, params: Params) -> None:
     """The fit as HDF5 (atomic): fitted values, history, fitted/first/reference series."""
-    import json
-
     fitted = params.replace(**fit.values)
     with atomic_h5(path) as f:
         f.attrs["kind"] = "calibration"
@@ -560,34 +552,20 @@ def write_fit(path, fit: FitResult, scene: Scene, params: Params) -> None:
 
 
 def plot_fit(path, fit: FitResult) -> None:
-    """Figure: loss history (log scale) and fitted, starting and reference series."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    """Figure: loss history (log scale) and fitted, starting and reference series
+    (:func:`sphjax.figures.fit_figure` of the fit's data)."""
     ref = fit.reference
-    fig, (a0, a1) = plt.subplots(1, 2, figsize=(11, 3.6), gridspec_kw={"width_ratios": [1, 2]})
-    a0.semilogy([e["iteration"] for e in fit.history], [e["loss"] for e in fit.history], "o-")
-    a0.set_xlabel("Adam iteration")
-    a0.set_ylabel("normalised loss")
-    a0.set_title(", ".join(f"{n} = {v:.4g}" for n, v in fit.values.items()))
-    for j, x in enumerate(ref.probe_x):
-        if ref.kind == "series":
-            a1.plot(ref.t, ref.values[:, j] * 1e3, "k.", ms=3, label=f"reference x = {x:g} m")
-            a1.plot(fit.t, fit.first[:, j] * 1e3, ":", label="start")
-            a1.plot(fit.t, fit.fitted[:, j] * 1e3, "-", label="fitted")
-            a1.set_xlabel("t [s]")
-        else:
-            a1.plot(ref.t, ref.values[:, j] * 1e3, "ko", label=f"reference x = {x:g} m")
-            for series, lab in ((fit.first, "start"), (fit.fitted, "fitted")):
-                m, _, _ = period_maxima(fit.t, series[:, j], fit.period)
-                a1.plot(np.arange(len(m)), m * 1e3, "s-", label=lab)
-            a1.set_xlabel("period")
-    if fit.fit_from > 0 and ref.kind == "series":
-        a1.axvline(fit.fit_from, color="grey", lw=0.8)
-    a1.set_ylabel("elevation [mm]")
-    a1.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    fit_figure(
+        path,
+        history=fit.history,
+        values=fit.values,
+        reference_kind=ref.kind,
+        reference_t=ref.t,
+        reference_values=ref.values,
+        probe_x=ref.probe_x,
+        t=fit.t,
+        first=fit.first,
+        fitted=fit.fitted,
+        period=fit.period,
+        fit_from=fit.fit_from,
+    )

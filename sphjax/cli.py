@@ -7,6 +7,7 @@ minutes on 2 CPU cores). Other subcommands register themselves from ``COMMAND_MO
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -15,12 +16,31 @@ import sys
 import numpy as np
 
 from . import __version__, cli_calibrate, cli_sweep
+from .animate import animate
 from .config import ConfigError, Start
+from .fields import displacement_thickness, slips
 from .figures import run_figures
+from .io import write_result
 from .progress import Progress
 from .run import SimulationError
-from .sloshing import add_case_arguments
-from .theory import LIQUIDS, max_stable_dx, omega1, reynolds
+from .sloshing import (
+    CaseOptions,
+    add_case_arguments,
+    build_case,
+    probe_summary,
+    profile_heights,
+    run_case,
+)
+from .theory import (
+    LIQUIDS,
+    blasius_thickness,
+    max_stable_dx,
+    min_particles,
+    omega1,
+    reynolds,
+    weber,
+)
+from .vtk import export_result
 
 # Subcommands living in their own modules: each has register(subparsers), which adds its
 # parser and sets ``func`` (args -> exit code).
@@ -49,11 +69,6 @@ def _parser():
         "--resume",
         action="store_true",
         help="continue an interrupted run from its checkpoint (same options)",
-    )
-    r.add_argument(
-        "--quiet",
-        action="store_true",
-        help="no progress line (it is drawn on stderr, on a terminal only)",
     )
     r.add_argument(
         "--vtk",
@@ -92,58 +107,88 @@ def _parser():
     return p
 
 
-def checkpoint_path(a) -> str:
-    return a.checkpoint or os.path.splitext(a.output)[0] + "-checkpoint.h5"
+@dataclasses.dataclass(frozen=True)
+class RunOptions:
+    """The options of ``sphjax run``: the case's, then the snapshots, the checkpoint file
+    (resolved beside the output), ``resume`` and ``vtk``."""
+
+    case: CaseOptions
+    snapshots: int
+    checkpoint: str
+    resume: bool
+    vtk: bool
+
+    @classmethod
+    def from_args(cls, a) -> RunOptions:
+        case = CaseOptions.from_args(a)
+        if not a.snapshots >= 1:
+            raise ConfigError(f"--snapshots {a.snapshots} must be ≥ 1 (e.g. --snapshots 6)")
+        ck = a.checkpoint or os.path.splitext(case.output)[0] + "-checkpoint.h5"
+        if a.resume and not os.path.exists(ck):
+            raise ConfigError(f"--resume: no checkpoint {ck} (give --checkpoint PATH)")
+        return cls(case, a.snapshots, ck, a.resume, a.vtk)
+
+
+def probe_lines(probes: dict) -> list[str]:
+    """The text summary of :func:`sphjax.sloshing.probe_summary`: per probe the mean ± std
+    of the per-period maxima, or the record's largest elevation when it is shorter than
+    one period (no per-period statistic)."""
+    lines = []
+    for k, v in probes.items():
+        if v["mean"] is None:
+            lines.append(
+                f"  probe {k} m: max elevation {v['max'] * 1e3:.2f} mm (shorter than one period)"
+            )
+        else:
+            lines.append(
+                f"  probe {k} m: per-period max elevation {v['mean'] * 1e3:.2f} ± "
+                f"{v['std'] * 1e3:.2f} mm"
+            )
+    return lines
 
 
 def cmd_run(a) -> int:
-    from .fields import displacement_thickness, slips
-    from .io import write_result
-    from .sloshing import case_from_args, parse_probes, probe_summary, profile_heights, run_case
-
-    scene, params = case_from_args(a)
-    probes = parse_probes(a.probes)
-    ck = checkpoint_path(a)
-    if a.resume and not os.path.exists(ck):
-        raise ConfigError(f"--resume: no checkpoint {ck} (give --checkpoint PATH)")
-
-    progress = Progress("run", enabled=False if a.quiet else None)
+    o = RunOptions.from_args(a)
+    c = o.case
+    case_ = build_case(c)
+    scene, params, probes, ck = case_.scene, case_.params, c.probes, o.checkpoint
+    progress = Progress("run", enabled=c.progress)
 
     try:
         case = run_case(
             scene,
             params,
             probes,
-            periods=a.periods,
-            snapshots=a.snapshots,
-            dt_factor=a.dt_factor,
-            rezone_interval=a.rezone_interval,
+            periods=c.periods,
+            snapshots=o.snapshots,
+            dt_factor=c.dt_factor,
+            rezone_interval=case_.rezone_interval,
             progress=progress,
             checkpoint=ck,
-            resume=ck if a.resume else None,
-            allow_unstable=a.allow_unstable,
+            resume=ck if o.resume else None,
+            allow_unstable=c.allow_unstable,
         )
     except SimulationError as e:
         progress.close()
         if e.case is not None and e.case.steps > 0:
-            c = e.case
+            r = e.case
             write_result(
-                a.output,
+                c.output,
                 scene,
                 params,
-                records={"t": c.t, "elevation": c.eta, "probe_x": np.asarray(probes)},
-                snapshots=c.snapshots,
+                records={"t": r.t, "elevation": r.eta, "probe_x": np.asarray(probes)},
+                snapshots=r.snapshots,
                 meta={
                     "error": str(e),
-                    "steps": c.steps,
+                    "steps": r.steps,
                     "sphjax_version": __version__,
-                    "rerun_steps": c.result.rerun_steps,
-                    "rerun_share": c.result.rerun_share,
-                    "longest_chunk_steps": c.result.longest_chunk,
+                    "rerun_steps": r.result.rerun_steps,
+                    "rerun_share": r.result.rerun_share,
+                    "longest_chunk_steps": r.result.longest_chunk,
                 },
             )
             raise SimulationError(
-                f"{e}\n  written: {a.output} (the run up to step {c.steps})"
+                f"{e}\n  written: {c.output} (the run up to step {r.steps})"
                 + (f"; checkpoint: {ck}" if os.path.exists(ck) else "")
             ) from None
         raise
@@ -156,11 +201,11 @@ def cmd_run(a) -> int:
     )
     summary = {
         "sphjax_version": __version__,
-        "liquid": a.liquid,
-        "wall": a.wall,
-        "omega_ratio": a.omega_ratio,
+        "liquid": c.liquid,
+        "wall": c.wall,
+        "omega_ratio": c.omega_ratio,
         "start": scene.start.value,
-        "omega1": omega1(a.length, a.depth),
+        "omega1": omega1(c.length, c.depth),
         "dx": scene.dx,
         "kernel": scene.kernel.value,
         "c_s": float(params.c_s),
@@ -174,8 +219,8 @@ def cmd_run(a) -> int:
         "rerun_share": case.result.rerun_share,
         "longest_chunk_steps": case.result.longest_chunk,
         "t_end": float(t[-1]),
-        "resumed": bool(a.resume),
-        "output": a.output,
+        "resumed": bool(o.resume),
+        "output": c.output,
         "probes": probe_summary(t, eta, case.period, probes),
         "displacement_thickness_mid_tank": [
             None if not np.isfinite(d) else float(d) for d in snaps["displacement_thickness"]
@@ -184,7 +229,7 @@ def cmd_run(a) -> int:
     if scene.start is Start.RAMP:
         summary["ramp_periods"] = scene.ramp_periods
     write_result(
-        a.output,
+        c.output,
         scene,
         params,
         records={"t": t, "elevation": eta, "probe_x": np.asarray(probes)},
@@ -192,35 +237,23 @@ def cmd_run(a) -> int:
         meta={k: v for k, v in summary.items() if k != "probes"},
     )
     os.remove(ck)
-    if not a.no_figures:
-        run_figures(a.output, scene.length, a.depth, t, eta, probes, snaps,
-                    title=f"{a.liquid}, {a.wall}, ω/ω1 = {a.omega_ratio}")  # fmt: skip
-    if a.vtk:
-        from .vtk import export_result
-
-        summary["vtk"] = export_result(a.output)[-1]
-    if a.json:
+    if not c.no_figures:
+        run_figures(c.output, scene.length, c.depth, t, eta, probes, snaps,
+                    title=f"{c.liquid}, {c.wall}, ω/ω1 = {c.omega_ratio}")  # fmt: skip
+    if o.vtk:
+        summary["vtk"] = export_result(c.output)[-1]
+    if c.json:
         print(json.dumps(summary, indent=2))
     else:
-        print(f"{case.steps} steps in {case.wall_time:.1f} s → {a.output}")
-        if a.vtk:
+        print(f"{case.steps} steps in {case.wall_time:.1f} s → {c.output}")
+        if o.vtk:
             print(f"  ParaView: {summary['vtk']}")
-        for j, (k, v) in enumerate(summary["probes"].items()):
-            if not v["per_period_max"]:  # shorter than one period: no per-period statistic
-                top = np.max(eta[:, j]) * 1e3
-                print(f"  probe {k} m: max elevation {top:.2f} mm (shorter than one period)")
-                continue
-            print(
-                f"  probe {k} m: per-period max elevation {v['mean'] * 1e3:.2f} ± "
-                f"{v['std'] * 1e3:.2f} mm"
-            )
+        print("\n".join(probe_lines(summary["probes"])))
     return 0
 
 
 def cmd_export(a) -> int:
     """The snapshots of a run result as ParaView files; prints the collection's path."""
-    from .vtk import export_result
-
     written = export_result(a.result, a.out)
     print(f"{len(written) - 1} snapshots → {written[-1]}")
     return 0
@@ -228,16 +261,12 @@ def cmd_export(a) -> int:
 
 def cmd_animate(a) -> int:
     """One frame per snapshot; prints the animation's path."""
-    from .animate import animate
-
     print(animate(a.result, a.field, a.out, fps=a.fps))
     return 0
 
 
 def cmd_theory(a) -> int:
     """Table I (Re, We), ω1 (eq. 1), the stability limit (eqs. 7-8) and Blasius (eq. 9)."""
-    from .theory import blasius_thickness, min_particles, weber
-
     if a.depth <= 0 or a.length <= 0:
         raise ConfigError("--depth and --length must be > 0 [m]")
     w1 = omega1(a.length, a.depth)

@@ -2,27 +2,32 @@
 
     sphjax calibrate --reference ref.csv --alpha 0.1 --fit alpha --iterations 30
 
-The case options are those of ``sphjax run``; the probes are the reference's. Writes the fit
-(HDF5, atomic) and a figure (loss history, fitted against reference series); ``--json``
-prints a machine-readable summary.
+The case options are those of ``sphjax run`` but ``--probes`` (the probes are the
+reference's) and ``--periods`` (the run lasts as long as the reference, or ``--t-end``),
+which are refused. Writes the fit (HDF5, atomic) and a figure (loss history, fitted against
+reference series); ``--json`` prints a machine-readable summary on stdout, the iteration
+lines staying on stderr unless ``--quiet``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
 import sys
 import time
 
+from .calibrate import ESTIMATORS, calibrate, load_reference, plot_fit, write_fit
 from .config import ConfigError
+from .progress import Progress, format_seconds
+from .sloshing import CaseOptions, add_case_arguments, build_case, refuse
+from .tank import excitation_period
 
-__all__ = ["register", "cmd_calibrate"]
+__all__ = ["register", "cmd_calibrate", "CalibrateOptions"]
 
 
 def register(subparsers) -> None:
-    from .sloshing import add_case_arguments
-
     c = subparsers.add_parser(
         "calibrate", help="fit α, μ, ω, A or c_s to reference wave heights (Adam, gradients)"
     )
@@ -88,6 +93,9 @@ def register(subparsers) -> None:
     )
     c.add_argument("--seed", type=int, default=0, help="ensemble: the starts' seed")
     c.set_defaults(dt_factor=0.9)  # --dt-factor comes with the case options
+    # Not used by a fit (the probes are the reference's, the duration the reference's or
+    # --t-end): None unless given, and refused when given.
+    c.set_defaults(probes=None, periods=None)
     c.set_defaults(func=cmd_calibrate)
 
 
@@ -108,75 +116,142 @@ def _probe_map(text: str) -> dict:
     return out
 
 
-def cmd_calibrate(a) -> int:
-    from .calibrate import calibrate, load_reference, plot_fit, write_fit
-    from .progress import Progress, format_seconds
-    from .sloshing import case_from_args
+@dataclasses.dataclass(frozen=True)
+class CalibrateOptions:
+    """The options of ``sphjax calibrate``: the case's (``case.omega``/``case.mu`` the
+    starting ω and μ where given), the reference and the fit's."""
 
-    scene, params = case_from_args(a)
-    if a.omega is not None:
-        if not a.omega > 0:
-            raise ConfigError(f"--omega {a.omega} must be > 0 [rad/s]")
-        params = params.replace(omega=a.omega)
-    if a.mu is not None:
-        if not a.mu > 0:
-            raise ConfigError(f"--mu {a.mu} must be > 0 [Pa s]")
-        params = params.replace(mu=a.mu)
-    names = tuple(s.strip() for s in a.fit.split(",") if s.strip())
-    remat = int(a.remat) if a.remat.isdigit() else a.remat
-    ref = load_reference(a.reference, probes=_probe_map(a.reference_probes), scene=scene)
-    if not (isinstance(a.members, int) and a.members >= 1):
-        raise ConfigError(f"--members {a.members}: give an int ≥ 1, e.g. --members 4")
-    if not (math.isfinite(a.window_periods) and a.window_periods > 0):
-        raise ConfigError(f"--window-periods {a.window_periods}: give a value > 0, e.g. 0.05")
-    if not (math.isfinite(a.sigma) and 0 < a.sigma <= 1):
-        raise ConfigError(f"--sigma {a.sigma}: give a value in (0, 1], e.g. 0.1")
-    if a.statistic == "maxima":
-        ref = ref.maxima(2 * math.pi / float(params.omega))
+    case: CaseOptions
+    reference: str
+    reference_probes: dict
+    names: tuple[str, ...]
+    iterations: int
+    learning_rate: float
+    t_end: float | None
+    fit_from: float
+    records_per_period: int
+    mode: str
+    remat: int | str
+    statistic: str
+    estimator: str
+    members: int
+    sigma: float
+    window_periods: float
+    seed: int
 
+    @classmethod
+    def from_args(cls, a) -> CalibrateOptions:
+        if a.probes is not None:
+            raise ConfigError(
+                f"--probes {a.probes}: sphjax calibrate takes its probes from the reference's "
+                "columns; drop --probes (map CSV columns with --reference-probes NAME=X)"
+            )
+        if a.periods is not None:
+            raise ConfigError(
+                f"--periods {a.periods}: sphjax calibrate runs as long as the reference; "
+                "drop --periods (give the duration as --t-end SECONDS)"
+            )
+        if a.omega is not None and not (math.isfinite(a.omega) and a.omega > 0):
+            raise ConfigError(f"--omega {a.omega} must be finite and > 0 [rad/s] (e.g. --omega 2)")
+        if a.mu is not None and not (math.isfinite(a.mu) and a.mu > 0):
+            raise ConfigError(f"--mu {a.mu} must be finite and > 0 [Pa s] (e.g. --mu 0.934)")
+        if not a.iterations >= 1:
+            raise ConfigError(f"--iterations {a.iterations} must be ≥ 1 (e.g. --iterations 30)")
+        if not (math.isfinite(a.learning_rate) and a.learning_rate > 0):
+            raise ConfigError(
+                f"--learning-rate {a.learning_rate} must be finite and > 0 (e.g. "
+                "--learning-rate 0.2)"
+            )
+        if a.t_end is not None and not (math.isfinite(a.t_end) and a.t_end > 0):
+            raise ConfigError(f"--t-end {a.t_end} must be finite and > 0 [s] (e.g. --t-end 2)")
+        if not (math.isfinite(a.fit_from) and a.fit_from >= 0):
+            raise ConfigError(f"--fit-from {a.fit_from} must be finite and ≥ 0 [s] (e.g. 0)")
+        if not a.records_per_period >= 1:
+            raise ConfigError(
+                f"--records-per-period {a.records_per_period} must be ≥ 1 (e.g. "
+                "--records-per-period 100)"
+            )
+        if not a.members >= 1:
+            raise ConfigError(f"--members {a.members}: give an int ≥ 1, e.g. --members 4")
+        if not (math.isfinite(a.window_periods) and a.window_periods > 0):
+            raise ConfigError(f"--window-periods {a.window_periods}: give a value > 0, e.g. 0.05")
+        if not (math.isfinite(a.sigma) and 0 < a.sigma <= 1):
+            raise ConfigError(f"--sigma {a.sigma}: give a value in (0, 1], e.g. 0.1")
+        names = tuple(s.strip() for s in a.fit.split(",") if s.strip())
+        if not names:
+            raise ConfigError(f"--fit {a.fit!r}: name a parameter to fit, e.g. --fit alpha")
+        assert a.estimator in ESTIMATORS  # argparse's choices
+        return cls(
+            CaseOptions.from_args(a), a.reference, _probe_map(a.reference_probes), names,
+            a.iterations, a.learning_rate, a.t_end, a.fit_from, a.records_per_period, a.mode,
+            int(a.remat) if a.remat.isdigit() else a.remat, a.statistic, a.estimator,
+            a.members, a.sigma, a.window_periods, a.seed,
+        )  # fmt: skip
+
+
+def iteration_log(names, iterations: int, enabled: bool, stream=None):
+    """``log(entry)`` for :func:`sphjax.calibrate.calibrate`: one line per iteration on
+    ``stream`` (default stderr; kept in logs) with its loss, values, rate and ETA, unless
+    not ``enabled``."""
     bar = Progress("calibrate", unit="iterations", enabled=False)  # its rate, on our lines
 
     def log(entry):
-        # one line per iteration (kept in logs), with the rate and ETA of the progress display
         done = entry["iteration"] + 1
-        bar(done, a.iterations)
-        if not a.json and done <= a.iterations:
+        bar(done, iterations)
+        if enabled and done <= iterations:
             vals = " ".join(f"{n}={entry[n]:.6g}" for n in names)
             rate = bar.rate(done)
-            eta = format_seconds((a.iterations - done) / rate) if rate else "?"
+            eta = format_seconds((iterations - done) / rate) if rate else "?"
             print(
                 f"  iter {entry['iteration']:3d}  loss {entry['loss']:.6g}  {vals}  "
                 f"({format_seconds(time.perf_counter() - bar.t0)}, ETA {eta})",
-                file=sys.stderr,
+                file=stream or sys.stderr,
                 flush=True,
             )
 
+    return log
+
+
+def cmd_calibrate(a) -> int:
+    o = CalibrateOptions.from_args(a)
+    c = o.case
+    tc = build_case(c)
+    scene, params = tc.scene, tc.params
+    if c.omega is not None:
+        params = params.replace(omega=c.omega)
+    if c.mu is not None:
+        params = params.replace(mu=c.mu)
+    if c.omega is not None or c.mu is not None:
+        refuse(scene, params, c)  # the starting ω and μ too
+    ref = load_reference(o.reference, probes=o.reference_probes, scene=scene)
+    if o.statistic == "maxima":
+        ref = ref.maxima(float(excitation_period(params)))
     fit = calibrate(
         scene,
         params,
         ref,
-        names=names,
-        iterations=a.iterations,
-        learning_rate=a.learning_rate,
-        t_end=a.t_end,
-        fit_from=a.fit_from,
-        records_per_period=a.records_per_period,
-        remat=remat,
-        dt_factor=a.dt_factor,
-        mode=a.mode,
-        log=log,
-        allow_unstable=a.allow_unstable,
-        rezone_interval=a.rezone_interval,
-        estimator=a.estimator,
-        members=a.members,
-        sigma=a.sigma,
-        window_periods=a.window_periods,
-        seed=a.seed,
+        names=o.names,
+        iterations=o.iterations,
+        learning_rate=o.learning_rate,
+        t_end=o.t_end,
+        fit_from=o.fit_from,
+        records_per_period=o.records_per_period,
+        remat=o.remat,
+        dt_factor=c.dt_factor,
+        mode=o.mode,
+        log=iteration_log(o.names, o.iterations, enabled=c.progress is not False),
+        allow_unstable=c.allow_unstable,
+        rezone_interval=tc.rezone_interval,
+        estimator=o.estimator,
+        members=o.members,
+        sigma=o.sigma,
+        window_periods=o.window_periods,
+        seed=o.seed,
     )
-    write_fit(a.output, fit, scene, params)
+    write_fit(c.output, fit, scene, params)
     figure = None
-    if not a.no_figures:
-        figure = os.path.splitext(a.output)[0] + ".png"
+    if not c.no_figures:
+        figure = os.path.splitext(c.output)[0] + ".png"
         plot_fit(figure, fit)
     summary = {
         "fitted": fit.values,
@@ -195,15 +270,15 @@ def cmd_calibrate(a) -> int:
         "steps": fit.n_steps,
         "dt": fit.dt,
         "wall_time_s": fit.wall_time,
-        "output": a.output,
+        "output": c.output,
         "figure": figure,
     }
-    if a.json:
+    if c.json:
         print(json.dumps(summary, indent=2))
     else:
         vals = ", ".join(f"{n} = {v:.6g}" for n, v in fit.values.items())
         print(
             f"fitted {vals} (loss {summary['loss_initial']:.4g} → {fit.loss:.4g}, rms "
-            f"{fit.rms * 1e3:.3g} mm) in {fit.wall_time:.0f} s → {a.output}"
+            f"{fit.rms * 1e3:.3g} mm) in {fit.wall_time:.0f} s → {c.output}"
         )
     return 0 if math.isfinite(fit.loss) else 1

@@ -8,17 +8,31 @@ devices) and ``sphjax plot`` (figures redrawn from any result file).
 
 from __future__ import annotations
 
-import copy
+import dataclasses
 import json
+import math
 import os
 
-import numpy as np
+import jax
 
 from . import __version__
 from .config import ConfigError
-from .figures import run_figures
-from .sloshing import add_case_arguments
-from .sweep import DEFAULT_RATIOS, DURATIONS
+from .figures import response_figure, run_figures
+from .io import read_result
+from .sloshing import CaseOptions, add_case_arguments, build_case, refuse
+from .sweep import (
+    DEFAULT_RATIOS,
+    DURATIONS,
+    ProgressBar,
+    device_mesh,
+    is_sweep_file,
+    read_sweep,
+    run_sweep,
+    summary,
+    sweep_params,
+    write_sweep,
+)
+from .theory import omega1
 
 QUICK_ROWS = 3  # H/dx of the quick default (150 particles; glycerine is stable to H/dx ≈ 2.1)
 
@@ -109,11 +123,6 @@ def register(sub) -> None:
     p.add_argument("--coordinator", default=None, help="HOST:PORT of process 0 (--distributed)")
     p.add_argument("--num-processes", type=int, default=None, help="(--distributed)")
     p.add_argument("--process-id", type=int, default=None, help="(--distributed)")
-    p.add_argument(
-        "--quiet",
-        action="store_true",
-        help="no progress line (it is drawn on stderr, on a terminal only)",
-    )
     p.set_defaults(func=cmd_sweep)
 
     q = sub.add_parser(
@@ -142,14 +151,70 @@ def _member_block(text: str):
     return m
 
 
-def _start_devices(a) -> None:
+@dataclasses.dataclass(frozen=True)
+class SweepOptions:
+    """The options of ``sphjax sweep``: the case's (``case.omega_ratio`` the first member's,
+    H/dx = 3 unless --preset, --rows or --dx say otherwise), then the members' lists (None:
+    not given), the duration, the records and the devices."""
+
+    case: CaseOptions
+    omega_ratios: tuple[float, ...]
+    amplitudes: tuple[float, ...] | None
+    mus: tuple[float, ...] | None
+    alphas: tuple[float, ...] | None
+    duration: str
+    records_per_period: int
+    devices: int | None
+    member_block: int | str | None
+    distributed: bool
+    coordinator: str | None
+    num_processes: int | None
+    process_id: int | None
+
+    @classmethod
+    def from_args(cls, a) -> SweepOptions:
+        def floats(text, option):
+            vals = parse_floats(text, option)
+            return None if vals is None else tuple(vals)
+
+        ratios = floats(a.omega_ratios, "--omega-ratios")
+        for r in ratios:
+            if not (math.isfinite(r) and r > 0):
+                raise ConfigError(f"--omega-ratios: {r} must be finite and > 0")
+        amps, mus = floats(a.amplitudes, "--amplitudes"), floats(a.mus, "--mus")
+        alphas = floats(a.alphas, "--alphas")
+        if mus is not None and (alphas is not None or a.alpha is not None):
+            raise ConfigError("--mus sets the physical viscosity: do not combine it with α")
+        if a.devices is not None and a.devices < 1:
+            raise ConfigError(f"--devices {a.devices} must be ≥ 1 (e.g. --devices 1)")
+        if a.records_per_period < 4:
+            raise ConfigError(
+                f"--records-per-period {a.records_per_period} must be ≥ 4 (e.g. "
+                "--records-per-period 100)"
+            )
+        if not (a.periods >= 1 and math.isfinite(a.periods)):
+            raise ConfigError(
+                f"--periods {a.periods} must be ≥ 1 and finite (the statistic is per period; "
+                "e.g. --periods 10)"
+            )
+        given = {"omega_ratio": ratios[0]}
+        if a.preset is None and a.rows is None and a.dx is None:
+            given["rows"] = QUICK_ROWS
+        if alphas is not None and a.alpha is None:
+            given["alpha"] = alphas[0]  # artificial viscosity; each member's α is set later
+        return cls(
+            CaseOptions.from_args(a, **given), ratios, amps, mus, alphas, a.duration,
+            a.records_per_period, a.devices, _member_block(a.member_block), a.distributed,
+            a.coordinator, a.num_processes, a.process_id,
+        )  # fmt: skip
+
+
+def _start_devices(o: SweepOptions) -> None:
     """Multi-process start (before the devices are listed). To split a CPU host's cores into
     N devices, start the command with XLA_FLAGS=--xla_force_host_platform_device_count=N
     (importing sphjax already starts JAX, so it cannot be done from here)."""
-    import jax
-
-    given = [a.coordinator, a.num_processes, a.process_id]
-    if not a.distributed:
+    given = [o.coordinator, o.num_processes, o.process_id]
+    if not o.distributed:
         if any(v is not None for v in given):
             raise ConfigError("--coordinator, --num-processes and --process-id need --distributed")
         return
@@ -166,104 +231,67 @@ def _start_devices(a) -> None:
 
 
 def cmd_sweep(a) -> int:
-    from .checks import check_run
-    from .sloshing import case_from_args, parse_probes
-    from .sweep import (
-        ProgressBar,
-        device_mesh,
-        response_figure,
-        run_sweep,
-        summary,
-        sweep_params,
-        write_sweep,
+    o = SweepOptions.from_args(a)
+    c = o.case
+    _start_devices(o)
+    # μ is the members' own: the case is built without the refusal, which the batch gets
+    tc = build_case(dataclasses.replace(c, allow_unstable=True) if o.mus else c)
+    scene, params = tc.scene, tc.params
+    batch = sweep_params(
+        scene, params, o.omega_ratios, amplitudes=o.amplitudes, mus=o.mus, alphas=o.alphas
     )
-    from .theory import omega1
-
-    ratios = parse_floats(a.omega_ratios, "--omega-ratios")
-    amps = parse_floats(a.amplitudes, "--amplitudes")
-    mus = parse_floats(a.mus, "--mus")
-    alphas = parse_floats(a.alphas, "--alphas")
-    if mus is not None and (alphas is not None or a.alpha is not None):
-        raise ConfigError("--mus sets the physical viscosity: do not combine it with α")
-    if a.devices is not None and a.devices < 1:
-        raise ConfigError(f"--devices {a.devices} must be ≥ 1")
-    a.member_block = _member_block(a.member_block)
-    if a.records_per_period < 4:
-        raise ConfigError(f"--records-per-period {a.records_per_period} must be ≥ 4")
-    if not a.periods >= 1:
-        raise ConfigError(f"--periods {a.periods} must be ≥ 1 (the statistic is per period)")
-    for r in ratios:
-        if not (np.isfinite(r) and r > 0):
-            raise ConfigError(f"--omega-ratios: {r} must be finite and > 0")
-    _start_devices(a)
-    import jax
-
-    case = copy.copy(a)
-    if a.preset is None and a.rows is None and a.dx is None:
-        case.rows = QUICK_ROWS
-    if alphas is not None and a.alpha is None:
-        case.alpha = alphas[0]  # artificial viscosity; each member's α is set below
-    if mus is not None:
-        case.allow_unstable = True  # μ is the members' own: checked per member below
-    scene, params = case_from_args(case, omega_ratio=ratios[0])
-    a.output = case.output  # resolved (a directory → DIR/sweep.h5) and checked
-    probes = parse_probes(a.probes)
-    batch = sweep_params(scene, params, ratios, amplitudes=amps, mus=mus, alphas=alphas)
-    check_run(scene, batch, allow_unstable=a.allow_unstable)
+    refuse(scene, batch, c)
     devices = jax.devices()
-    if a.devices is not None:
-        if a.devices > len(devices):
-            raise ConfigError(f"--devices {a.devices}: only {len(devices)} visible")
-        devices = devices[: a.devices]
+    if o.devices is not None:
+        if o.devices > len(devices):
+            raise ConfigError(f"--devices {o.devices}: only {len(devices)} visible")
+        devices = devices[: o.devices]
     mesh = device_mesh(devices) if len(devices) > 1 else None
     lead = jax.process_index() == 0  # several processes: process 0 reports and writes
-    bar = ProgressBar(len(ratios), enabled=False if a.quiet or not lead else None)
+    bar = ProgressBar(len(o.omega_ratios), enabled=c.progress if lead else False)
     sw = run_sweep(
         scene,
         batch,
-        probes,
-        periods=a.periods,
-        duration=a.duration,
-        records_per_period=a.records_per_period,
-        dt_factor=getattr(case, "dt_factor", None) or 1.0,
+        c.probes,
+        periods=c.periods,
+        duration=o.duration,
+        records_per_period=o.records_per_period,
+        dt_factor=c.dt_factor,
         mesh=mesh,
-        member_block=a.member_block,
+        member_block=o.member_block,
         progress=bar,
-        allow_unstable=a.allow_unstable,
-        rezone_interval=case.rezone_interval,
+        allow_unstable=c.allow_unstable,
+        rezone_interval=tc.rezone_interval,
     )
-    depth = a.depth
     meta = {
         "sphjax_version": __version__,
-        "liquid": a.liquid,
-        "wall": a.wall,
+        "liquid": c.liquid,
+        "wall": c.wall,
         "start": scene.start.value,
-        "omega1": omega1(a.length, depth),
+        "omega1": omega1(c.length, c.depth),
         "dx": scene.dx,
         "particles": scene.n_particles,
         "viscosity": scene.viscosity.value,
-        "rezone_interval": case.rezone_interval,
+        "rezone_interval": tc.rezone_interval,
         "devices": [str(d) for d in devices],
-        "output": a.output,
+        "output": c.output,
     }
     if not lead:
         return 0
-    write_sweep(a.output, scene, sw, meta=meta)
-    fig = os.path.splitext(a.output)[0] + "-response.png"
-    if not a.no_figures:
-        from .sweep import read_sweep
-
-        response_figure(read_sweep(a.output), fig)
+    write_sweep(c.output, scene, sw, meta=meta)
+    fig = os.path.splitext(c.output)[0] + "-response.png"
+    if not c.no_figures:
+        response_figure(read_sweep(c.output), fig)
     out = {**meta, **summary(sw)}
-    if not a.no_figures:
+    if not c.no_figures:
         out["figure"] = fig
-    if a.json:
+    if c.json:
         print(json.dumps(out, indent=2))
         return 0
     print(
-        f"{len(ratios)} members × {sw.steps} steps on {sw.n_devices} device(s) in "
+        f"{len(o.omega_ratios)} members × {sw.steps} steps on {sw.n_devices} device(s) in "
         f"{sw.wall_time:.1f} s ({sw.run_time:.1f} s without compile; {sw.n_rebuilds} list "
-        f"rebuilds, {sw.n_retries} chunk re-runs after overflow) → {a.output}"
+        f"rebuilds, {sw.n_retries} chunk re-runs after overflow) → {c.output}"
     )
     head = "  ω/ω1   " + "".join(f"{xp * 100:>5g} cm [mm]   " for xp in sw.probes)
     print(head)
@@ -273,15 +301,12 @@ def cmd_sweep(a) -> int:
             for j in range(len(sw.probes))
         )
         print(f"  {r:5.3g}  {cells}")
-    if not a.no_figures:
+    if not c.no_figures:
         print(f"  figure: {fig}")
     return 0
 
 
 def cmd_plot(a) -> int:
-
-    from .sweep import is_sweep_file, read_sweep, response_figure
-
     if not os.path.exists(a.result):
         raise ConfigError(f"{a.result}: no such file")
     base = a.output or os.path.splitext(a.result)[0]
@@ -304,8 +329,6 @@ def cmd_plot(a) -> int:
 
 
 def _plot_run(path, base):
-    from .io import read_result
-
     res = read_result(path)
     rec, snaps, meta, scene = res["records"], res["snapshots"], res["meta"], res["scene"]
     if not rec or "elevation" not in rec or not snaps:

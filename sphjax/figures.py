@@ -1,25 +1,30 @@
-"""Figures of a run, from plain data: the probe series and the last snapshot's vorticity."""
+"""Figures of the tank commands, each a function of plain data (numbers, arrays, dicts of
+them) that writes image files: a run's probe series and vorticity, a sweep's response curves
+(paper Fig. 4) and a calibration's loss history and fitted series.
+
+Drawn on :class:`matplotlib.figure.Figure` objects, without pyplot: no backend is chosen and
+no global figure state is touched.
+"""
 
 from __future__ import annotations
 
 import os
 
 import numpy as np
+from matplotlib.figure import Figure
 
-__all__ = ["run_figures"]
+from .tank import period_maxima
+
+__all__ = ["run_figures", "response_figure", "fit_figure"]
 
 
 def run_figures(out, length, depth, t, eta, probes, snaps, title="") -> list[str]:
     """Write ``STEM-probes.png`` (the elevation [T, P] at ``probes`` [m] against ``t`` [s])
     and ``STEM-vorticity.png`` (the particles of the last snapshot coloured by vorticity)
     beside ``out``; ``length``, ``depth`` [m] frame the tank. Returns the two paths."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     base = os.path.splitext(out)[0]
-    fig, ax = plt.subplots(figsize=(8, 3.5))
+    fig = Figure(figsize=(8, 3.5))
+    ax = fig.subplots()
     for j, xp in enumerate(probes):
         ax.plot(t, eta[:, j] * 1e3, label=f"{xp * 100:g} cm from the wall")
     ax.set_xlabel("t [s]")
@@ -28,9 +33,9 @@ def run_figures(out, length, depth, t, eta, probes, snaps, title="") -> list[str
     ax.legend()
     fig.tight_layout()
     fig.savefig(base + "-probes.png", dpi=120)
-    plt.close(fig)
     x, w = snaps["x"][-1], snaps["vort"][-1]
-    fig, ax = plt.subplots(figsize=(10, 2.6))
+    fig = Figure(figsize=(10, 2.6))
+    ax = fig.subplots()
     lim = float(np.percentile(np.abs(w), 98)) or 1.0
     sc = ax.scatter(x[:, 0], x[:, 1], c=w, s=4, cmap="RdBu_r", vmin=-lim, vmax=lim)
     ax.set_aspect("equal")
@@ -40,5 +45,86 @@ def run_figures(out, length, depth, t, eta, probes, snaps, title="") -> list[str
     fig.colorbar(sc, ax=ax, fraction=0.02)
     fig.tight_layout()
     fig.savefig(base + "-vorticity.png", dpi=120)
-    plt.close(fig)
     return [base + "-probes.png", base + "-vorticity.png"]
+
+
+def response_figure(data: dict, path, title: str | None = None) -> None:
+    """Paper Fig. 4 from a sweep's data (the dict of :func:`sphjax.sweep.read_sweep`:
+    ``members/omega_ratio`` [B], ``stats/mean``, ``stats/std`` [B, P], ``records/probe_x``
+    [P], optional ``meta``): one panel per probe, the mean per-period maximum elevation [mm]
+    against ω/ω1 with ± one standard deviation as error bars."""
+    ratio = np.asarray(data["members"]["omega_ratio"])
+    mean, std = np.asarray(data["stats"]["mean"]), np.asarray(data["stats"]["std"])
+    probes = np.asarray(data["records"]["probe_x"])
+    order = np.argsort(ratio)
+    fig = Figure(figsize=(4.0 * len(probes), 3.4))
+    axes = fig.subplots(1, len(probes), squeeze=False)
+    labels = "I II III IV V VI".split()
+    for j, (ax, xp) in enumerate(zip(axes[0], probes)):
+        ax.errorbar(
+            ratio[order], mean[order, j] * 1e3, yerr=std[order, j] * 1e3, fmt="o-", capsize=3
+        )
+        tag = labels[j] if j < len(labels) else str(j + 1)
+        ax.set_title(f"({tag}) {xp * 100:g} cm from the wall")
+        ax.set_xlabel("ω/ω1")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("max wave height above still level [mm]")
+    meta = data.get("meta", {})
+    if title is None:
+        bits = [meta.get("liquid"), meta.get("wall")]
+        periods = meta.get("periods")
+        title = ", ".join(str(b) for b in bits if b)
+        if periods:
+            title += f" (per-period maxima over {periods:g} periods, mean ± std)"
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def fit_figure(
+    path,
+    *,
+    history,
+    values: dict,
+    reference_kind: str,
+    reference_t,
+    reference_values,
+    probe_x,
+    t,
+    first,
+    fitted,
+    period: float,
+    fit_from: float = 0.0,
+) -> None:
+    """A calibration's figure: the loss of each iteration (``history``: dicts with
+    ``iteration`` and ``loss``; log scale) titled by the fitted ``values`` (name → value),
+    and at each probe ``probe_x`` [P] the reference (``reference_t`` [R], ``reference_values``
+    [R, P]; a series, or per-period maxima by period index for ``reference_kind``
+    "maxima") with the simulated elevation [T, P] at ``t`` [s] of the ``first`` and the
+    ``fitted`` values (as per-period maxima of ``period`` [s] against a maxima reference).
+    ``fit_from`` [s]: the start of the fitted part of a series, marked when > 0."""
+    fig = Figure(figsize=(11, 3.6))
+    a0, a1 = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1, 2]})
+    a0.semilogy([e["iteration"] for e in history], [e["loss"] for e in history], "o-")
+    a0.set_xlabel("Adam iteration")
+    a0.set_ylabel("normalised loss")
+    a0.set_title(", ".join(f"{n} = {v:.4g}" for n, v in values.items()))
+    for j, x in enumerate(probe_x):
+        if reference_kind == "series":
+            a1.plot(reference_t, reference_values[:, j] * 1e3, "k.", ms=3,
+                    label=f"reference x = {x:g} m")  # fmt: skip
+            a1.plot(t, first[:, j] * 1e3, ":", label="start")
+            a1.plot(t, fitted[:, j] * 1e3, "-", label="fitted")
+            a1.set_xlabel("t [s]")
+        else:
+            a1.plot(reference_t, reference_values[:, j] * 1e3, "ko", label=f"reference x = {x:g} m")
+            for series, lab in ((first, "start"), (fitted, "fitted")):
+                m, _, _ = period_maxima(t, series[:, j], period)
+                a1.plot(np.arange(len(m)), m * 1e3, "s-", label=lab)
+            a1.set_xlabel("period")
+    if fit_from > 0 and reference_kind == "series":
+        a1.axvline(fit_from, color="grey", lw=0.8)
+    a1.set_ylabel("elevation [mm]")
+    a1.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)

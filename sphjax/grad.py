@@ -47,6 +47,7 @@ from .neighbours import allocate, enlarged
 from .remat import AUTO_STEPS_BYTES, REMAT_POLICIES, nested_scan, remat_levels
 from .run import choose_dt, simulate
 from .state import initial_state
+from .tank import period_windows
 
 __all__ = [
     "AUTO_STEPS_BYTES",
@@ -73,19 +74,15 @@ def soft_max(x, temperature, axis=0, where=None):
 
 def period_masks(t, period: float, n_periods: int | None = None) -> np.ndarray:
     """Boolean masks [k, T] of the record times ``t`` (numpy) in each full period
-    (k·period, (k+1)·period], the same windows as :func:`sphjax.probes.period_maxima`."""
-    t = np.asarray(t, dtype=np.float64)
-    k_all = int(np.floor(t[-1] / period + 1e-9))
-    ks = range(k_all) if n_periods is None else range(max(0, k_all - n_periods), k_all)
-    masks = [(t > k * period) & (t <= (k + 1) * period + 1e-12) for k in ks]
-    masks = [m for m in masks if m.any()]
-    return np.asarray(masks, dtype=bool).reshape(len(masks), len(t))
+    (k·period, (k+1)·period]: :func:`sphjax.tank.period_windows`, the windows of
+    :func:`sphjax.tank.period_maxima`."""
+    return period_windows(t, period, n_periods)
 
 
 def period_soft_maxima(t, eta, period: float, temperature, n_periods: int | None = None):
     """Smooth per-period maxima: :func:`soft_max` of ``eta`` [T(, P)] over each period window
     of the host times ``t`` [T]. Returns [k(, P)]; → the maxima of
-    :func:`sphjax.probes.period_maxima` as ``temperature`` → 0."""
+    :func:`sphjax.tank.period_maxima` as ``temperature`` → 0."""
     masks = period_masks(t, period, n_periods)
     eta = jnp.asarray(eta)
     extra = (1,) * (eta.ndim - 1)

@@ -17,7 +17,7 @@ import math
 
 import jax.numpy as jnp
 
-from .config import Scene, Wall
+from .config import ConfigError, Scene, Wall
 
 __all__ = ["depth_at", "check_probes"]
 
@@ -29,8 +29,6 @@ _NORM = math.sqrt(math.pi) * math.erf(3.0) - 6.0 * _E9
 
 def check_probes(scene: Scene, xs) -> None:
     """Refuse probes outside the tank (before any compute)."""
-    from .config import ConfigError
-
     for x in xs:
         if not (0.0 <= float(x) <= scene.length):
             raise ConfigError(f"probe at x = {x} m lies outside the tank [0, {scene.length}] m")
@@ -52,24 +50,3 @@ def depth_at(scene: Scene, x, probe_x):
     if Wall.RIGHT in scene.walls:
         total = total + w(2.0 * scene.length - xb - px)
     return scene.volume * jnp.sum(total, axis=-1)
-
-
-def period_maxima(t, eta, period: float, n_periods: int | None = None):
-    """The paper's statistic (§VI-B): the maximum of ``eta`` in each full period of length
-    ``period`` (the last ``n_periods`` of them, default all), their mean and standard
-    deviation. t [T], eta [T] or [T, P] (numpy). Returns (maxima [k(, P)], mean, std)."""
-    import numpy as np
-
-    t = np.asarray(t)
-    eta = np.asarray(eta)
-    k_all = int(np.floor(t[-1] / period + 1e-9))
-    ks = range(k_all) if n_periods is None else range(max(0, k_all - n_periods), k_all)
-    maxima = []
-    for k in ks:
-        sel = (t > k * period) & (t <= (k + 1) * period + 1e-12)
-        if np.any(sel):
-            maxima.append(np.max(eta[sel], axis=0))
-    maxima = np.asarray(maxima)
-    if len(maxima) == 0:
-        return maxima, np.nan, np.nan
-    return maxima, maxima.mean(axis=0), maxima.std(axis=0)

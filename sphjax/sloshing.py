@@ -14,15 +14,29 @@ import math
 import os
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from .checks import UnstableResolution, below_eq7, check_run
+from . import scenes
+from .checks import RefusedValue, UnstableResolution, below_eq7, check_run
 from .config import ConfigError, Params, Scene, Start, Viscosity
+from .fields import bottom_profile, vorticity
 from .kernels import Kernel
+from .probes import check_probes
+from .rezone import with_rezoning
+from .run import SimulationError, batch_size, chunk_bound, run
+from .tank import ProbeDepths, excitation_period, period_maxima, plan_case, still_depth
 from .theory import LIQUIDS, liquid
 
-__all__ = ["add_case_arguments", "case_from_args", "run_case", "CaseRun", "probe_summary"]
+__all__ = [
+    "add_case_arguments",
+    "CaseOptions",
+    "TankCase",
+    "build_case",
+    "case_from_args",
+    "run_case",
+    "CaseRun",
+    "probe_summary",
+]
 
 DEFAULT_PROBES = (0.01, 0.05, 0.5)  # distance from the left wall [m] (paper §VI-B)
 PAPER_REZONE_INTERVAL = 0.1  # [s] the paper's rezoning of its oil runs (§IV-B, §VI-C)
@@ -168,16 +182,24 @@ def add_case_arguments(p, *, omega_ratio: bool = True, output: str = "sphjax-out
     )
     p.set_defaults(output_name=os.path.basename(output))
     p.add_argument("--no-figures", action="store_true")
-    p.add_argument("--json", action="store_true", help="print a machine-readable summary")
+    p.add_argument(
+        "--json",
+        action="store_true",
+        help="print a machine-readable summary on stdout (the progress stays on stderr)",
+    )
+    p.add_argument(
+        "--quiet",
+        action="store_true",
+        help="no progress display (it is drawn on stderr, on a terminal only)",
+    )
 
 
-def check_output(a) -> None:
-    """Resolve ``--output`` before any compute: a directory (existing, or written with a
-    trailing slash) gets the command's file name inside it; a path that cannot be written is
-    refused."""
-    path = a.output
+def resolve_output(path: str, name: str = "run.h5") -> str:
+    """``--output`` resolved before any compute: a directory (existing, or written with a
+    trailing slash) gets the command's file ``name`` inside it; a path that cannot be written
+    is refused."""
     if path.endswith(os.sep) or os.path.isdir(path):
-        path = os.path.join(path, getattr(a, "output_name", "run.h5"))
+        path = os.path.join(path, name)
     if os.path.isdir(path):
         raise ConfigError(f"--output {path} is a directory: give a file path")
     parent = os.path.dirname(os.path.abspath(path))
@@ -187,7 +209,7 @@ def check_output(a) -> None:
         raise ConfigError(f"--output {path}: {parent} is a file, not a directory")
     if not os.access(parent, os.W_OK):
         raise ConfigError(f"--output {path}: {parent} is not writable")
-    a.output = path
+    return path
 
 
 def parse_probes(text: str) -> tuple[float, ...]:
@@ -200,81 +222,160 @@ def parse_probes(text: str) -> tuple[float, ...]:
     return probes
 
 
-def case_from_args(a, omega_ratio: float | None = None) -> tuple[Scene, Params]:
-    """(scene, params) of the tank case the options describe; refuses, before any compute,
-    a resolution that cannot be stable for the liquid (:func:`sphjax.checks.check_run`, with
-    the spacing to use as ``--rows``) unless ``--allow-unstable``. Resolves
-    ``--rezone-interval auto`` to the paper's 0.1 s below eq. 7's bound, else off."""
-    from . import scenes
+@dataclasses.dataclass(frozen=True)
+class CaseOptions:
+    """The tank-case options of a command, read once from the command line
+    (:meth:`from_args`): the preset filled in where an option was not given, ``output``
+    resolved, ``probes`` parsed. ``periods`` and ``probes`` are None where the command takes
+    them from elsewhere (``sphjax calibrate``: from its reference); ``omega`` [rad/s] and
+    ``mu`` [Pa s] override ω/ω1 and the liquid's μ where a command has them."""
 
-    if getattr(a, "output", None) is not None:
-        check_output(a)
-    for key, value in PRESETS[getattr(a, "preset", None) or "balanced"].items():
-        if getattr(a, key, None) is None:
-            setattr(a, key, value)
-    omega_ratio = a.omega_ratio if omega_ratio is None else omega_ratio
-    liq = liquid(a.liquid)
-    if a.dx is None and not a.rows >= 1:
-        raise ConfigError(f"--rows {a.rows} must be ≥ 1 (particle rows in the depth)")
-    dx = a.dx if a.dx is not None else a.depth / a.rows
-    if not (math.isfinite(dx) and dx > 0 and math.isfinite(a.depth) and a.depth > 0):
-        raise ConfigError(f"--dx {dx} and --depth {a.depth} must be finite and > 0 [m]")
-    rows = a.depth / dx
-    if abs(rows - round(rows)) > 1e-6 * rows:
-        raise ConfigError(f"--dx {dx} does not divide the depth {a.depth} m into whole rows")
-    if a.depth >= a.tank_height:
-        raise ConfigError(f"--depth {a.depth} m fills the tank (height {a.tank_height} m)")
-    finite = all(math.isfinite(v) for v in (omega_ratio, a.amplitude, a.periods))
-    if not finite or omega_ratio <= 0 or a.amplitude < 0 or a.periods <= 0:
+    liquid: str = "glycerine"
+    wall: str = "no-slip"
+    omega_ratio: float = 1.2
+    depth: float = 0.06
+    length: float = 1.0
+    tank_height: float = 0.3
+    amplitude: float = 0.03
+    rows: int | None = None
+    dx: float | None = None
+    periods: float | None = 3.0
+    start: str = Start.TANK_REST.value
+    ramp_periods: float = 2.0
+    kernel: str = "gaussian"
+    sound_speed_factor: float = 20.0
+    dt_factor: float = 1.0
+    alpha: float | None = None
+    delta_sph: float | str | None = "auto"
+    shifting: float | None = None
+    rezone_interval: float | str | None = "auto"
+    probes: tuple[float, ...] | None = DEFAULT_PROBES
+    allow_unstable: bool = False
+    output: str | None = None
+    no_figures: bool = False
+    json: bool = False
+    quiet: bool = False
+    omega: float | None = None
+    mu: float | None = None
+
+    @classmethod
+    def from_args(cls, a, **given) -> CaseOptions:
+        """The options of the namespace ``a`` (``given``: values that replace its own before
+        the preset fills in the rest); ``a`` is left as it is."""
+        names = [f.name for f in dataclasses.fields(cls)]
+        raw = {k: getattr(a, k) for k in names if hasattr(a, k)}
+        raw.update(given)
+        preset = PRESETS[getattr(a, "preset", None) or "balanced"]
+        for key, value in preset.items():
+            if raw.get(key) is None:
+                raw[key] = value
+        if isinstance(raw.get("probes"), str):
+            raw["probes"] = parse_probes(raw["probes"])
+        if raw.get("output") is not None:
+            raw["output"] = resolve_output(raw["output"], getattr(a, "output_name", "run.h5"))
+        return cls(**raw)
+
+    @property
+    def progress(self) -> bool | None:
+        """The progress display's ``enabled``: off with ``--quiet``, else on a terminal;
+        ``--json`` leaves it on, on stderr, its summary going to stdout."""
+        return False if self.quiet else None
+
+
+@dataclasses.dataclass(frozen=True)
+class TankCase:
+    """The case the options describe: ``scene`` and ``params``, and the stabilisers the
+    options' "auto" resolved to: ``rezone_interval`` [s] and ``delta_sph`` (None: off)."""
+
+    options: CaseOptions
+    scene: Scene
+    params: Params
+    rezone_interval: float | None
+    delta_sph: float | None
+
+
+def _must(ok: bool, option: str, value, need: str, example) -> None:
+    """Refuse ``option value`` unless ``ok``, naming what it must be and a value to use."""
+    if not ok:
+        raise ConfigError(f"{option} {value} must be {need} (e.g. {option} {example})")
+
+
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and math.isfinite(v)
+
+
+def build_case(o: CaseOptions) -> TankCase:
+    """The tank case of the options; refuses, before any compute, every option that cannot
+    give a run (naming the option, its value and one that works) and a resolution that
+    cannot be stable for the liquid (:func:`refuse`) unless ``allow_unstable``. Resolves
+    ``rezone_interval``/``delta_sph`` "auto" to the paper's 0.1 s rezoning and δ-SPH 0.1
+    below eq. 7's bound, else off."""
+    liq = liquid(o.liquid)
+    if o.dx is None:
+        rows = PRESETS["balanced"]["rows"]
+        _must(o.rows >= 1, "--rows", o.rows, "≥ 1 (particle rows in the depth)", rows)
+        dx = o.depth / o.rows
+    else:
+        dx = o.dx
+    if not (_finite(dx) and dx > 0 and _finite(o.depth) and o.depth > 0):
         raise ConfigError(
-            f"--omega-ratio {omega_ratio}, --periods {a.periods} must be finite and > 0 and "
-            f"--amplitude {a.amplitude} finite and ≥ 0 (e.g. --periods 3)"
+            f"--dx {dx} and --depth {o.depth} must be finite and > 0 [m] (e.g. --depth 0.06 "
+            f"--rows {PRESETS['balanced']['rows']})"
         )
-    if not a.ramp_periods > 0:
-        raise ConfigError(f"--ramp-periods {a.ramp_periods} must be > 0")
-    if not a.sound_speed_factor > 0:
-        raise ConfigError(f"--sound-speed-factor {a.sound_speed_factor} must be > 0")
-    if not 0 < a.dt_factor <= 1:
-        raise ConfigError(f"--dt-factor {a.dt_factor} must be in (0, 1] (1 = the stable step)")
+    _must(_finite(o.length) and o.length > 0, "--length", o.length, "finite and > 0 [m]", 1.0)
+    rows = o.depth / dx
+    if abs(rows - round(rows)) > 1e-6 * rows:
+        raise ConfigError(
+            f"--dx {dx} does not divide the depth {o.depth} m into whole rows "
+            f"(e.g. --rows {max(1, round(rows))})"
+        )
+    if not o.depth < o.tank_height:
+        raise ConfigError(
+            f"--depth {o.depth} m fills the tank (--tank-height {o.tank_height} m): give "
+            f"--tank-height ≥ {2 * o.depth:g}"
+        )
+    _must(
+        _finite(o.omega_ratio) and o.omega_ratio > 0, "--omega-ratio", o.omega_ratio,
+        "finite and > 0", 1.2,
+    )  # fmt: skip
+    _must(_finite(o.amplitude), "--amplitude", o.amplitude, "finite [m]", 0.03)
+    if o.periods is not None:
+        _must(_finite(o.periods) and o.periods > 0, "--periods", o.periods, "finite and > 0", 3)
+    _must(_finite(o.ramp_periods) and o.ramp_periods > 0, "--ramp-periods", o.ramp_periods,
+          "finite and > 0", 2)  # fmt: skip
+    _must(
+        _finite(o.sound_speed_factor) and o.sound_speed_factor > 0, "--sound-speed-factor",
+        o.sound_speed_factor, "finite and > 0", 20,
+    )  # fmt: skip
+    _must(0 < o.dt_factor <= 1, "--dt-factor", o.dt_factor, "in (0, 1] (1 = the stable step)", 1)
     scene, params = scenes.sloshing_tank(
-        length=a.length,
-        depth=a.depth,
-        height=a.tank_height,
+        length=o.length,
+        depth=o.depth,
+        height=o.tank_height,
         dx=dx,
         rho0=liq.rho,
         mu=liq.mu,
-        amplitude=a.amplitude,
-        omega_ratio=omega_ratio,
-        wall_condition=a.wall,
-        kernel=Kernel(a.kernel),
-        start=Start(a.start),
-        ramp_periods=a.ramp_periods,
+        amplitude=o.amplitude,
+        omega_ratio=o.omega_ratio,
+        wall_condition=o.wall,
+        kernel=Kernel(o.kernel),
+        start=Start(o.start),
+        ramp_periods=o.ramp_periods,
     )
     params = params.replace(
-        c_s=a.sound_speed_factor * math.sqrt(float(-params.gravity[1]) * a.depth)
+        c_s=o.sound_speed_factor * math.sqrt(float(-params.gravity[1]) * o.depth)
     )
-    if a.shifting is not None:
-        if not a.shifting > 0:
-            raise ConfigError(f"--shifting {a.shifting} must be > 0 (typically 2)")
+    if o.shifting is not None:
+        _must(_finite(o.shifting) and o.shifting > 0, "--shifting", o.shifting, "> 0", 2)
         scene = scene.replace(shifting=True)
-        params = params.replace(shift=a.shifting)
-    if a.alpha is not None:
-        if a.alpha < 0:
-            raise ConfigError(f"--alpha {a.alpha} must be ≥ 0")
+        params = params.replace(shift=o.shifting)
+    if o.alpha is not None:
         scene = scene.replace(viscosity=Viscosity.ARTIFICIAL)
-        params = params.replace(alpha=a.alpha)
-    try:  # the library's refusal (eq. 7 with the run's own c_s), in the options' words
-        check_run(scene, params, allow_unstable=a.allow_unstable)
-    except UnstableResolution as e:
-        rows = stable_rows(a.depth, a.length, e.dx_max)
-        other = ""
-        if scene.kernel is not Kernel.GAUSSIAN:
-            other = ", or --kernel gaussian (the paper's, stable down to α = 0.01)"
-        raise ConfigError(
-            f"{a.liquid} at H = {a.depth} m: {e.reason}. Use --rows {rows} (dx = "
-            f"{a.depth / rows:.4g} m) or finer{other}, or --alpha for artificial viscosity, "
-            "or --allow-unstable with a stabiliser (--rezone-interval, --delta-sph)"
-        ) from None
+        try:  # the parameters' own check (finite, ≥ 0), named by the option
+            params = params.replace(alpha=o.alpha)
+        except ConfigError as e:
+            raise ConfigError(f"--alpha {o.alpha:g}: {e}; give e.g. --alpha 0.1") from None
+    refuse(scene, params, o)
     below = below_eq7(scene, params)
 
     def resolved(value, auto):  # "auto" → ``auto`` below eq. 7's bound; "off"/None → None
@@ -282,12 +383,57 @@ def case_from_args(a, omega_ratio: float | None = None) -> tuple[Scene, Params]:
             return auto if below else None
         return None if value in (None, "off") else value
 
-    a.rezone_interval = resolved(getattr(a, "rezone_interval", None), PAPER_REZONE_INTERVAL)
-    a.delta_sph = resolved(getattr(a, "delta_sph", None), AUTO_DELTA_SPH)
-    if a.delta_sph is not None:
+    rezone = resolved(o.rezone_interval, PAPER_REZONE_INTERVAL)
+    delta = resolved(o.delta_sph, AUTO_DELTA_SPH)
+    if delta is not None:
         scene = scene.replace(density_diffusion=True)
-        params = params.replace(diffusion=a.delta_sph)
-    return scene, params
+        params = params.replace(diffusion=delta)
+    return TankCase(o, scene, params, rezone, delta)
+
+
+# The options a refused parameter comes from, with a value to suggest.
+_OPTION_OF = {
+    "alpha": ("--alpha", 0.1),
+    "amplitude": ("--amplitude", 0.03),
+    "omega": ("--omega-ratio", 1.2),
+    "mu": ("--mu", 0.934),
+}
+
+
+def refuse(scene: Scene, params: Params, o: CaseOptions) -> None:
+    """The library's refusal (:func:`sphjax.checks.check_run`: eq. 7 with the run's own
+    sound speed, and the values no run can use) in the options' words: the spacing to use
+    as ``--rows``, the option to change."""
+    try:
+        check_run(scene, params, allow_unstable=o.allow_unstable)
+    except UnstableResolution as e:
+        rows = stable_rows(o.depth, o.length, e.dx_max)
+        other = ""
+        if scene.kernel is not Kernel.GAUSSIAN:
+            other = ", or --kernel gaussian (the paper's, stable down to α = 0.01)"
+        raise ConfigError(
+            f"{o.liquid} at H = {o.depth} m: {e.reason}. Use --rows {rows} (dx = "
+            f"{o.depth / rows:.4g} m) or finer{other}, or --alpha for artificial viscosity, "
+            "or --allow-unstable with a stabiliser (--rezone-interval, --delta-sph)"
+        ) from None
+    except RefusedValue as e:
+        if e.field not in _OPTION_OF or np.ndim(e.value) != 0:
+            raise
+        option, example = _OPTION_OF[e.field]
+        value = float(e.value)
+        if e.field == "omega":  # ω is --omega where the command has it, else from ω/ω1
+            option, example = ("--omega", 2.0) if o.omega is not None else (option, example)
+            value = o.omega if o.omega is not None else o.omega_ratio
+        raise ConfigError(f"{option} {value:g}: {e.reason}; give e.g. {option} {example}") from None
+
+
+def case_from_args(a, omega_ratio: float | None = None) -> tuple[Scene, Params]:
+    """(scene, params) of the tank case the command-line options ``a`` describe
+    (:func:`build_case` of :meth:`CaseOptions.from_args`; ``omega_ratio`` replaces the
+    options' own)."""
+    given = {} if omega_ratio is None else {"omega_ratio": omega_ratio}
+    case = build_case(CaseOptions.from_args(a, **given))
+    return case.scene, case.params
 
 
 @dataclasses.dataclass
@@ -309,26 +455,6 @@ class CaseRun:
     dt: np.ndarray
     wall_time: float
     result: object
-
-
-def plan(
-    scene: Scene,
-    params: Params,
-    periods: float,
-    records_per_period: int = 100,
-    dt_factor: float = 1.0,
-):
-    """(n_steps, dt[(B,)], record_every) for ``periods`` excitation periods of each member:
-    all members take the same number of steps, each with its own Δt within ``dt_factor``
-    times its stable step, and record ``records_per_period`` times per own period."""
-    from .run import choose_dt
-
-    period = 2 * np.pi / np.asarray(jax.device_get(params.omega), dtype=np.float64)
-    t_end = periods * period
-    n_steps, _ = choose_dt(scene, params, t_end=t_end, dt_factor=dt_factor)
-    record_every = max(1, round(n_steps / (periods * records_per_period)))
-    n_steps = math.ceil(n_steps / record_every) * record_every
-    return n_steps, t_end / n_steps, record_every
 
 
 def run_case(
@@ -353,20 +479,16 @@ def run_case(
     lattice this often (:mod:`sphjax.rezone`). ``checkpoint``/``resume``: as
     :func:`sphjax.run` (a checkpoint after every snapshot). A blow-up raises
     :class:`sphjax.SimulationError` with ``.case``, the :class:`CaseRun` up to it."""
-    from .probes import check_probes
-    from .rezone import with_rezoning
-    from .run import SimulationError, batch_size, chunk_bound, run
-
     probes = tuple(float(p) for p in probes)
     check_probes(scene, probes)
     if snapshots < 1:
         raise ConfigError(f"snapshots={snapshots} must be ≥ 1")
-    n_steps, dt, record_every = plan(scene, params, periods, records_per_period, dt_factor)
+    n_steps, dt, record_every = plan_case(scene, params, periods, records_per_period, dt_factor)
     scene = with_rezoning(scene, rezone_interval, dt)
     n_records = n_steps // record_every
     seg = math.ceil(n_records / snapshots) * record_every
     b = batch_size(params)
-    observe = _Depths(probes)
+    observe = ProbeDepths(probes)
     fields_fn = _fields_fn(scene, b is not None)
 
     def snapshot(s, nb):
@@ -396,30 +518,13 @@ def run_case(
 def profile_heights(scene: Scene):
     """Heights above the bottom [m] of the snapshot's velocity profile at mid-tank: 40
     points from dx/4 to half the still depth."""
-    depth = float(scene.fluid[0].y1 - scene.fluid[0].y0)
-    return np.linspace(0.25 * scene.dx, 0.5 * depth, 40)
-
-
-@dataclasses.dataclass(frozen=True)
-class _Depths:
-    """The observable of :func:`run_case`: the column depth at the probes. A value (hashable,
-    equal for equal probes), so that the driver's compiled scan, keyed by its observable,
-    serves every run of a scene with these probes."""
-
-    probes: tuple[float, ...]
-
-    def __call__(self, scene, params, s):
-        from .probes import depth_at
-
-        return {"depth": depth_at(scene, s.x, jnp.asarray(self.probes, s.x.dtype))}
+    return np.linspace(0.25 * scene.dx, 0.5 * still_depth(scene), 40)
 
 
 @functools.lru_cache(maxsize=32)
 def _fields_fn(scene: Scene, batched: bool):
     """Compiled snapshot fields of a scene (vorticity, mid-tank bottom velocity profile),
     one per scene and batching."""
-    from .fields import bottom_profile, vorticity
-
     heights = profile_heights(scene)
 
     def fields(s, nb):
@@ -430,13 +535,13 @@ def _fields_fn(scene: Scene, batched: bool):
 
 
 def _case(scene, params, probes, res) -> CaseRun:
-    depth = float(scene.fluid[0].y1 - scene.fluid[0].y0)
+    depth = still_depth(scene)
     records = res.records or {"t": np.zeros((0,)), "depth": np.zeros((0, len(probes)))}
     return CaseRun(
         t=records["t"],
         eta=records["depth"] - depth,
         probes=probes,
-        period=2 * np.pi / np.asarray(jax.device_get(params.omega), dtype=np.float64),
+        period=excitation_period(params),
         snapshots=res.snapshots,
         steps=res.n_steps,
         dt=res.dt,
@@ -447,15 +552,16 @@ def _case(scene, params, probes, res) -> CaseRun:
 
 def probe_summary(t, eta, period: float, probes) -> dict:
     """Per probe (keyed by its distance from the wall in m): the per-period maxima of the
-    elevation, their mean and standard deviation (the paper's statistic, §VI-B)."""
-    from .probes import period_maxima
-
+    elevation, their mean and standard deviation (the paper's statistic, §VI-B; None when
+    the record is shorter than one period) and the largest elevation of the record."""
     out = {}
     for j, xp in enumerate(probes):
         maxima, mean, std = period_maxima(t, eta[:, j], float(period))
+        whole = len(maxima) > 0
         out[f"{xp:g}"] = {
             "per_period_max": [float(m) for m in maxima],
-            "mean": float(mean),
-            "std": float(std),
+            "mean": float(mean) if whole else None,
+            "std": float(std) if whole else None,
+            "max": float(np.max(eta[:, j])) if len(eta) else None,
         }
     return out

@@ -32,18 +32,25 @@ one compiled program, the members vmapped together and sharded over the visible 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import math
 import time
 
+import h5py
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .checks import check_run
 from .config import ConfigError, Params, Scene, Viscosity
+from .figures import response_figure
+from .io import FORMAT_VERSION, atomic_h5, read_group, read_header, scene_to_dict
+from .probes import check_probes
 from .progress import Progress
-from .run import batch_size, choose_dt, chunk_bound, stack_params
+from .rezone import with_rezoning
+from .run import batch_size, run, stack_params
+from .tank import ProbeDepths, excitation_period, period_windows, plan_batch, still_depth
+from .theory import omega1 as first_mode
 
 __all__ = [
     "DEFAULT_RATIOS",
@@ -139,8 +146,6 @@ def sweep_params(
     ω1 defaults to the first mode of the scene's tank (eq. 1, from its length and still
     depth). ``mus`` needs a scene with a physical viscosity, ``alphas`` one with artificial
     viscosity (``Viscosity.ARTIFICIAL``). Refuses bad lists before any compute."""
-    from .theory import omega1 as first_mode
-
     if batch_size(params) is not None:
         raise ConfigError("sweep_params takes one parameter set (the batch is built here)")
     vals = np.atleast_1d(np.asarray(omega_ratios, dtype=np.float64))
@@ -161,8 +166,7 @@ def sweep_params(
             f"alphas: the scene's viscosity is {scene.viscosity.value}, which does not use α "
             "(use artificial viscosity: --alpha, or viscosity=Viscosity.ARTIFICIAL)"
         )
-    depth = float(scene.fluid[0].y1 - scene.fluid[0].y0)
-    w1 = first_mode(scene.length, depth) if omega1 is None else float(omega1)
+    w1 = first_mode(scene.length, still_depth(scene)) if omega1 is None else float(omega1)
     members = []
     for i, r in enumerate(ratios):
         ch = {"omega": r * w1}
@@ -192,54 +196,14 @@ def pad_batch(params: Params, multiple: int) -> tuple[Params, int]:
     return params, b
 
 
-def _plan(scene, params, periods, duration, records_per_period, dt_factor, n_chunks):
-    """(n_steps, dt [B], record_every, chunk_steps): a common step count, each member's Δt
-    within ``dt_factor`` of its stable step, ``records_per_period`` records per period of the
-    fastest member, and n_steps a whole number of equal chunks (one compiled chunk), at
-    least ``n_chunks`` and each within :func:`sphjax.run.chunk_bound`."""
-    period = 2 * np.pi / np.asarray(jax.device_get(params.omega), dtype=np.float64)
-    if duration == "own":
-        t_end = periods * period
-    else:
-        t_end = np.full_like(period, periods * period.max())
-    n_steps, _ = choose_dt(scene, params, t_end=t_end, dt_factor=dt_factor)
-    records = math.ceil(float(np.max(t_end / period)) * records_per_period)
-    record_every = max(1, n_steps // records)
-    n_records = math.ceil(n_steps / record_every)
-    per_chunk = math.ceil(n_records / max(1, min(n_chunks, n_records)))
-    # no longer than the driver's bound on the work one chunk may repeat (run.chunk_bound)
-    bound = chunk_bound(scene.n_particles, record_every, period.shape[0])
-    chunk = min(per_chunk * record_every, bound)
-    n_steps = math.ceil(n_steps / chunk) * chunk  # ≥ the stable count: Δt only shrinks
-    return n_steps, t_end / n_steps, record_every, chunk
-
-
-@functools.lru_cache(maxsize=32)
-def _depth_observer(probes: tuple):
-    """The observable "depth" at ``probes`` [m], one function per probe set so that the
-    compiled chunk is reused by later sweeps (the observable is a static argument)."""
-    from .probes import depth_at
-
-    def observe(scene, params, s):
-        return {"depth": depth_at(scene, s.x, jnp.asarray(probes, s.x.dtype))}
-
-    return observe
-
-
 def _period_maxima(t, eta, period, k):
-    """Maxima of eta [T, P] in each of the last k whole periods [k, P]: the statistic of
-    :func:`sphjax.probes.period_maxima`, with the period boundaries taken to a relative 1e-6
-    of the run length so that a float32 clock ending a hair short of k periods still counts
-    the last one."""
-    tol = 1e-6 * float(t[-1])
-    n = int(math.floor((float(t[-1]) + tol) / period))
-    if n < k:
+    """Maxima of eta [T, P] in each of the last k whole periods [k, P]
+    (:func:`sphjax.tank.period_windows`); refuses a record of fewer than k periods."""
+    windows = period_windows(t, period, k)
+    if len(windows) < k:
+        n = len(period_windows(t, period))
         raise ConfigError(f"the run covers {n} periods of {period:.4g} s, fewer than {k}")
-    out = []
-    for j in range(n - k, n):
-        sel = (t > j * period + tol) & (t <= (j + 1) * period + tol)
-        out.append(np.max(eta[sel], axis=0))
-    return np.stack(out)
+    return np.stack([np.max(eta[m], axis=0) for m in windows])
 
 
 class ProgressBar(Progress):
@@ -290,12 +254,6 @@ def run_sweep(
     ``progress(done, total)``: called after each of the ``n_chunks`` chunks.
     ``rezone_interval`` [s]: rezone every member onto the lattice this often
     (:mod:`sphjax.rezone`). Bad input is refused before any compute (:class:`ConfigError`)."""
-    from .checks import check_run
-    from .probes import check_probes
-    from .rezone import with_rezoning
-    from .run import run
-    from .theory import omega1 as first_mode
-
     t0 = time.perf_counter()
     b = batch_size(params)
     if b is None:
@@ -316,11 +274,11 @@ def run_sweep(
         mesh = device_mesh() if len(jax.devices()) > 1 else None
     n_dev = 1 if mesh is None else mesh.size
     padded, b = pad_batch(params, n_dev * (member_block or 1))
-    n_steps, dt, record_every, chunk = _plan(
+    n_steps, dt, record_every, chunk = plan_batch(
         scene, padded, periods, duration, records_per_period, dt_factor, n_chunks
     )
     scene = with_rezoning(scene, rezone_interval, dt)
-    observe = _depth_observer(probes)
+    observe = ProbeDepths(probes)
     calls = []
 
     def on_chunk(done, total):
@@ -341,11 +299,10 @@ def run_sweep(
         mesh=mesh,
         member_block=member_block,
     )
-    depth = float(scene.fluid[0].y1 - scene.fluid[0].y0)
+    depth = still_depth(scene)
     t = np.asarray(res.records["t"])[:b]
     eta = np.asarray(res.records["depth"])[:b] - depth
-    omega = np.asarray(jax.device_get(params.omega), dtype=np.float64)
-    period = 2 * np.pi / omega
+    period = excitation_period(params)
     k = int(math.floor(periods + 1e-9))
     maxima = np.stack([_period_maxima(t[i], eta[i], period[i], k) for i in range(b)])
     w1 = first_mode(scene.length, depth) if omega1 is None else float(omega1)
@@ -353,7 +310,7 @@ def run_sweep(
     run_steps = calls[-1][1] - calls[0][1] if len(calls) > 1 else 0
     return SweepResult(
         params=params,
-        omega_ratio=omega / w1,
+        omega_ratio=np.asarray(jax.device_get(params.omega), dtype=np.float64) / w1,
         period=period,
         probes=np.asarray(probes),
         t=t,
@@ -417,8 +374,6 @@ def write_sweep(path, scene: Scene, sw: SweepResult, meta: dict | None = None) -
     every parameter per member (``params/*`` [B, ...]), ω/ω1, period, Δt, the probe series
     (``records/t`` [B, T], ``records/elevation`` [B, T, P], ``records/probe_x`` [P]) and the
     statistic (``stats/maxima`` [B, k, P], ``stats/mean``, ``stats/std`` [B, P])."""
-    from .io import atomic_h5, scene_to_dict
-
     s = summary(sw)
     info = {k: v for k, v in s.items() if k != "members"}
     info.update(meta or {})
@@ -442,8 +397,6 @@ def write_sweep(path, scene: Scene, sw: SweepResult, meta: dict | None = None) -
 
 
 def is_sweep_file(path) -> bool:
-    import h5py
-
     with h5py.File(path, "r") as f:
         return f.attrs.get("kind") == SWEEP_KIND
 
@@ -451,10 +404,6 @@ def is_sweep_file(path) -> bool:
 def read_sweep(path) -> dict:
     """Read a file of :func:`write_sweep` (refuses other kinds and format versions): a dict
     with sphjax_version, scene, meta, params, members, records and stats (numpy)."""
-    import h5py
-
-    from .io import FORMAT_VERSION, read_group, read_header
-
     with h5py.File(path, "r") as f:
         ver, kind = f.attrs.get("format_version"), f.attrs.get("kind")
         if ver != FORMAT_VERSION or kind != SWEEP_KIND:
@@ -466,39 +415,3 @@ def read_sweep(path) -> dict:
         for name in ("params", "members", "records", "stats"):
             out[name] = read_group(f, name)
         return out
-
-
-def response_figure(data: dict, path, title: str | None = None) -> None:
-    """Paper Fig. 4 from a :func:`read_sweep` dict: one panel per probe, the mean per-period
-    maximum elevation [mm] against ω/ω1 with ± one standard deviation as error bars."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    ratio = np.asarray(data["members"]["omega_ratio"])
-    mean, std = np.asarray(data["stats"]["mean"]), np.asarray(data["stats"]["std"])
-    probes = np.asarray(data["records"]["probe_x"])
-    order = np.argsort(ratio)
-    fig, axes = plt.subplots(1, len(probes), figsize=(4.0 * len(probes), 3.4), squeeze=False)
-    labels = "I II III IV V VI".split()
-    for j, (ax, xp) in enumerate(zip(axes[0], probes)):
-        ax.errorbar(
-            ratio[order], mean[order, j] * 1e3, yerr=std[order, j] * 1e3, fmt="o-", capsize=3
-        )
-        tag = labels[j] if j < len(labels) else str(j + 1)
-        ax.set_title(f"({tag}) {xp * 100:g} cm from the wall")
-        ax.set_xlabel("ω/ω1")
-        ax.grid(alpha=0.3)
-    axes[0][0].set_ylabel("max wave height above still level [mm]")
-    meta = data.get("meta", {})
-    if title is None:
-        bits = [meta.get("liquid"), meta.get("wall")]
-        periods = meta.get("periods")
-        title = ", ".join(str(b) for b in bits if b)
-        if periods:
-            title += f" (per-period maxima over {periods:g} periods, mean ± std)"
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)

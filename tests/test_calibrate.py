@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 import sphjax as sj
-from sphjax import scenes
+from sphjax import scenes, tank
 from sphjax.calibrate import Reference, calibrate, load_reference
 from sphjax.config import ConfigError, Start, Viscosity
 from sphjax.probes import depth_at
@@ -130,8 +130,9 @@ def test_refusals_come_before_any_compute(tmp_path, monkeypatch):
     def boom(*a, **k):
         raise AssertionError("compute started")
 
-    for name in ("Objective", "EnsembleObjective", "choose_dt"):
+    for name in ("Objective", "EnsembleObjective"):
         monkeypatch.setattr(calibrate_module, name, boom)
+    monkeypatch.setattr(tank, "choose_dt", boom)  # the record plan's step choice
     scene, params = _tank()
     ref = load_reference(_write(tmp_path, "ok.csv", GOOD), scene=scene)
     with pytest.raises(ConfigError, match="cannot fit 'rho0'"):

@@ -1,16 +1,29 @@
 """`sphjax run` as a user meets it (tiny sizes)."""
 
+import dataclasses
 import importlib
 import json
+import re
 
 import h5py
 import numpy as np
 import pytest
 
-from sphjax import __version__
-from sphjax.cli import _parser, main
+from sphjax import __version__, cli_calibrate
+from sphjax.calibrate import FitResult
+from sphjax.checks import UnstableResolution, check_run
+from sphjax.cli import _parser, main, probe_lines
 from sphjax.config import ConfigError
 from sphjax.io import read_result
+from sphjax.kernels import Kernel
+from sphjax.sloshing import (
+    PRESETS,
+    CaseOptions,
+    build_case,
+    case_from_args,
+    probe_summary,
+    resolve_output,
+)
 
 
 def test_run_writes_hdf5_json_and_figures(tmp_path, capsys):
@@ -50,10 +63,6 @@ def test_run_writes_hdf5_json_and_figures(tmp_path, capsys):
 def test_unstable_resolution_is_refused_with_a_spacing_the_command_accepts(capsys):
     """Oil at H/dx = 3 is refused (eq. 7 by more than its margin) naming --rows N, and
     --rows N is accepted: the smallest whole number of rows that also divides the length."""
-    import re
-
-    from sphjax.sloshing import case_from_args
-
     rc = main(["run", "--liquid", "oil", "--rows", "3", "--output", "/nonexistent/x.h5"])
     assert rc == 2
     err = capsys.readouterr().err
@@ -70,20 +79,32 @@ def test_the_papers_oil_case_runs_as_typed():
     """`sphjax run --liquid oil --dx 0.002` is accepted as typed, with the paper's method:
     the Gaussian kernel, rezoning every 0.1 s and δ-SPH 0.1 (the viscosity is 2 % below
     eq. 7's bound); glycerine at the default resolution gets neither."""
-    from sphjax.kernels import Kernel
-    from sphjax.sloshing import case_from_args
 
-    a = _parser().parse_args(["run", "--liquid", "oil", "--dx", "0.002"])
-    scene, params = case_from_args(a)
-    assert scene.kernel is Kernel.GAUSSIAN and a.rezone_interval == 0.1
+    def case(*args):
+        return build_case(CaseOptions.from_args(_parser().parse_args(["run", *args])))
+
+    c = case("--liquid", "oil", "--dx", "0.002")
+    scene, params = c.scene, c.params
+    assert scene.kernel is Kernel.GAUSSIAN and c.rezone_interval == 0.1
     assert scene.density_diffusion and float(params.diffusion) == pytest.approx(0.1)
     assert scene.n_particles == 15_000
-    a = _parser().parse_args(["run"])
-    scene, _ = case_from_args(a)
-    assert a.rezone_interval is None and not scene.density_diffusion
-    a = _parser().parse_args(["run", "--liquid", "oil", "--dx", "2e-3", "--rezone-interval", "off"])
-    case_from_args(a)
-    assert a.rezone_interval is None
+    c = case()
+    assert c.rezone_interval is None and not c.scene.density_diffusion
+    c = case("--liquid", "oil", "--dx", "2e-3", "--rezone-interval", "off")
+    assert c.rezone_interval is None
+
+
+def test_options_are_read_once_and_the_namespace_is_left_as_it_is(tmp_path):
+    """The options object is frozen, and reading it (presets, output) changes nothing in
+    the parsed namespace."""
+    a = _parser().parse_args(["run", "--output", str(tmp_path)])
+    before = dict(vars(a))
+    o = CaseOptions.from_args(a)
+    build_case(o)
+    assert vars(a) == before
+    assert o.rows == PRESETS["balanced"]["rows"] and o.output == str(tmp_path / "run.h5")
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        o.rows = 3
 
 
 def test_probe_outside_tank_is_refused(capsys):
@@ -165,9 +186,6 @@ def test_blow_up_is_reported_and_what_ran_before_is_written(tmp_path, monkeypatc
 
 
 def test_presets_set_resolution_and_kernel_and_explicit_options_win():
-    from sphjax.cli import _parser
-    from sphjax.sloshing import PRESETS, case_from_args
-
     for name, preset in PRESETS.items():
         scene, params = case_from_args(_parser().parse_args(["run", "--preset", name]))
         assert scene.kernel.value == preset["kernel"]
@@ -185,17 +203,191 @@ def test_presets_set_resolution_and_kernel_and_explicit_options_win():
 def test_output_directory_gets_the_file_name_and_a_file_parent_is_refused(tmp_path, capsys):
     """`--output DIR` writes DIR/run.h5 (a user's natural guess); a path under a file is
     refused before any compute."""
-    from sphjax.cli import _parser
-    from sphjax.sloshing import check_output
-
     a = _parser().parse_args(["run", "--output", str(tmp_path)])
-    check_output(a)
-    assert a.output == str(tmp_path / "run.h5")
+    assert CaseOptions.from_args(a).output == str(tmp_path / "run.h5")
+    assert resolve_output(str(tmp_path), "run.h5") == str(tmp_path / "run.h5")
     a = _parser().parse_args(["sweep", "--output", str(tmp_path / "new") + "/"])
-    check_output(a)
-    assert a.output == str(tmp_path / "new" / "sweep.h5")
+    assert CaseOptions.from_args(a).output == str(tmp_path / "new" / "sweep.h5")
     assert not (tmp_path / "new").exists()  # nothing is created before the run
     (tmp_path / "f").write_text("")
     rc = main(["run", "--rows", "3", "--output", str(tmp_path / "f" / "x.h5")])
     assert rc == 2
     assert "is a file, not a directory" in capsys.readouterr().err
+
+
+# ---- bad input: each refused before any compute, naming the option, its value and a fix ----
+
+REF_ARGS = ["--reference-probes", "W=0.0", "--length", "0.1", "--depth", "0.02"]
+REF_ARGS += ["--tank-height", "0.05", "--rows", "4", "--amplitude", "0.004", "--alpha", "0.2"]
+
+
+@pytest.mark.parametrize(
+    "argv, says",
+    [
+        (
+            ["run", "--rows", "0"],
+            "--rows 0 must be ≥ 1 (particle rows in the depth) (e.g. --rows 9)",
+        ),
+        (
+            ["run", "--periods", "inf"],
+            "--periods inf must be finite and > 0 (e.g. --periods 3)",
+        ),
+        (
+            ["run", "--periods", "0"],
+            "--periods 0.0 must be finite and > 0 (e.g. --periods 3)",
+        ),
+        (
+            ["run", "--alpha", "0"],
+            "--alpha 0: alpha=0.0: artificial viscosity needs α > 0; give e.g. --alpha 0.1",
+        ),
+        (
+            ["run", "--alpha=-1"],
+            "--alpha -1: alpha=-1 must be finite and ≥ 0; give e.g. --alpha 0.1",
+        ),
+        (
+            ["run", "--amplitude", "0"],
+            "--amplitude 0: amplitude=0.0: a swaying scene needs amplitude > 0; give e.g. "
+            "--amplitude 0.03",
+        ),
+        (
+            ["run", "--omega-ratio", "nan"],
+            "--omega-ratio nan must be finite and > 0 (e.g. --omega-ratio 1.2)",
+        ),
+        (
+            ["run", "--snapshots", "0"],
+            "--snapshots 0 must be ≥ 1 (e.g. --snapshots 6)",
+        ),
+        (
+            ["run", "--depth", "0.3"],
+            "--depth 0.3 m fills the tank (--tank-height 0.3 m): give --tank-height ≥ 0.6",
+        ),
+        (
+            ["sweep", "--periods", "inf"],
+            "--periods inf must be ≥ 1 and finite (the statistic is per period; e.g. --periods 10)",
+        ),
+        (
+            ["sweep", "--rows", "0"],
+            "--rows 0 must be ≥ 1",
+        ),
+        (
+            ["sweep", "--mus", "0.0001"],
+            "Use --rows",
+        ),
+        (
+            ["sweep", "--alpha", "0"],
+            "--alpha 0: alpha=0.0",
+        ),
+        (
+            ["calibrate", "--probes", "0.05", *REF_ARGS],
+            "--probes 0.05: sphjax calibrate takes its probes from the reference's columns; "
+            "drop --probes",
+        ),
+        (
+            ["calibrate", "--periods", "2", *REF_ARGS],
+            "--periods 2.0: sphjax calibrate runs as long as the reference; drop --periods "
+            "(give the duration as --t-end SECONDS)",
+        ),
+        (
+            ["calibrate", "--records-per-period", "0", *REF_ARGS],
+            "--records-per-period 0 must be ≥ 1 (e.g. --records-per-period 100)",
+        ),
+        (
+            ["calibrate", "--iterations", "0", *REF_ARGS],
+            "--iterations 0 must be ≥ 1 (e.g. --iterations 30)",
+        ),
+        (
+            ["calibrate", "--mu", "0", *REF_ARGS],
+            "--mu 0.0 must be finite and > 0 [Pa s]",
+        ),
+        (
+            ["calibrate", *REF_ARGS, "--rows", "0"],
+            "--rows 0 must be ≥ 1",
+        ),
+    ],
+)
+def test_bad_input_is_refused_by_option_value_and_fix(argv, says, tmp_path, capsys):
+    ref = tmp_path / "ref.csv"
+    ref.write_text("t,W\n0.02,0.0005\n0.04,0.001\n0.06,0.0015\n")
+    if argv[0] == "calibrate":
+        argv = [*argv, "--reference", str(ref)]
+    assert main([*argv, "--output", str(tmp_path / "x.h5")]) == 2
+    err = capsys.readouterr().err
+    assert says in err, err
+    assert "Traceback" not in err and not (tmp_path / "x.h5").exists()
+
+
+@pytest.mark.parametrize("factor", [10.0, 20.0, 40.0])
+@pytest.mark.parametrize("rows", [9, 12, 18, 30])
+def test_the_command_refuses_exactly_what_the_library_refuses(factor, rows):
+    """One stability refusal: the command's is the library's (eq. 7 with the run's own
+    c_s = F √(gH)), so that --sound-speed-factor 10 lets oil run at a spacing the default 20
+    refuses, and 40 refuses one it accepts."""
+    argv = ["run", "--liquid", "oil", "--rows", str(rows), "--sound-speed-factor", str(factor)]
+    a = _parser().parse_args(argv)
+    scene, params = case_from_args(_parser().parse_args([*argv, "--allow-unstable"]))
+    try:
+        check_run(scene, params)
+        library = True
+    except UnstableResolution:
+        library = False
+    try:
+        case_from_args(a)
+        command = True
+    except ConfigError as e:
+        assert "cannot be stable" in str(e) and "Use --rows" in str(e)
+        command = False
+    assert command == library
+    if (factor, rows) in ((10.0, 9), (20.0, 18)):
+        assert command  # the spacing each sound speed accepts
+    if (factor, rows) in ((20.0, 9), (40.0, 18)):
+        assert not command
+
+
+def test_a_run_shorter_than_a_period_reports_no_nan():
+    """Shorter than one period: no per-period statistic (None in the JSON, which stays
+    strict JSON) and the text names the record's largest elevation instead of nan ± nan."""
+    t = np.linspace(0.01, 0.5, 50)
+    eta = np.stack([1e-3 * np.sin(t), 2e-3 * np.sin(t)], axis=1)
+    short = probe_summary(t, eta, 2.0, (0.01, 0.5))
+    json.dumps(short, allow_nan=False)
+    assert short["0.01"]["mean"] is None and short["0.01"]["per_period_max"] == []
+    lines = probe_lines(short)
+    assert not any("nan" in line for line in lines), lines
+    assert lines[1] == f"  probe 0.5 m: max elevation {eta[:, 1].max() * 1e3:.2f} mm " + (
+        "(shorter than one period)"
+    )
+    long = probe_summary(t, eta, 0.2, (0.01, 0.5))
+    assert len(long["0.01"]["per_period_max"]) == 2
+    assert "per-period max elevation" in probe_lines(long)[0]
+
+
+@pytest.mark.parametrize("quiet", [False, True])
+def test_calibrate_json_keeps_the_iteration_lines_on_stderr_unless_quiet(
+    quiet, tmp_path, capsys, monkeypatch
+):
+    """--json puts the summary on stdout and leaves the progress (one line per iteration)
+    on stderr; only --quiet silences it. The fit itself is replaced by one that reports two
+    iterations, so that only the command is tested."""
+
+    def fake_calibrate(scene, params, ref, *, names, iterations, log, **kw):
+        history = [{"iteration": i, "loss": 1.0 / (i + 1), names[0]: 0.2} for i in range(3)]
+        for entry in history[:2]:
+            log(entry)
+        n = len(ref.t)
+        return FitResult(
+            names=names, values={names[0]: 0.2}, initial={names[0]: 0.2}, history=history,
+            loss=0.3, rms=1e-4, reference=ref, t=ref.t, fitted=np.zeros((n, 1)),
+            first=np.zeros((n, 1)), period=1.0, fit_from=0.0, wall_time=0.1, dt=1e-4,
+            n_steps=10,
+        )  # fmt: skip
+
+    monkeypatch.setattr(cli_calibrate, "calibrate", fake_calibrate)
+    ref = tmp_path / "ref.csv"
+    ref.write_text("t,W\n0.02,0.0005\n0.04,0.001\n0.06,0.0015\n")
+    argv = ["calibrate", "--reference", str(ref), *REF_ARGS, "--iterations", "2", "--json"]
+    argv += ["--no-figures", "--output", str(tmp_path / "fit.h5")] + (["--quiet"] if quiet else [])
+    assert main(argv) == 0
+    out = capsys.readouterr()
+    assert json.loads(out.out)["iterations"] == 2
+    lines = [line for line in out.err.splitlines() if "iter" in line]
+    assert len(lines) == (0 if quiet else 2), out.err

@@ -37,7 +37,8 @@ from sphjax.grad import (
     soft_max,
 )
 from sphjax.kernels import Kernel
-from sphjax.probes import depth_at, period_maxima
+from sphjax.probes import depth_at
+from sphjax.tank import period_maxima
 
 DEPTH = 0.03
 MID = 0.09
@@ -285,7 +286,7 @@ def test_remat_policy_is_validated():
 
 def test_soft_max_bounds_the_max_and_tends_to_it():
     """T log Σ exp(x/T) lies in [max, max + T log n]; the soft per-period maxima tend to
-    sphjax.probes.period_maxima as T → 0."""
+    sphjax.tank.period_maxima as T → 0."""
     rng = np.random.default_rng(0)
     x = rng.normal(size=50)
     for T in (1.0, 0.1, 0.01):
@@ -308,7 +309,6 @@ def test_objective_refuses_bad_names():
     ):
         with pytest.raises(ConfigError, match=msg):
             Objective(scene, params, moment_loss, names=names, n_steps=10)
-
 
 
 def test_checkpoint_policies_give_the_same_gradient():

@@ -21,12 +21,12 @@ from sphjax import scenes
 from sphjax.cli import main
 from sphjax.io import read_result, write_result
 from sphjax.sweep import (
-    _depth_observer,
     pad_batch,
     read_sweep,
     run_sweep,
     sweep_params,
 )
+from sphjax.tank import ProbeDepths, plan_batch
 
 TANK = dict(length=0.12, depth=0.03, height=0.1, rows=3, amplitude=0.002)
 RATIOS = (1.6, 1.8, 2.0)  # short periods: one period is ≈ 1000 steps
@@ -72,7 +72,7 @@ def test_vmapped_sweep_equals_the_single_runs(tiny):
             p,
             n_steps=sw.steps,
             dt=float(sw.dt[i]),
-            observe=_depth_observer(PROBES),
+            observe=ProbeDepths(PROBES),
             record_every=every,
             chunk_steps=sw.steps,
             neighbours=roomy,
@@ -89,9 +89,7 @@ def test_vmapped_sweep_equals_the_single_runs(tiny):
 def test_common_duration_runs_the_slowest_period_for_all(tiny):
     scene, params, batch, _ = tiny
     two = sweep_params(scene, params, (1.6, 2.0))
-    from sphjax.sweep import _plan
-
-    n, dt, every, chunk = _plan(scene, two, 1.0, "common", 20, 1.0, 40)
+    n, dt, every, chunk = plan_batch(scene, two, 1.0, "common", 20, 1.0, 40)
     np.testing.assert_allclose(dt, dt[0])  # one end time, one Δt
     period = 2 * np.pi / np.asarray(two.omega)
     assert n * dt[0] == pytest.approx(period.max(), rel=1e-6)
@@ -314,7 +312,7 @@ def test_an_overflow_in_one_member_reruns_only_that_chunk(tiny):
         batch,
         n_steps=sw.steps,
         dt=sw.dt,
-        observe=_depth_observer(PROBES),
+        observe=ProbeDepths(PROBES),
         record_every=every,
         chunk_steps=4 * every,
         neighbours=nb,

@@ -1,0 +1,175 @@
+"""The swaying-tank case's bookkeeping, shared by every command that simulates the tank
+(:mod:`sphjax.sloshing`, :mod:`sphjax.sweep`, :mod:`sphjax.calibrate`): the still depth and
+the excitation period, the record plans (how many steps, which Δt, a record every how many
+steps), the probe observer (the liquid depth at the probes) and the per-period windows of
+the paper's statistic (the maximum elevation in each excitation period, §VI-B).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .config import ConfigError, Params, Scene
+from .probes import depth_at
+from .run import choose_dt, chunk_bound
+
+__all__ = [
+    "still_depth",
+    "excitation_period",
+    "plan_case",
+    "plan_batch",
+    "plan_fit",
+    "ProbeDepths",
+    "WINDOW_TOLERANCE",
+    "period_windows",
+    "period_maxima",
+]
+
+
+def still_depth(scene: Scene) -> float:
+    """The still liquid depth H [m]: the top of the highest fluid block on the floor (the
+    level the probes' elevation is measured from)."""
+    tops = [b.y1 for b in scene.fluid if b.y0 == 0.0]
+    if not tops:
+        raise ConfigError("the scene has no fluid block on the floor (y0 = 0): no still depth")
+    return float(max(tops))
+
+
+def excitation_period(params: Params) -> np.ndarray:
+    """2π/ω [s] of each member (float64; a 0-d array for one parameter set)."""
+    return 2 * np.pi / np.asarray(jax.device_get(params.omega), dtype=np.float64)
+
+
+# ---- record plans ----------------------------------------------------------------------------
+# Each plan takes the stable step count of :func:`sphjax.run.choose_dt` for the run's
+# duration, picks a record interval and rounds the step count up to whole intervals (Δt only
+# shrinks). The three differ in how they round the interval, and each command's runs depend
+# on its own rounding (n_steps and so Δt follow from it): they are kept as they are so that
+# every command's runs stay the same to the bit.
+
+
+def _whole(n_steps: int, every: int) -> int:
+    """``n_steps`` rounded up to a whole number of ``every``."""
+    return int(math.ceil(n_steps / every)) * every
+
+
+def plan_case(
+    scene: Scene,
+    params: Params,
+    periods: float,
+    records_per_period: int = 100,
+    dt_factor: float = 1.0,
+):
+    """(n_steps, dt[(B,)], record_every) for ``periods`` excitation periods of each member:
+    all members take the same number of steps, each with its own Δt within ``dt_factor``
+    times its stable step, and record ``records_per_period`` times per own period."""
+    t_end = periods * excitation_period(params)
+    n_steps, _ = choose_dt(scene, params, t_end=t_end, dt_factor=dt_factor)
+    record_every = max(1, round(n_steps / (periods * records_per_period)))
+    n_steps = _whole(n_steps, record_every)
+    return n_steps, t_end / n_steps, record_every
+
+
+def plan_batch(scene, params, periods, duration, records_per_period, dt_factor, n_chunks):
+    """(n_steps, dt [B], record_every, chunk_steps) of a sweep: a common step count, each
+    member's Δt within ``dt_factor`` of its stable step, ``records_per_period`` records per
+    period of the fastest member, and n_steps a whole number of equal chunks (one compiled
+    chunk), at least ``n_chunks`` and each within :func:`sphjax.run.chunk_bound`.
+    ``duration``: "own" (each member ``periods`` of its own periods) or "common" (all
+    ``periods`` periods of the slowest member)."""
+    period = excitation_period(params)
+    if duration == "own":
+        t_end = periods * period
+    else:
+        t_end = np.full_like(period, periods * period.max())
+    n_steps, _ = choose_dt(scene, params, t_end=t_end, dt_factor=dt_factor)
+    records = math.ceil(float(np.max(t_end / period)) * records_per_period)
+    record_every = max(1, n_steps // records)
+    n_records = math.ceil(n_steps / record_every)
+    per_chunk = math.ceil(n_records / max(1, min(n_chunks, n_records)))
+    # no longer than the driver's bound on the work one chunk may repeat (run.chunk_bound)
+    bound = chunk_bound(scene.n_particles, record_every, period.shape[0])
+    chunk = min(per_chunk * record_every, bound)
+    n_steps = _whole(n_steps, chunk)  # ≥ the stable count: Δt only shrinks
+    return n_steps, t_end / n_steps, record_every, chunk
+
+
+def plan_fit(scene, params, t_end: float, records_per_period: int, dt_factor: float):
+    """(n_steps, dt, record_every) of a calibration run lasting ``t_end`` [s]: a record every
+    1/``records_per_period`` excitation period at the stable step (within ``dt_factor``)."""
+    if isinstance(records_per_period, bool) or not (
+        isinstance(records_per_period, (int, np.integer)) and records_per_period >= 1
+    ):
+        raise ConfigError(
+            f"records_per_period={records_per_period!r} must be an int ≥ 1 (e.g. 100)"
+        )
+    period = float(excitation_period(params))
+    n0, dt0 = choose_dt(scene, params, t_end=t_end, dt_factor=dt_factor)
+    record_every = max(1, round(period / records_per_period / float(np.asarray(dt0))))
+    n_steps = _whole(n0, record_every)
+    return n_steps, t_end / n_steps, record_every
+
+
+# ---- probes ----------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class ProbeDepths:
+    """The observable of the tank runs: ``{"depth": d}``, the liquid depth [m] at ``probes``
+    (distances from the left wall [m], :func:`sphjax.probes.depth_at`). A value (hashable,
+    equal for equal probes), so that the driver's compiled scan, keyed by its observable,
+    serves every run of a scene with these probes."""
+
+    probes: tuple[float, ...]
+
+    def __call__(self, scene, params, s):
+        return {"depth": depth_at(scene, s.x, jnp.asarray(self.probes, s.x.dtype))}
+
+
+# ---- per-period windows ----------------------------------------------------------------------
+
+# The window of period k is (kT, (k+1)T], its ends moved later by WINDOW_TOLERANCE times the
+# record's length, and a record counts the periods it covers to that tolerance. Why this one:
+# the record times come from the run's clock, which in float32 is exact to half an ulp
+# (6e-8 of t ≤ the length), so a record meant to fall on a period's end lands a hair either
+# side of it. With a tolerance below that rounding (the former 1e-12 s at the ends, 1e-9 of
+# a period in the count), which window such a record fell into, and whether a run ending
+# on its last period's end counted that period, was decided by the clock's rounding; a
+# record exactly on an end even fell into both windows. 1e-6 of the length is well above the
+# rounding and far below a record interval (while a record holds fewer than 10⁶ records), so
+# a record on an end always closes the period it ends and no record is in two windows. The
+# sweeps used it already; the runs' summaries and the calibration's windows now do too.
+WINDOW_TOLERANCE = 1e-6
+
+
+def period_windows(t, period: float, n_periods: int | None = None) -> np.ndarray:
+    """Boolean masks [k, T] of the record times ``t`` [T] (numpy) in each full period
+    (kT, (k+1)T] of length ``period`` [s] (ends to :data:`WINDOW_TOLERANCE` of the record's
+    length), the last ``n_periods`` of them (default all); windows holding no record are
+    left out."""
+    t = np.asarray(t, dtype=np.float64)
+    if t.size == 0:
+        return np.zeros((0, 0), dtype=bool)
+    tol = WINDOW_TOLERANCE * float(t[-1])
+    k_all = int(math.floor((float(t[-1]) + tol) / period))
+    ks = range(k_all) if n_periods is None else range(max(0, k_all - n_periods), k_all)
+    masks = [(t > k * period + tol) & (t <= (k + 1) * period + tol) for k in ks]
+    masks = [m for m in masks if m.any()]
+    return np.asarray(masks, dtype=bool).reshape(len(masks), len(t))
+
+
+def period_maxima(t, eta, period: float, n_periods: int | None = None):
+    """The paper's statistic (§VI-B): the maximum of ``eta`` in each full period of length
+    ``period`` (:func:`period_windows`; the last ``n_periods`` of them, default all), their
+    mean and standard deviation. t [T], eta [T] or [T, P] (numpy). Returns (maxima [k(, P)],
+    mean, std); mean and std are NaN when the record covers no whole period."""
+    eta = np.asarray(eta)
+    maxima = np.asarray([np.max(eta[m], axis=0) for m in period_windows(t, period, n_periods)])
+    if len(maxima) == 0:
+        return maxima, np.nan, np.nan
+    return maxima, maxima.mean(axis=0), maxima.std(axis=0)
