@@ -7,13 +7,18 @@ or detected; never garbage. The float32-over-10⁶-steps and coarse-water cases 
 
 import re
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import sphjax as sj
 from sphjax import scenes
 from sphjax.checks import STABILITY_MARGIN, check_run, min_stable_nu
-from sphjax.sloshing import run_case
+from sphjax.cli import _parser
+from sphjax.integrate import _add
+from sphjax.kernels import Kernel
+from sphjax.sloshing import CaseOptions, build_case, run_case
 
 
 def _tiny(**kw):
@@ -59,12 +64,8 @@ def test_violent_amplitude_a_over_l_0_1_runs_three_periods():
 
 def _command_case(*options):
     """The tank case exactly as ``sphjax run OPTIONS`` sets it up (kernel, rezoning)."""
-    from sphjax.cli import _parser
-    from sphjax.sloshing import case_from_args
-
-    a = _parser().parse_args(["run", *options])
-    scene, params = case_from_args(a)
-    return scene, params, a.rezone_interval
+    case = build_case(CaseOptions.from_args(_parser().parse_args(["run", *options])))
+    return case.scene, case.params, case.rezone_interval
 
 
 def test_oil_no_slip_at_1_2_runs_three_periods_with_the_default_method():
@@ -129,8 +130,6 @@ def test_resolution_limit_of_eq_7_is_sharp():
 
 def test_wendland_needs_its_own_alpha_min():
     """Wendland C2 is refused where the Gaussian is accepted: its measured α_min is 0.05."""
-    from sphjax.kernels import Kernel
-
     scene, params = _tiny()
     mu = 1.02 * float(min_stable_nu(scene, params)) / STABILITY_MARGIN * float(params.rho0)
     check_run(scene, params.replace(mu=mu))
@@ -143,11 +142,6 @@ def test_float32_time_stays_exact_over_a_million_steps():
     represent exactly, t is the float32 rounding of 10⁶ Δt (|error| ≤ 1 ulp), where a plain
     sum is off by ~1e-3 relative (a phase error of the forcing of 0.1 % of a period per
     period at the end)."""
-    import jax
-    import jax.numpy as jnp
-
-    from sphjax.integrate import _add
-
     dt = jnp.float32(1.0e-4 / 3.0)
     n = 1_000_000
 
