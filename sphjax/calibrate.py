@@ -456,7 +456,7 @@ def calibrate(
         if not math.isfinite(val) or not all(math.isfinite(v) for v in g.values()):
             hint = (
                 f"the exact gradient of a run of {n_steps} steps is chaotic: use the ensemble "
-                "estimator (estimator='ensemble', CLI --estimator ensemble)"
+                "estimator (estimator='perturbation', CLI --estimator perturbation)"
                 if estimator == "exact" and n_steps > EXACT_STEPS
                 else "lower the learning rate or start nearer"
             )
