@@ -408,19 +408,33 @@ class _Driver:
         enlarged to what it needed (the carry takes them, its rates re-evaluated), up to
         :data:`MAX_ENLARGEMENTS` times; then :class:`SimulationError`."""
         tries = 0
+        # A chunk of the run's record interval, whole or shorter (before a snapshot, at the
+        # end), is advanced by the one program of a full chunk with its first k/record_every
+        # records active; others (a tail shorter than a record) by a program of their own.
+        plan = self.plan
+        masked = self.advance is simulate_jit and record_every == plan.record_every
+        full = min(plan.chunk_steps, plan.n_steps - plan.n_steps % record_every)
+        extra = {}
+        if masked:
+            extra = dict(active_records=np.int32(k // record_every))
         while True:
             out = self.advance(
                 self.scene,
                 self.params,
                 self.state,
                 self.nb,
-                n_steps=k,
+                n_steps=full if masked else k,
                 dt=self.dt,
                 observe=self.observe,
                 record_every=record_every,
                 batched=self.plan.batched,
+                **extra,
             )
             state, nb, rec, count = _gathered(out)
+            if masked and k < full:  # the active records only (on the host: no program)
+                m = k // record_every
+                cut = (slice(None), slice(0, m)) if plan.batched else slice(0, m)
+                rec = jax.tree.map(lambda a, cut=cut: np.asarray(a)[cut], rec)
             if not bool(jnp.any(nb.overflowed)):
                 return state, nb, rec, count
             tries += 1

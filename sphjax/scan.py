@@ -74,6 +74,7 @@ def simulate(
     batched: bool = False,
     remat: str | int = "auto",
     between_records: Callable[[Params, State, Neighbours], State] | None = None,
+    active_records=None,
 ):
     """Advance ``n_steps`` steps of size ``dt``; record ``observe`` every ``record_every``.
 
@@ -85,6 +86,12 @@ def simulate(
     applied
     to the carry after each record is taken (the tangent filters of :mod:`sphjax.ensemble`:
     the identity on values, acting on derivatives only).
+
+    ``active_records`` (a traced int, or None for all): only the first ``active_records``
+    records are advanced; the rest leave the carry as it is and record zeros. One program
+    of ``n_steps`` then serves every chunk of up to ``n_steps`` steps (the run driver's
+    shorter chunks, between snapshots or at the end, compile nothing new). Forward only
+    (with ``remat="none"`` or ``"auto"``: the records are not nested).
 
     ``remat`` is the checkpoint policy of reverse-mode differentiation (it changes nothing
     else: the forward computation is the same for every policy):
@@ -140,7 +147,9 @@ def simulate(
         return carry, out
 
     carry = (state, nb, jnp.zeros((), jnp.int32))
-    if inner > 1:  # keep each record's carry (fewer than n^(1 − 1/L) / RECORD_GROUPING)
+    if active_records is not None:
+        outer = _masked_records(one_record, carry, n_records, active_records)
+    elif inner > 1:  # keep each record's carry (fewer than n^(1 − 1/L) / RECORD_GROUPING)
         outer = jax.lax.scan(jax.checkpoint(one_record, prevent_cse=False), carry, None, n_records)
     else:
         outer = nested_scan(one_record, carry, n_records, levels, unit=record_every)
@@ -148,6 +157,19 @@ def simulate(
     if batched:  # records stacked as [n_records, B, ...]: put the batch first
         records = jax.tree.map(lambda r: jnp.swapaxes(r, 0, 1), records)
     return state, nb, records, count
+
+
+def _masked_records(one_record, carry, n_records, active):
+    """``lax.scan`` of ``one_record`` over ``n_records`` records, of which only the first
+    ``active`` advance the carry (a ``lax.cond``: a skipped record costs nothing); the others
+    record zeros."""
+    shape = jax.eval_shape(lambda c: one_record(c, None)[1], carry)
+
+    def body(c, r):
+        skip = lambda c: (c, jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shape))
+        return jax.lax.cond(r < active, lambda c: one_record(c, None), skip, c)
+
+    return jax.lax.scan(body, carry, jnp.arange(n_records, dtype=jnp.int32))
 
 
 # simulate compiled, one program per scene, chunk length, observable, record interval and
