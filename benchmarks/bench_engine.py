@@ -4,6 +4,7 @@
     python benchmarks/bench_engine.py --quick    # N = 2k only
     python benchmarks/bench_engine.py --terms    # only the cost of each optional term
     python benchmarks/bench_engine.py --first-step --json FILE   # only the time to first step
+    python benchmarks/bench_engine.py --report FILE   # docs/benchmarks.md's tables from FILE
 
 Prints, for a dam-break column (walls on all four sides) of N ≈ 2k, 8k, 16k particles:
 particle-evaluations/s and pair-interactions/s of one force evaluation (fluid pairs + ghost
@@ -11,6 +12,10 @@ bands + body force), the time of one forced neighbour rebuild, and for the 16.5k
 full step (integrator, ghosts, amortised skin-triggered rebuilds) in particle-steps/s.
 "per CPU-second" divides by the CPU time of this process (both cores count), the basis of
 the peers' figures quoted in docs/benchmarks.md.
+
+``--json FILE`` writes every figure of the tables with the command, XLA_FLAGS, jax version
+and cores; ``--report FILE`` rewrites the tables of docs/benchmarks.md that the file holds
+(marked regions, see docs_tables.py) without measuring anything.
 
 Times are medians of repeated calls after compilation. This machine is shared: compare the
 ratios within one run rather than absolute figures across runs.
@@ -28,6 +33,7 @@ import sys
 import tempfile
 import time
 
+import docs_tables
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -92,15 +98,9 @@ def _jaxmd_rebuild(scene, x):
     return _median_time(jax.jit(lambda y, nb: nb.update(y).idx), x + m + 1e-6, nbrs, repeat=3)
 
 
-def force_table(sizes, dtypes):
-    cores = len(os.sched_getaffinity(0))
-    print(f"\n## One force evaluation ({cores} cores)\n")
-    print(
-        "| N | kernel | dtype | neighbours/particle | list width K | force eval [ms] "
-        "| particle-evals/s | pair-interactions/s | rebuild [ms] | rebuild / eval "
-        "| jax-md rebuild [ms] |"
-    )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+def force_table(sizes, dtypes) -> list:
+    """One force evaluation and one forced rebuild per size, kernel and dtype: the rows."""
+    rows = []
     for n_target in sizes:
         for kernel in (Kernel.GAUSSIAN, Kernel.WENDLAND_C2):
             for dtype in dtypes:
@@ -115,13 +115,31 @@ def force_table(sizes, dtypes):
                     g = jax.jit(lambda x, nb, sc=scene: rebuild(sc, x, nb).idx)
                     t_r = _median_time(g, s.x + 1e-6, nb, repeat=3)
                     pairs = _interacting_pairs(scene, s.x, nb.idx)
-                    n = scene.n_particles
-                    print(
-                        f"| {n} | {kernel.value} | {dtype} | {pairs / n:.1f} | {nb.idx.shape[1]} "
-                        f"| {t_f * 1e3:.2f} | {n / t_f:.3g} | {pairs / t_f:.3g} "
-                        f"| {t_r * 1e3:.1f} | {t_r / t_f:.1f} "
-                        f"| {_jaxmd_rebuild(scene, s.x) * 1e3:.1f} |"
-                    )
+                    rows.append(
+                        dict(n=scene.n_particles, kernel=kernel.value, dtype=dtype, pairs=pairs,
+                             width=nb.idx.shape[1], force_s=t_f, rebuild_s=t_r,
+                             jaxmd_rebuild_s=_jaxmd_rebuild(scene, s.x))
+                    )  # fmt: skip
+                    print(f"forces: {rows[-1]}", file=sys.stderr, flush=True)
+    return rows
+
+
+def force_markdown(rows) -> str:
+    """The table of :func:`force_table`'s rows."""
+    lines = [
+        "| N | kernel | dtype | neighbours/particle | list width K | force eval [ms] "
+        "| particle-evals/s | pair-interactions/s | rebuild [ms] | rebuild / eval "
+        "| jax-md rebuild [ms] |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        n, t_f, t_r, pairs = r["n"], r["force_s"], r["rebuild_s"], r["pairs"]
+        lines.append(
+            f"| {n} | {r['kernel']} | {r['dtype']} | {pairs / n:.1f} | {r['width']} "
+            f"| {t_f * 1e3:.2f} | {n / t_f:.3g} | {pairs / t_f:.3g} "
+            f"| {t_r * 1e3:.1f} | {t_r / t_f:.1f} | {r['jaxmd_rebuild_s'] * 1e3:.1f} |"
+        )
+    return "\n".join(lines)
 
 
 def full_step(n_target, kernel, t_window=1.0, dtype="float32", skin=None, capacity=None):
@@ -147,13 +165,30 @@ def full_step(n_target, kernel, t_window=1.0, dtype="float32", skin=None, capaci
         while bool((out := jax.block_until_ready(sim(s, nb)))[1].overflowed):  # compile, run
             nb, resized = enlarged(scene, s.x, out[1]), resized + 1
         out, wall, cpu = _timed(sim, s, nb)
-        n = scene.n_particles
-        print(
-            f"| {n} | {kernel.value} | {dtype} | {scene.skin} "
-            f"| {capacity or CAPACITY_MULTIPLIER} | {k0} → {nb.width} ({resized}) "
-            f"| {n_steps} | {int(out[3])} | {wall:.2f} | {n * n_steps / wall:.3g} "
-            f"| {n * n_steps / cpu:.3g} |"
+        row = dict(n=scene.n_particles, kernel=kernel.value, dtype=dtype, skin=scene.skin,
+                   capacity=capacity or CAPACITY_MULTIPLIER, width_start=k0, width_run=nb.width,
+                   reruns=resized, steps=n_steps, rebuilds=int(out[3]), wall_s=wall,
+                   cpu_s=cpu)  # fmt: skip
+        print(f"full step: {row}", file=sys.stderr, flush=True)
+        return row
+
+
+def full_step_markdown(rows) -> str:
+    """The table of :func:`full_step`'s rows."""
+    lines = [
+        "| N | kernel | dtype | skin [dx] | capacity × | K at start → run (re-runs) | steps "
+        "| rebuilds | wall [s] | particle-steps/s | per CPU-second |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        work = r["n"] * r["steps"]
+        lines.append(
+            f"| {r['n']} | {r['kernel']} | {r['dtype']} | {r['skin']} | {r['capacity']} "
+            f"| {r['width_start']} → {r['width_run']} ({r['reruns']}) | {r['steps']} "
+            f"| {r['rebuilds']} | {r['wall_s']:.2f} | {work / r['wall_s']:.3g} "
+            f"| {work / r['cpu_s']:.3g} |"
         )
+    return "\n".join(lines)
 
 
 def terms_table(rows=15):
@@ -174,10 +209,7 @@ def terms_table(rows=15):
         ),
         ("no viscosity, no ghosts", base.replace(viscosity=Viscosity.NONE, walls=frozenset())),
     ]
-    print(f"\n## Cost of each term: one force evaluation, swaying tank, N = {base.n_particles}\n")
-    print("| scene | force eval [ms] | relative | compiled flops |")
-    print("|---|---|---|---|")
-    ref = None
+    rows = []
     for name, scene in cases:
         s = initial_state(scene, params)
         nb = allocate(scene, s.x)
@@ -185,8 +217,19 @@ def terms_table(rows=15):
         t_f = _median_time(f, s.x, s.v, s.delta, nb, repeat=15)
         cost = f.lower(s.x, s.v, s.delta, nb).compile().cost_analysis()
         cost = cost[0] if isinstance(cost, list) else cost
-        ref = ref or t_f
-        print(f"| {name} | {t_f * 1e3:.3f} | {t_f / ref:.2f} | {cost['flops']:.3g} |")
+        rows.append(dict(scene=name, force_s=t_f, flops=float(cost["flops"])))
+    print(f"\n## Cost of each term: one force evaluation, swaying tank, N = {base.n_particles}\n")
+    print(terms_markdown(rows))
+    return rows
+
+
+def terms_markdown(rows) -> str:
+    """The table of :func:`terms_table`'s rows (relative to the first row)."""
+    lines = ["| scene | force eval [ms] | relative | compiled flops |", "|---|---|---|---|"]
+    for r in rows:
+        rel = r["force_s"] / rows[0]["force_s"]
+        lines.append(f"| {r['scene']} | {r['force_s'] * 1e3:.3f} | {rel:.2f} | {r['flops']:.3g} |")
+    return "\n".join(lines)
 
 
 FIRST_STEP = ["run", "--periods", "0.05", "--no-figures", "--json"]
@@ -250,31 +293,19 @@ def first_step_markdown(rows) -> str:
     return "\n".join(lines)
 
 
+RENDER = {
+    "forces": force_markdown,
+    "full_step": full_step_markdown,
+    "skins": full_step_markdown,
+    "first_step": first_step_markdown,
+    "terms": terms_markdown,
+}
+
+
 def report(path_json, page):
     """Rewrite the generated regions of ``page`` from the JSON: each region lies between
-    ``<!-- bench_engine: NAME -->`` and ``<!-- /bench_engine -->`` lines."""
-    with open(path_json) as f:
-        data = json.load(f)
-    render = {"first_step": first_step_markdown}
-    with open(page) as f:
-        text = f.read()
-    for name, fn in render.items():
-        if name not in data:
-            continue
-        head, end = f"<!-- bench_engine: {name} -->", "<!-- /bench_engine -->"
-        a = text.index(head) + len(head)
-        b = text.index(end, a)
-        flags = data.get("xla_flags") or "default"
-        src = os.path.relpath(path_json)
-        body = (
-            f"\n<!-- from {src} by `python benchmarks/bench_engine.py --report {src}`; "
-            f"XLA_FLAGS: {flags}; jax {data['jax_version']}, {data['cores']} cores -->\n"
-            f"{fn(data[name])}\n"
-        )
-        text = text[:a] + body + text[b:]
-    with open(page + ".tmp", "w") as f:
-        f.write(text)
-    os.replace(page + ".tmp", page)
+    ``<!-- bench_engine: NAME -->`` and ``<!-- /bench_engine -->`` lines (see docs_tables)."""
+    docs_tables.report(path_json, page, "bench_engine", RENDER)
 
 
 def main():
@@ -285,57 +316,49 @@ def main():
     ap.add_argument("--first-step", action="store_true", help="only the time to first step")
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
     ap.add_argument("--report", default=None, help="rewrite the docs' tables from this JSON")
-    ap.add_argument("--page", default=os.path.join(os.path.dirname(__file__), "..", "docs",
-                                                   "benchmarks.md"))  # fmt: skip
+    ap.add_argument("--page", default=os.path.join(docs_tables.DOCS, "benchmarks.md"))
     args = ap.parse_args()
     if args.report:
         report(args.report, args.page)
         return
+    print(f"jax {jax.__version__}, devices {jax.devices()}")
     if args.first_step:
-        print(f"jax {jax.__version__}, devices {jax.devices()}")
-        rows = first_step_table()
-        if args.json:
-            _write_json(args.json, {"first_step": rows})
+        _write_json(args.json, args, first_step=first_step_table())
         return
     if args.terms:
-        print(f"jax {jax.__version__}, devices {jax.devices()}")
-        terms_table()
+        _write_json(args.json, args, terms=terms_table())
         return
     sizes = (2000,) if args.quick else (2000, 8000, 16500)
-    print(f"jax {jax.__version__}, devices {jax.devices()}")
-    force_table(sizes, ("float32", "float64"))
+    cores = len(os.sched_getaffinity(0))
+    forces = force_table(sizes, ("float32", "float64"))
+    print(f"\n## One force evaluation ({cores} cores)\n")
+    print(force_markdown(forces))
+    full = [full_step(sizes[-1], kernel) for kernel in (Kernel.GAUSSIAN, Kernel.WENDLAND_C2)]
     print(
         "\n## Full step, dam break, T ∈ [0, 1] (default skin, rebuild when a particle moved "
         "skin/2)\n"
     )
-    head = (
-        "| N | kernel | dtype | skin [dx] | capacity × | K at start → run (re-runs) | steps "
-        "| rebuilds | wall [s] | particle-steps/s | per CPU-second |\n"
-        "|---|---|---|---|---|---|---|---|---|---|---|"
-    )
-    print(head)
-    for kernel in (Kernel.GAUSSIAN, Kernel.WENDLAND_C2):
-        full_step(sizes[-1], kernel)
+    print(full_step_markdown(full))
+    figures = dict(forces=forces, full_step=full)
     if args.skins:
+        figures["skins"] = [
+            full_step(n_target, kernel, skin=skin)
+            for n_target in sizes[1:] or sizes
+            for kernel in (Kernel.GAUSSIAN, Kernel.WENDLAND_C2)
+            for skin in (0.3, 0.5, 0.75, 1.0)
+        ]
         print("\n## Rebuild policy: skin and list capacity (dam break, T ∈ [0, 1])\n")
-        print(head)
-        for n_target in sizes[1:] or sizes:
-            for kernel in (Kernel.GAUSSIAN, Kernel.WENDLAND_C2):
-                for skin in (0.3, 0.5, 0.75, 1.0):
-                    full_step(n_target, kernel, skin=skin)
+        print(full_step_markdown(figures["skins"]))
+    _write_json(args.json, args, **figures)
 
 
-def _write_json(path, figures):
-    """The figures with what they were measured on, written whole (a temporary file
-    renamed over the target)."""
-    data = dict(command="python benchmarks/bench_engine.py " + " ".join(sys.argv[1:]),
-                jax_version=jax.__version__, xla_flags=os.environ.get("XLA_FLAGS", ""),
-                cores=len(os.sched_getaffinity(0)), devices=[str(d) for d in jax.devices()],
-                **figures)  # fmt: skip
-    with open(path + ".tmp", "w") as f:
-        json.dump(data, f, indent=1)
-    os.replace(path + ".tmp", path)
-    print(f"wrote {path}")
+def _write_json(path, args, **figures):
+    """The figures with the command, arguments, XLA_FLAGS, jax version and cores they were
+    measured with, written whole (nothing when ``path`` is None)."""
+    if path:
+        docs_tables.write_json(
+            path, dict(docs_tables.meta("bench_engine", **vars(args)), **figures)
+        )
 
 
 if __name__ == "__main__":

@@ -1,0 +1,131 @@
+"""Tables in ``docs/`` written from the JSON of a benchmark script, never typed by hand.
+
+A page's generated region lies between two marker lines::
+
+    <!-- SCRIPT: NAME -->
+    ...
+    <!-- /SCRIPT -->
+
+where SCRIPT is the script's name without ``.py`` (``bench_engine``) and NAME the table's key
+in the script's JSON (``first_step``). :func:`rewrite` replaces what lies between them by a
+comment naming the JSON, the command that measured it, its XLA_FLAGS, jax version and cores,
+and the table. A script measures with ``--json FILE`` (:func:`meta` + :func:`write_json`) and
+rewrites its page from that file with ``--report FILE`` (:func:`report`), without running
+anything; the table itself comes from one function that the live print uses too.
+
+The benchmarks directory is on ``sys.path`` when a script in it runs: ``import docs_tables``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from collections.abc import Callable, Mapping
+
+ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
+DOCS = os.path.join(ROOT, "docs")
+
+
+def meta(script: str, argv: list[str] | None = None, **args) -> dict:
+    """What a JSON records besides its figures: the command (``python benchmarks/SCRIPT.py``
+    and its arguments), the parsed arguments ``args``, XLA_FLAGS, jax version, cores, devices."""
+    import jax
+
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = {k: v for k, v in args.items() if k not in ("report", "page")}  # not the figures'
+    return dict(
+        command=" ".join(["python", f"benchmarks/{script}.py", *argv]),
+        args=args,
+        xla_flags=os.environ.get("XLA_FLAGS", ""),
+        jax_version=jax.__version__,
+        cores=len(os.sched_getaffinity(0)),
+        devices=[str(d) for d in jax.devices()],
+    )
+
+
+def write_json(path: str, data) -> None:
+    """Write ``data`` as JSON whole: to a temporary file beside ``path``, renamed over it."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w") as f:
+        json.dump(data, f, indent=1)
+        f.write("\n")
+    os.replace(tmp, path)
+    print(f"wrote {path}", file=sys.stderr)
+
+
+def _rel(path: str) -> str:
+    """``path`` relative to the repository root (as the pages name files)."""
+    return os.path.relpath(os.path.abspath(path), ROOT)
+
+
+def rewrite(
+    page: str,
+    script: str,
+    name: str,
+    markdown: str,
+    source_json: str,
+    command: str | None,
+    xla_flags: str | None,
+    jax_version: str | None,
+    cores: int | None = None,
+) -> None:
+    """Replace the region ``<!-- SCRIPT: NAME -->`` … ``<!-- /SCRIPT -->`` of ``page`` by a
+    comment saying where the table comes from, and ``markdown``. The page is written whole
+    (a temporary file renamed over it). A page without the region is an error."""
+    with open(page) as f:
+        text = f.read()
+    head, end = f"<!-- {script}: {name} -->", f"<!-- /{script} -->"
+    if head not in text:
+        raise ValueError(f"{_rel(page)} has no region {head}")
+    a = text.index(head) + len(head)
+    b = text.index(end, a)
+    src = _rel(source_json)
+    how = [f"from {src} by `python benchmarks/{script}.py --report {src}`"]
+    if command:
+        how.append(f"measured by `{command}`")
+    how.append(f"XLA_FLAGS: {xla_flags or 'default'}")
+    on = f"jax {jax_version or 'unknown'}"
+    if cores is not None:
+        on += f", {cores} cores"
+    how.append(on)
+    body = f"\n<!-- {'; '.join(how)} -->\n{markdown.strip()}\n"
+    write_text(page, text[:a] + body + text[b:])
+
+
+def write_text(path: str, text: str) -> None:
+    """Write ``text`` whole (a temporary file renamed over ``path``)."""
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def report(
+    source_json: str, page: str, script: str, render: Mapping[str, Callable[[object], str]]
+) -> list[str]:
+    """Rewrite each region of ``page`` whose table the JSON holds: ``render[NAME]`` turns the
+    JSON's ``NAME`` entry into markdown. Returns the names rewritten; an error when none."""
+    with open(source_json) as f:
+        data = json.load(f)
+    done = []
+    for name, fn in render.items():
+        if name not in data:
+            continue
+        rewrite(
+            page,
+            script,
+            name,
+            fn(data[name]),
+            source_json,
+            data.get("command"),
+            data.get("xla_flags"),
+            data.get("jax_version"),
+            data.get("cores"),
+        )
+        done.append(name)
+    if not done:
+        raise SystemExit(f"{source_json} holds none of the tables {', '.join(render)}")
+    print(f"{_rel(page)}: rewrote {', '.join(done)} from {_rel(source_json)}", file=sys.stderr)
+    return done
