@@ -19,7 +19,13 @@ is its own. Error measures, over the periods after the first (the first is the s
 Writes a markdown table to stdout, the rows as JSON (``--json-out``) and a Pareto figure of
 error against CPU time (``--figure``; steadier than wall time on a shared machine); prints the
 observed order of convergence in dx of the default kernel from the rows series. ``--replot
-JSON`` redraws the figure from a JSON written before.
+JSON`` redraws the figure from a JSON written before. ``--json FILE`` writes the table's
+figures with the command, XLA_FLAGS and jax version (under the liquid's name), and
+``--report FILE`` rewrites the tables of ``docs/speed-accuracy.md`` from such a file (the
+glycerine study also gives the presets' table), running nothing:
+
+    python benchmarks/convergence.py --json docs/convergence-glycerine.json
+    python benchmarks/convergence.py --report docs/convergence-glycerine.json
 """
 
 from __future__ import annotations
@@ -35,9 +41,11 @@ import subprocess
 import sys
 import time
 
+import docs_tables
 import numpy as np
 
 PROBES = (0.01, 0.05, 0.5)
+PAGE = os.path.join(docs_tables.DOCS, "speed-accuracy.md")
 
 
 def one(cfg: dict) -> dict:
@@ -151,6 +159,111 @@ def _launch(cfg):
     return row
 
 
+def _label(r) -> str:
+    return f"{r['kernel']} H/dx = {r['rows']}" + "".join(
+        f" {key}={r[key]}" for key, _, default in LABELLED if r[key] != default
+    )
+
+
+def _orders(rows) -> dict:
+    """Observed order in dx of the default kernel: the slope of log(error) against log(dx)
+    over the rows series (the default configuration at each resolution)."""
+    series = [r for r in rows[1:] if r["kernel"] == "gaussian" and "height_error" in r]
+    series = [
+        r
+        for r in series
+        if (r["cs_factor"], r["dt_factor"], r["dtype"], r["skin"]) == (20.0, 1.0, "float32", 0.5)
+    ]
+    if len(series) < 2:
+        return {}
+    dx = np.array([0.06 / r["rows"] for r in series])
+    out = {}
+    for key in ("height_error", "phase_error"):
+        e = np.array([max(r[key], 1e-12) for r in series])
+        out[key] = float(np.polyfit(np.log(dx), np.log(e), 1)[0])
+    return out
+
+
+def table(entry: dict) -> str:
+    """The markdown table of one study (``--json``'s entry for its liquid); the first run is
+    the reference."""
+    lines = [
+        "| kernel | H/dx | N | c_s/√(gH) | Δt factor | dtype | skin [dx] | steps | wall [s] "
+        "| CPU [s] | max RSS [MB] | height error | phase error [period] |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for i, r in enumerate(entry["runs"]):
+        if i == 0:
+            dh = dp = "(reference)"
+        elif r["error"]:
+            dh, dp = f"blew up: {r['error'][:60]}", "-"
+        else:
+            dh, dp = f"{r['height_error']:.3f}", f"{r['phase_error']:.3f}"
+        lines.append(
+            f"| {r['kernel']} | {r['rows']} | {r['particles']} | {r['cs_factor']:g} "
+            f"| {r['dt_factor']:g} | {r['dtype']} | {r['skin']:g} | {r.get('steps', '-')} "
+            f"| {r['wall_s']:.0f} | {r['cpu_s']:.0f} | {r['max_rss_mb']:.0f} | {dh} | {dp} |"
+        )
+    return "\n".join(lines)
+
+
+def presets_table(entry: dict) -> str:
+    """The presets of ``sphjax.sloshing.PRESETS`` with the errors and CPU time of the run of
+    the study that has each one's configuration (the default skin and precision)."""
+    from sphjax.sloshing import PRESETS
+
+    runs = entry["runs"]
+
+    def find(p):
+        for i, r in enumerate(runs):
+            if (r["rows"], r["kernel"], r["cs_factor"], r["dt_factor"], r["dtype"], r["skin"]) == (
+                p["rows"], p["kernel"], p["sound_speed_factor"], p["dt_factor"], "float32", 0.5
+            ):  # fmt: skip
+                return i, r
+        return None, None
+
+    _, bal = find(PRESETS["balanced"])
+    members = len(runs[0]["omega_ratios"])
+    lines = [
+        f"| preset | H/dx | kernel | N (1 m tank) | height / phase error | CPU time ({members} "
+        f"members, {entry['periods']:g} periods) | relative to balanced |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, p in PRESETS.items():
+        i, r = find(p)
+        tag = name + (" (default)" if name == "balanced" else "")
+        if r is None:
+            lines.append(f"| {tag} | {p['rows']} | {p['kernel']} | - | (not run) | - | - |")
+            continue
+        if i == 0:
+            err = "(the reference)"
+        elif r["error"]:
+            err = "blew up"
+        else:
+            err = f"{r['height_error']:.3f} / {r['phase_error']:.3f}"
+        rel = f"{r['cpu_s'] / bal['cpu_s']:.2f}" if bal else "-"
+        lines.append(
+            f"| {tag} | {r['rows']} | {r['kernel']} | {r['particles']} | {err} "
+            f"| {r['cpu_s']:.0f} s | {rel} |"
+        )
+    return "\n".join(lines)
+
+
+def report(path: str, page: str) -> None:
+    """Rewrite the page's tables that the JSON holds; the glycerine study also gives the
+    presets' table."""
+    with open(path) as f:
+        data = json.load(f)
+    render = {liq: table for liq in ("glycerine", "oil")}
+    docs_tables.report(path, page, "convergence", render)
+    if "glycerine" in data:
+        docs_tables.rewrite(
+            page, "convergence", "presets", presets_table(data["glycerine"]), path,
+            data.get("command"), data.get("xla_flags"), data.get("jax_version"),
+            data.get("cores"),
+        )  # fmt: skip
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--one", help=argparse.SUPPRESS)
@@ -185,10 +298,23 @@ def main(argv=None):
         "reference re-runs only the reference); timings are those of the first run",
     )
     ap.add_argument("--json-out", default="sphjax-out/convergence.json")
+    ap.add_argument(
+        "--json",
+        default=None,
+        metavar="FILE",
+        help="write the table's figures with the command, XLA_FLAGS and jax version here",
+    )
+    ap.add_argument(
+        "--report", default=None, metavar="FILE", help="rewrite the page's tables from this JSON"
+    )
+    ap.add_argument("--page", default=PAGE, help="the page --report rewrites")
     ap.add_argument("--figure", default="sphjax-out/convergence.png")
     a = ap.parse_args(argv)
     if a.one:
         print(json.dumps(one(json.loads(a.one))))
+        return 0
+    if a.report:
+        report(a.report, a.page)
         return 0
     if a.replot:
         with open(a.replot) as f:
@@ -226,45 +352,23 @@ def main(argv=None):
     if ref["error"]:
         raise SystemExit(f"the reference run blew up: {ref['error']}")
     results = [ref]
-    print(
-        "| kernel | H/dx | N | c_s/√(gH) | Δt factor | dtype | skin | steps | wall [s] "
-        "| CPU [s] | max RSS [MB] | height error | phase error [period] |"
-    )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-
-    def line(r, dh, dp):
-        print(
-            f"| {r['kernel']} | {r['rows']} | {r['particles']} | {r['cs_factor']:g} "
-            f"| {r['dt_factor']:g} | {r['dtype']} | {r['skin']:g} | {r.get('steps', '-')} "
-            f"| {r['wall_s']:.0f} | {r['cpu_s']:.0f} | {r['max_rss_mb']:.0f} | {dh} | {dp} |",
-            flush=True,
-        )
-
-    line(ref, "(reference)", "(reference)")
     for cfg in cfgs:
         r = _launch(cfg)
         results.append(r)
-        if r["error"]:
-            line(r, f"blew up: {r['error'][:60]}", "-")
-            continue
-        dh, dp = errors(r, ref)
-        r["height_error"], r["phase_error"] = dh, dp
-        line(r, f"{dh:.3f}", f"{dp:.4f}")
-    # Observed order in dx of the default kernel: slope of log(error) against log(dx).
-    series = [r for r in results[1:] if r["kernel"] == "gaussian" and "height_error" in r]
-    series = [
-        r
-        for r in series
-        if (r["cs_factor"], r["dt_factor"], r["dtype"], r["skin"]) == (20.0, 1.0, "float32", 0.5)
-    ]
-    if len(series) >= 2:
-        dx = np.array([0.06 / r["rows"] for r in series])
-        for key in ("height_error", "phase_error"):
-            e = np.array([max(r[key], 1e-12) for r in series])
-            order = np.polyfit(np.log(dx), np.log(e), 1)[0]
-            print(f"\nobserved order in dx ({key}, gaussian, vs H/dx = {a.ref_rows}): {order:.2f}")
-    os.makedirs(os.path.dirname(a.json_out) or ".", exist_ok=True)
+        if not r["error"]:
+            r["height_error"], r["phase_error"] = errors(r, ref)
+        print(f"{_label(r)}: {r['error'] or 'done'}", file=sys.stderr, flush=True)
     slim = [{k: v for k, v in r.items() if k not in ("t", "eta")} for r in results]
+    entry = dict(liquid=a.liquid, wall=a.wall, periods=a.periods, ref_rows=a.ref_rows, runs=slim)
+    entry["orders"] = _orders(slim)
+    print(table(entry))
+    for key, order in entry["orders"].items():
+        print(f"\nobserved order in dx ({key}, gaussian, vs H/dx = {a.ref_rows}): {order:.2f}")
+    if a.json:
+        docs_tables.write_json(
+            a.json, dict(docs_tables.meta("convergence", argv, **vars(a)), **{a.liquid: entry})
+        )
+    os.makedirs(os.path.dirname(a.json_out) or ".", exist_ok=True)
     with open(a.json_out, "w") as f:
         json.dump(slim, f, indent=1)
     _figure(slim, a.figure)
