@@ -12,6 +12,8 @@ measured at 4H from the wall, 7 mm quoted; glycerine about 30 mm mid-tank).
     python benchmarks/paper_validation.py --cases glycerine/no-slip,glycerine/free-slip \\
         --glycerine-rows 12 --periods 4
     python benchmarks/paper_validation.py --report          # table + figures from saved runs
+    python benchmarks/paper_validation.py --report --json docs/validation.json   # and its JSON
+    python benchmarks/paper_validation.py --report docs/validation.json   # docs/validation.md
 
 Each case runs in a subprocess of its own, one after another, and saves its snapshots
 (``OUT/<liquid>-<wall>.npz``) and its measurements (``.json``); a blow-up keeps what ran.
@@ -57,8 +59,10 @@ import subprocess
 import sys
 import time
 
+import docs_tables
 import numpy as np
 
+PAGE = os.path.join(docs_tables.DOCS, "validation.md")
 CASES = ("oil/free-slip", "oil/no-slip", "glycerine/free-slip", "glycerine/no-slip")
 DEPTH, LENGTH, AMPLITUDE, OMEGA_RATIO = 0.06, 1.0, 0.03, 1.2
 PROBES = (0.01, 0.05, 0.5)
@@ -87,7 +91,22 @@ def _parser():
     ap.add_argument("--glycerine-delta-sph", type=float, default=None, metavar="DELTA")
     ap.add_argument("--allow-unstable", action="store_true", help="run oil coarser than eq. 7")
     ap.add_argument("--quick", action="store_true", help="rows 3, 1 period (a cost check)")
-    ap.add_argument("--report", action="store_true", help="analyse saved runs only")
+    ap.add_argument(
+        "--report",
+        nargs="?",
+        const=True,
+        default=None,
+        metavar="FILE",
+        help="analyse saved runs only; with FILE (a --json file), rewrite the table of "
+        "docs/validation.md from it instead, analysing nothing",
+    )
+    ap.add_argument(
+        "--json",
+        default=None,
+        metavar="FILE",
+        help="also write the table's figures with the command, XLA_FLAGS and jax version here",
+    )
+    ap.add_argument("--page", default=PAGE, help="the page --report FILE rewrites")
     ap.add_argument(
         "--checkpoint",
         action="store_true",
@@ -474,6 +493,7 @@ def _summary_figures(results, out):
 
 
 def _table(results):
+    """The markdown table of the cases' measurements (``--json``'s ``validation`` entry)."""
     lines = [
         "| case | H/dx | N | forced | steps | wall [s] | outcome | overturning snapshots "
         "(periods) | detached-only | max front slope | η max 1/5/50 cm [mm] | station | "
@@ -515,6 +535,9 @@ def _table(results):
 
 def main(argv=None):
     a = _parser().parse_args(argv)
+    if isinstance(a.report, str):
+        docs_tables.report(a.report, a.page, "paper_validation", {"validation": _table})
+        return 0
     if a.quick:
         a.oil_rows = a.glycerine_rows = 3
         a.periods, a.skip_periods = 1.0, 0.0
@@ -545,6 +568,9 @@ def main(argv=None):
     slim = [{k: v for k, v in r.items() if k != "_draw"} for r in results if r is not None]
     with open(os.path.join(a.out, "validation.json"), "w") as f:
         json.dump(slim, f, indent=1)
+    if a.json:
+        meta = docs_tables.meta("paper_validation", argv, **vars(a))
+        docs_tables.write_json(a.json, dict(meta, validation=slim))
     return 0
 
 
