@@ -72,8 +72,9 @@ def rewrite(
     cores: int | None = None,
 ) -> None:
     """Replace the region ``<!-- SCRIPT: NAME -->`` … ``<!-- /SCRIPT -->`` of ``page`` by a
-    comment saying where the table comes from, and ``markdown``. The page is written whole
-    (a temporary file renamed over it). A page without the region is an error."""
+    comment saying where the table comes from, and ``markdown``, indented as the head marker
+    is (a region in a list item). The page is written whole (a temporary file renamed over
+    it). A page without the region is an error."""
     with open(page) as f:
         text = f.read()
     head, end = f"<!-- {script}: {name} -->", f"<!-- /{script} -->"
@@ -90,7 +91,11 @@ def rewrite(
     if cores is not None:
         on += f", {cores} cores"
     how.append(on)
-    body = f"\n<!-- {'; '.join(how)} -->\n{markdown.strip()}\n"
+    # A region inside a list item keeps the item's indentation (that of its head marker).
+    start = text.rindex("\n", 0, a - len(head)) + 1 if "\n" in text[: a - len(head)] else 0
+    indent = text[start : a - len(head)]
+    lines = [f"<!-- {'; '.join(how)} -->", *markdown.strip().splitlines()]
+    body = "".join(f"\n{indent}{line}" for line in lines) + f"\n{indent}"
     write_text(page, text[:a] + body + text[b:])
 
 

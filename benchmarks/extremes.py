@@ -16,15 +16,27 @@ artificial viscosity α the paper expects stability for α ≥ 0.01 (eq. 7's α_
 runs α = 0.005, 0.01, 0.05 (``--alphas``) at H/dx = 6 (``--rows``) for 3 periods at
 ω/ω1 = 1.0 and prints whether it stayed sane and the numerical viscosity α h c_s / 8 it
 carries, against water's.
+
+``--json FILE`` writes every figure of the tables with the command, XLA_FLAGS and jax
+version; ``--report FILE`` rewrites the tables of ``docs/extremes.md`` that the file holds,
+running nothing:
+
+    python benchmarks/extremes.py --float32 --json docs/extremes-float32.json   # ~25 min
+    python benchmarks/extremes.py --report docs/extremes-float32.json
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 import time
 
+import docs_tables
 import jax
 import numpy as np
+
+PAGE = os.path.join(docs_tables.DOCS, "extremes.md")
 
 
 def float32_vs_float64(n_steps=1_000_000):
@@ -58,24 +70,44 @@ def float32_vs_float64(n_steps=1_000_000):
                 wall=wall,
                 dt=float(res.dt),
             )
-    print(f"\n## float32 against float64, tank at rest, {n_steps} steps\n")
-    print(
-        "| dtype | t end [s] | Δt [s] | max drift [dx] | max speed [m/s] | P(bottom)/ρg(H−y) "
-        "| wall [s] |"
-    )
-    print("|---|---|---|---|---|---|---|")
-    dx = 0.03 / 5
-    for k, v in out.items():
-        print(
-            f"| {k} | {v['t']:.6f} | {v['dt']:.4g} | {v['drift'] / dx:.3g} | {v['vmax']:.3g} "
-            f"| {v['p_rel']:.4f} | {v['wall']:.0f} |"
-        )
     a, b = out["float32"], out["float64"]
-    print(
-        f"\nfloat32 − float64: t {a['t'] - b['t']:.3g} s, positions "
-        f"{np.max(np.abs(a['x'] - b['x'])) / dx:.3g} dx, "
-        f"δ {np.max(np.abs(a['delta'] - b['delta'])):.3g}"
+    dx = 0.03 / 5
+    entry = dict(
+        steps=n_steps,
+        dx=dx,
+        runs={
+            k: {f: v[f] for f in ("t", "dt", "drift", "vmax", "p_rel", "wall")}
+            for k, v in out.items()
+        },
+        difference=dict(
+            t=a["t"] - b["t"],
+            positions_dx=float(np.max(np.abs(a["x"] - b["x"]))) / dx,
+            delta=float(np.max(np.abs(a["delta"] - b["delta"]))),
+        ),
     )
+    print(f"\n## float32 against float64, tank at rest, {n_steps} steps\n")
+    print(float32_markdown(entry))
+    d = entry["difference"]
+    print(
+        f"\nfloat32 − float64: t {d['t']:.3g} s, positions {d['positions_dx']:.3g} dx, "
+        f"δ {d['delta']:.3g}"
+    )
+    return entry
+
+
+def float32_markdown(entry: dict) -> str:
+    """The table of :func:`float32_vs_float64` (``--json``'s ``float32`` entry)."""
+    lines = [
+        "| dtype | t end [s] | Δt [s] | max drift [dx] | max speed [m/s] | P(bottom)/ρg(H−y) "
+        "| wall [s] |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for k, v in entry["runs"].items():
+        lines.append(
+            f"| {k} | {v['t']:.6f} | {v['dt']:.4g} | {v['drift'] / entry['dx']:.3g} "
+            f"| {v['vmax']:.3g} | {v['p_rel']:.4f} | {v['wall']:.0f} |"
+        )
+    return "\n".join(lines)
 
 
 def water(rows_list=(6,), alphas=(0.005, 0.01, 0.05), periods=3.0):
@@ -85,47 +117,81 @@ def water(rows_list=(6,), alphas=(0.005, 0.01, 0.05), periods=3.0):
     from sphjax.theory import liquid
 
     w = liquid("water")
-    print("\n## Water at coarse resolutions, ω/ω1 = 1.0, no-slip, artificial viscosity\n")
-    print(
-        "| H/dx | N | α | numerical ν = α h c_s / 8 [m²/s] | × water's ν | steps | wall [s] "
-        "| outcome | max elevation at 5 cm [mm] |"
-    )
-    print("|---|---|---|---|---|---|---|---|---|")
-    for rows in rows_list:
+    rows = []
+    for n_rows in rows_list:
         for alpha in alphas:
-            scene, params = scenes.sloshing_tank(rows=rows, omega_ratio=1.0, rho0=w.rho, mu=w.mu)
+            scene, params = scenes.sloshing_tank(rows=n_rows, omega_ratio=1.0, rho0=w.rho, mu=w.mu)
             scene = scene.replace(viscosity=Viscosity.ARTIFICIAL)
             params = params.replace(alpha=alpha)
             nu_num = alpha * scene.h * float(params.c_s) / 8
             t0 = time.perf_counter()
             try:
                 case = run_case(scene, params, (0.05,), periods=periods, snapshots=1)
-                outcome, steps = "sane", case.steps
-                emax = f"{1e3 * float(np.max(case.eta)):.1f}"
+                error, steps, emax = None, case.steps, 1e3 * float(np.max(case.eta))
             except sj.SimulationError as e:
-                outcome, steps, emax = f"blew up: {str(e)[:50]}", "-", "-"
-            print(
-                f"| {rows} | {scene.n_particles} | {alpha} | {nu_num:.3g} | {nu_num / w.nu:.0f} "
-                f"| {steps} | {time.perf_counter() - t0:.0f} | {outcome} | {emax} |",
-                flush=True,
-            )
+                error, steps, emax = str(e).split(";")[0], None, None
+            rows.append(
+                dict(rows=n_rows, particles=scene.n_particles, alpha=alpha, nu_numerical=nu_num,
+                     nu_water=w.nu, steps=steps, wall_s=time.perf_counter() - t0, error=error,
+                     eta_max_mm=emax)
+            )  # fmt: skip
+            print(f"water, H/dx = {n_rows}, α = {alpha}: {error or 'sane'}", file=sys.stderr)
+    print("\n## Water at coarse resolutions, ω/ω1 = 1.0, no-slip, artificial viscosity\n")
+    print(water_markdown(rows))
+    return rows
 
 
-def main():
+def water_markdown(rows) -> str:
+    """The table of :func:`water` (``--json``'s ``water`` entry)."""
+    lines = [
+        "| H/dx | N | α | numerical ν = α h c_s / 8 [m²/s] | × water's ν | steps | wall [s] "
+        "| outcome | max elevation at 5 cm [mm] |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        outcome = (
+            "sane"
+            if r["error"] is None
+            else "blew up: " + r["error"].removeprefix("blow-up: ")[:50]
+        )
+        emax = "-" if r["eta_max_mm"] is None else f"{r['eta_max_mm']:.1f}"
+        lines.append(
+            f"| {r['rows']} | {r['particles']} | {r['alpha']} | {r['nu_numerical']:.3g} "
+            f"| {r['nu_numerical'] / r['nu_water']:.0f} | {r['steps'] or '-'} | {r['wall_s']:.0f} "
+            f"| {outcome} | {emax} |"
+        )
+    return "\n".join(lines)
+
+
+RENDER = {"float32": float32_markdown, "water": water_markdown}
+
+
+def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--float32", action="store_true")
     ap.add_argument("--water", action="store_true")
     ap.add_argument("--steps", type=int, default=1_000_000)
     ap.add_argument("--rows", default="6", help="--water: resolutions H/dx (multiples of 3)")
     ap.add_argument("--alphas", default="0.005,0.01,0.05", help="--water: α values")
-    a = ap.parse_args()
+    ap.add_argument("--json", default=None, metavar="FILE", help="also write the figures here")
+    ap.add_argument(
+        "--report", default=None, metavar="FILE", help="rewrite the page's tables from this JSON"
+    )
+    ap.add_argument("--page", default=PAGE, help="the page --report rewrites")
+    a = ap.parse_args(argv)
+    if a.report:
+        docs_tables.report(a.report, a.page, "extremes", RENDER)
+        return
     print(f"jax {jax.__version__}, devices {jax.devices()}")
+    out = {}
     if a.float32 or not a.water:
-        float32_vs_float64(a.steps)
+        out["float32"] = float32_vs_float64(a.steps)
     if a.water or not a.float32:
-        water(
+        out["water"] = water(
             tuple(int(r) for r in a.rows.split(",")), tuple(float(x) for x in a.alphas.split(","))
         )
+    if a.json:
+        docs_tables.write_json(a.json, dict(docs_tables.meta("extremes", argv, **vars(a)), **out))
 
 
 if __name__ == "__main__":
