@@ -3,6 +3,12 @@
     python benchmarks/bench_sweep.py            # the docs/sweeps.md table (N ≈ 150, 1350, 15000)
     python benchmarks/bench_sweep.py --quick    # B = 1 and 8 only (4 at N = 15000)
     python benchmarks/bench_sweep.py --quick --cpu-time   # CPU seconds: a shared machine
+    python benchmarks/bench_sweep.py --quick --cpu-time --json docs/sweep-batch.json
+    python benchmarks/bench_sweep.py --report docs/sweep-batch.json   # docs/sweeps.md's tables
+
+``--json FILE`` writes every figure of the tables with the command, XLA_FLAGS and jax
+version; ``--report FILE`` rewrites the tables of docs/sweeps.md that the file holds,
+measuring nothing.
 
 For the swaying glycerine tank (no-slip, Gaussian kernel) at a given size, members at
 ω/ω1 spread over 0.5-2.0, each with the same Δt (the stable step of the batch), from rest:
@@ -31,6 +37,9 @@ import subprocess
 import sys
 import time
 
+import docs_tables
+
+PAGE = os.path.join(docs_tables.DOCS, "sweeps.md")
 SIZES = {150: 3, 1350: 9, 15000: 30}  # N -> H/dx of the 1 m × 6 cm tank
 
 
@@ -107,17 +116,10 @@ def batch_time(scene, batch, state, nb, dt, steps, repeat, mesh=None, block=None
 
 
 def size_table(n_target, batches, steps, repeat, blocks):
+    """The rows of one size (particle-steps per second of each layout) and one member's
+    time per step."""
     rows = SIZES[n_target]
-    print(
-        f"\n### N = {n_target} (tank 1 m × 6 cm, H/dx = {rows}), {steps} steps, "
-        f"particle-steps/s ({'CPU' if CLOCK['clock'] is time.process_time else 'wall'})\n"
-    )
-    print(
-        "| B | sequential | vmap | vmap / sequential | "
-        + " | ".join(f"blocks of {m} | / sequential" for m in blocks)
-        + " | rebuilds seq / vmap | memory per member, seq / vmap [MB] |"
-    )
-    print("|" + "---|" * (6 + 2 * len(blocks)))
+    out = []
     per_step = None
     for b in batches:
         scene, batch, state, nb, nb1, dt, k = _setup(rows, b, steps)
@@ -128,21 +130,42 @@ def size_table(n_target, batches, steps, repeat, blocks):
         per_step = per_step or 0.5 * (t0 + t1) / k
         t_vm, r_vm, mem_b = batch_time(scene, batch, state, nb, dt, k, repeat)
         work = b * n * k
-        thr = lambda t, w=work: w / t  # noqa: E731
-        cells = []
+        timed = {}
         for m in blocks:
             if b >= 4 and m < b and b % m == 0:  # blocks timed for the larger batches
                 t_m, _, _ = batch_time(scene, batch, state, nb, dt, k, repeat, block=m)
-                cells += [f"{thr(t_m):.3g}", f"{t_seq / t_m:.2f}"]
-            else:
-                cells += ["", ""]
-        print(
-            f"| {b} | {thr(t_seq):.3g} | {thr(t_vm):.3g} | {t_seq / t_vm:.2f} | "
+                timed[str(m)] = work / t_m
+        out.append(
+            dict(n=n, rows=rows, b=b, steps=k, sequential=work / t_seq, vmap=work / t_vm,
+                 blocks=timed, rebuilds_sequential=(r0 + r1) / 2, rebuilds_vmap=r_vm,
+                 memory_sequential_mb=mem1 / 1e6, memory_vmap_mb=mem_b / b / 1e6)
+        )  # fmt: skip
+        print(f"N = {n}, B = {b}: done", file=sys.stderr, flush=True)
+    return out, (n, per_step)
+
+
+def batch_markdown(entry: dict) -> str:
+    """The table of :func:`size_table`'s rows over the sizes (``--json``'s ``batch``
+    entry): throughput of each layout over the sequential one's."""
+    blocks = entry["blocks"]
+    lines = [
+        "| N | B | steps | sequential [particle-steps/s] | vmap / sequential | "
+        + " | ".join(f"blocks of {m} / sequential" for m in blocks)
+        + " | rebuilds seq / vmap | memory per member, seq / vmap [MB] |",
+        "|" + "---|" * (7 + len(blocks)),
+    ]
+    for r in entry["rows"]:
+        seq = r["sequential"]
+        cells = [
+            f"{r['blocks'][str(m)] / seq:.2f}" if str(m) in r["blocks"] else "" for m in blocks
+        ]
+        lines.append(
+            f"| {r['n']} | {r['b']} | {r['steps']} | {seq:.3g} | {r['vmap'] / seq:.2f} | "
             + " | ".join(cells)
-            + f" | {(r0 + r1) / 2:.0f} / {r_vm} | {mem1 / 1e6:.2f} / {mem_b / b / 1e6:.2f} |",
-            flush=True,
+            + f" | {r['rebuilds_sequential']:.0f} / {r['rebuilds_vmap']} "
+            f"| {r['memory_sequential_mb']:.2f} / {r['memory_vmap_mb']:.2f} |"
         )
-    return n, per_step
+    return "\n".join(lines)
 
 
 def overhead_line(points):
@@ -197,15 +220,29 @@ def sharded_table(sizes, b, steps, repeat):
     line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")]
     if proc.returncode or not line:
         print(proc.stderr[-2000:])
-        return
+        return None
+    entry = dict(xla_flags=env["XLA_FLAGS"], rows=json.loads(line[0][7:]))
     print(f"\n### Two host devices (2 cores), batch of {b}, particle-steps/s (always wall)\n")
-    print("| N | steps | layout | one device | two devices | two / one |")
-    print("|---|---|---|---|---|---|")
-    for r in json.loads(line[0][7:]):
-        print(
-            f"| {r['n']} | {r['steps']} | {r['layout']} | {r['one']:.3g} | {r['two']:.3g} "
-            f"| {r['two'] / r['one']:.2f} |"
+    print(sharded_markdown(entry))
+    return entry
+
+
+def sharded_markdown(entry) -> str:
+    """The table of :func:`sharded_table` (``--json``'s ``sharded`` entry, measured in a
+    child process with its own XLA_FLAGS)."""
+    lines = [
+        "| N | B | steps | layout | one device | two devices | two / one |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in entry["rows"]:
+        lines.append(
+            f"| {r['n']} | {r['b']} | {r['steps']} | {r['layout']} | {r['one']:.3g} "
+            f"| {r['two']:.3g} | {r['two'] / r['one']:.2f} |"
         )
+    return "\n".join(lines)
+
+
+RENDER = {"batch": batch_markdown, "sharded": sharded_markdown}
 
 
 def main():
@@ -214,6 +251,7 @@ def main():
     ap.add_argument("--steps", type=int, default=None, help="steps per timed chunk")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--no-sharding", action="store_true", help="skip the two-device table")
+    ap.add_argument("--sharding-only", action="store_true", help="only the two-device table")
     ap.add_argument(
         "--cpu-time",
         action="store_true",
@@ -222,7 +260,15 @@ def main():
     )
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--child-batch", type=int, default=8, help=argparse.SUPPRESS)
+    ap.add_argument("--json", default=None, metavar="FILE", help="also write the figures here")
+    ap.add_argument(
+        "--report", default=None, metavar="FILE", help="rewrite the page's tables from this JSON"
+    )
+    ap.add_argument("--page", default=PAGE, help="the page --report rewrites")
     args = ap.parse_args()
+    if args.report:
+        docs_tables.report(args.report, args.page, "bench_sweep", RENDER)
+        return
     if args.cpu_time:
         CLOCK["clock"] = time.process_time
     if args.child:
@@ -246,12 +292,25 @@ def main():
             (15000, (1, 4), args.steps or 60),
         ]
         big = [150, 1350]
-    points = []
-    for n_target, batches, steps in plan:
-        points.append(size_table(n_target, batches, steps, args.repeat, blocks=(1, 2)))
-    overhead_line(points)
+    out = {}
+    if not args.sharding_only:
+        clock = "CPU" if CLOCK["clock"] is time.process_time else "wall"
+        batch = dict(clock=clock, blocks=[1, 2], rows=[])
+        points = []
+        for n_target, batches, steps in plan:
+            rows, point = size_table(n_target, batches, steps, args.repeat, blocks=(1, 2))
+            batch["rows"] += rows
+            points.append(point)
+        print(f"\n### A batch against its members one after another, particle-steps/s ({clock})\n")
+        print(batch_markdown(batch))
+        overhead_line(points)
+        out["batch"] = batch
     if not args.no_sharding:
-        sharded_table(big, 8, 200, args.repeat)
+        out["sharded"] = sharded_table(big, 8, 200, args.repeat)
+    if args.json:
+        docs_tables.write_json(
+            args.json, dict(docs_tables.meta("bench_sweep", **vars(args)), **out)
+        )
 
 
 if __name__ == "__main__":

@@ -118,14 +118,17 @@ def report(
     for name, fn in render.items():
         if name not in data:
             continue
+        entry = data[name]
+        # An entry measured in a child process with flags of its own carries them.
+        own = entry.get("xla_flags") if isinstance(entry, dict) else None
         rewrite(
             page,
             script,
             name,
-            fn(data[name]),
+            fn(entry),
             source_json,
             data.get("command"),
-            data.get("xla_flags"),
+            own if own is not None else data.get("xla_flags"),
             data.get("jax_version"),
             data.get("cores"),
         )
