@@ -86,7 +86,8 @@ def rewrite(
     how = [f"from {src} by `python benchmarks/{script}.py --report {src}`"]
     if command:
         how.append(f"measured by `{command}`")
-    how.append(f"XLA_FLAGS: {xla_flags or 'default'}")
+    # None: a JSON written before the flags were recorded; "": the flags were not set.
+    how.append("XLA_FLAGS: " + ("not recorded" if xla_flags is None else xla_flags or "default"))
     on = f"jax {jax_version or 'unknown'}"
     if cores is not None:
         on += f", {cores} cores"

@@ -8,17 +8,21 @@ the paper's resolution: the physical viscosity is then 2 % below eq. 7's bound (
 with α = 0.0098). The lattice start is not an exact equilibrium, so a small velocity noise
 appears at once; a stable scheme keeps it small, an unstable one grows it. Printed per
 kernel, every 0.065 s: the rms and largest |δ − δ_hydrostatic| and the largest speed, and
-the growth rate of the largest speed over the second half of the run (e-folding time).
+the growth rate of the largest speed over the second half of the run (e-folding time), then
+a summary row per kernel: the table of ``docs/model-notes.md``, which ``--report FILE``
+rewrites from a ``--json`` file without running anything:
+
+    python benchmarks/still_noise.py --report docs/still-noise.json
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import math
+import os
 import time
 
-import jax
+import docs_tables
 import jax.numpy as jnp
 import numpy as np
 
@@ -28,6 +32,7 @@ from sphjax.kernels import Kernel
 from sphjax.theory import liquid
 
 DEPTH = 0.06
+PAGE = os.path.join(docs_tables.DOCS, "model-notes.md")
 
 
 def _observe(scene, params, s):
@@ -78,7 +83,14 @@ def main(argv=None):
     ap.add_argument("--length", type=float, default=0.1, help="tank length [m]")
     ap.add_argument("--kernels", default="wendland-c2,gaussian")
     ap.add_argument("--json", default=None, help="write every figure here")
+    ap.add_argument(
+        "--report", default=None, metavar="FILE", help="rewrite the page's table from this JSON"
+    )
+    ap.add_argument("--page", default=PAGE, help="the page --report rewrites")
     a = ap.parse_args(argv)
+    if a.report:
+        docs_tables.report(a.report, a.page, "still_noise", {"runs": summary_markdown})
+        return
     out = []
     for name in a.kernels.split(","):
         r = one(Kernel(name), a.rows, a.t_end, a.length)
@@ -95,10 +107,32 @@ def main(argv=None):
             f"e-folding time of the largest speed (second half): {r['efolding_s']:.3g} s; "
             f"fastest particle at {np.round(r['fastest_at'], 4).tolist()}"
         )
+    print("\n" + summary_markdown(out))
     if a.json:
-        meta = dict(jax_version=jax.__version__, command="python benchmarks/still_noise.py")
-        with open(a.json, "w") as f:
-            json.dump(dict(meta, runs=out), f, indent=1)
+        docs_tables.write_json(
+            a.json, dict(docs_tables.meta("still_noise", argv, **vars(a)), runs=out)
+        )
+
+
+def summary_markdown(runs) -> str:
+    """One row per kernel (``--json``'s ``runs``): the largest speed and density error at the
+    first and last records, the e-folding time of the largest speed, where the fastest
+    particle is at the end."""
+    lines = [
+        "| kernel | H/dx | particles | steps | largest speed [m/s], first → last record "
+        "| largest \\|δ − δ_h\\|, first → last | e-folding time [s] "
+        "| fastest particle (x, y) [m] |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in runs:
+        t, v, e = r["t"], r["vmax"], r["emax"]
+        x, y = r["fastest_at"]
+        lines.append(
+            f"| {r['kernel']} | {r['rows']} | {r['particles']} | {r['steps']} "
+            f"| {v[0]:.1e} (t = {t[0]:.2f} s) → {v[-1]:.1e} (t = {t[-1]:.2f} s) "
+            f"| {e[0]:.1e} → {e[-1]:.1e} | {r['efolding_s']:.2g} | ({x:.3f}, {y:.3f}) |"
+        )
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
