@@ -7,14 +7,24 @@ the 10⁵-step programs; times are medians of runs after compilation.
 
     python benchmarks/bench_grad.py --quick     # ~2 min: 10³-3·10³ steps, small tank only
     python benchmarks/bench_grad.py             # ~10 min: 10³-10⁵ steps, and the CLI case
+    python benchmarks/bench_grad.py --memory-only --json docs/grad-memory.json
+    python benchmarks/bench_grad.py --json docs/grad.json
+    python benchmarks/bench_grad.py --report docs/grad.json    # docs/gradients.md's tables
+
+``--json FILE`` writes every figure of the tables (with the command, XLA_FLAGS and jax
+version); ``--report FILE`` rewrites the tables of ``docs/gradients.md`` that the file holds,
+running nothing.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
+import sys
 import time
 
+import docs_tables
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -25,6 +35,7 @@ from sphjax.integrate import stable_dt
 from sphjax.probes import depth_at
 
 PROBES = (0.0, 0.05)
+PAGE = os.path.join(docs_tables.DOCS, "gradients.md")
 
 
 def observe(scene, params, state):
@@ -96,64 +107,145 @@ def interleaved(fns: dict, rounds: int) -> dict:
     return out
 
 
-def memory_table(case, steps_list, policies, record_every):
-    print("\nReverse-mode memory (XLA compiled memory analysis) [MiB]:\n")
-    print("| steps | " + " | ".join(f"remat={p}" for p in policies) + " |")
-    print("|---|" + "---|" * len(policies))
+def _steps_label(n: int) -> str:
+    """1000 → 10³, 3000 → 3·10³."""
+    e = int(math.floor(math.log10(n)))
+    m = n / 10**e
+    sup = str(e).translate(str.maketrans("0123456789", "⁰¹²³⁴⁵⁶⁷⁸⁹"))
+    return (f"{m:g}·" if m != 1 else "") + f"10{sup}"
+
+
+def _mib(v: float) -> str:
+    return f"{v:.0f}" if v >= 100 else f"{v:.1f}"
+
+
+def memory_table(case, steps_list, policies, record_every) -> dict:
+    """XLA's compiled memory of the reverse pass for each policy and number of steps."""
+    mib = {str(p): [] for p in policies}
     for n in steps_list:
-        row = []
         for p in policies:
             ob = objective(case, n, p, record_every)
             v = ob.vector()
             grad = jax.value_and_grad(lambda x, ob=ob: ob.fn(x)[0])
-            row.append(f"{memory_mb(grad, v):.1f}")
-        print(f"| {n} | " + " | ".join(row) + " |", flush=True)
+            mib[str(p)].append(memory_mb(grad, v))
+        print(f"memory, {n} steps: done", file=sys.stderr, flush=True)
+    return dict(particles=case[0].n_particles, steps=list(steps_list), mib=mib)
 
 
-def time_table(case, steps_list, record_every, label, rounds=5):
-    print(
-        f"\nTimes, {label} (float32; each a median over {rounds} rounds, over the forward run's "
-        "time in the same round):\n"
+def memory_markdown(entry: dict) -> str:
+    """The memory table: a row per policy, a column per number of steps."""
+    steps = entry["steps"]
+    head = [f"reverse-mode memory [MiB], {entry['particles']} particles"]
+    head += [_steps_label(n) + (" steps" if i == 0 else "") for i, n in enumerate(steps)]
+    lines = ["| " + " | ".join(head) + " |", "|---|" + "---|" * len(steps)]
+    for p, vals in entry["mib"].items():
+        lines.append(f"| remat={p} | " + " | ".join(_mib(v) for v in vals) + " |")
+    return "\n".join(lines)
+
+
+TIMED = (
+    ("nested", "reverse, remat=nested"),
+    ("steps", "reverse, remat=steps"),
+    ("3", "reverse, remat=3"),
+    ("jvp1", "forward mode, 1 parameter (μ)"),
+    ("jvp2", "forward mode, 2 parameters (μ, ω)"),
+)
+
+
+def time_column(case, n, record_every, label, rounds=5) -> dict:
+    """Each gradient's time over the forward run's, for one case and number of steps."""
+    ob = objective(case, n, "nested", record_every)
+    one = objective(case, n, "nested", record_every, names=("mu",))
+    fns = {"forward": (ob._value, ob.vector())}
+    fns["nested"] = (ob._vg, ob.vector())
+    for p in ("steps", 3):
+        o = objective(case, n, p, record_every)
+        fns[str(p)] = (o._vg, o.vector())
+    fns["jvp1"] = (one._fwd, one.vector())
+    fns["jvp2"] = (ob._fwd, ob.vector())
+    r = interleaved(fns, rounds)
+    print(f"times, {label}: done", file=sys.stderr, flush=True)
+    return dict(
+        label=label,
+        particles=case[0].n_particles,
+        steps=n,
+        rounds=rounds,
+        forward_s=r["seconds"],
+        ratios={k: r[k] for k, _ in TIMED},
     )
-    print(
-        "| steps | forward [s] | reverse nested | reverse steps | reverse 3 levels | "
-        "forward mode, 1 parameter | forward mode, 2 parameters |"
+
+
+def time_markdown(columns: list) -> str:
+    """The time table: a row per gradient, a column per case (time over the forward run's)."""
+    head = ["gradient time / forward time"] + [c["label"] for c in columns]
+    lines = ["| " + " | ".join(head) + " |", "|---|" + "---|" * len(columns)]
+    lines.append(
+        "| forward run [s] | " + " | ".join(f"{c['forward_s']:.3g}" for c in columns) + " |"
     )
-    print("|---|---|---|---|---|---|---|")
-    for n in steps_list:
-        ob = objective(case, n, "nested", record_every)
-        one = objective(case, n, "nested", record_every, names=("mu",))
-        fns = {"forward": (ob._value, ob.vector())}
-        fns["nested"] = (ob._vg, ob.vector())
-        for p in ("steps", 3):
-            o = objective(case, n, p, record_every)
-            fns[p] = (o._vg, o.vector())
-        fns["jvp1"] = (one._fwd, one.vector())
-        fns["jvp2"] = (ob._fwd, ob.vector())
-        r = interleaved(fns, rounds)
-        cells = " | ".join(f"{r[k]:.2f}×" for k in ("nested", "steps", 3, "jvp1", "jvp2"))
-        print(f"| {n} | {r['seconds']:.3g} | {cells} |", flush=True)
-    return r
+    for k, name in TIMED:
+        lines.append(f"| {name} | " + " | ".join(f"{c['ratios'][k]:.2f}×" for c in columns) + " |")
+    return "\n".join(lines)
+
+
+def cli_memory_markdown(entry: dict) -> str:
+    lines = [
+        f"| policy | compiled memory, {entry['steps']} steps (10 periods) [MiB] |",
+        "|---|---|",
+    ]
+    lines += [f"| remat={p} | {v:.0f} |" for p, v in entry["mib"].items()]
+    return "\n".join(lines)
+
+
+RENDER = {"memory": memory_markdown, "times": time_markdown, "cli_memory": cli_memory_markdown}
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument(
+        "--memory-only",
+        action="store_true",
+        help="only the small tank's memory table (XLA's analysis: nothing is run, and the "
+        "figures do not depend on the machine's load)",
+    )
+    ap.add_argument("--json", default=None, metavar="FILE", help="also write the figures here")
+    ap.add_argument(
+        "--report", default=None, metavar="FILE", help="rewrite the page's tables from this JSON"
+    )
+    ap.add_argument("--page", default=PAGE, help="the page --report rewrites")
     a = ap.parse_args(argv)
+    if a.report:
+        docs_tables.report(a.report, a.page, "bench_grad", RENDER)
+        return
+    out = {}
     case = small()
     print(
-        f"small tank: {case[0].n_particles} particles, dt = "
+        f"jax {jax.__version__}; small tank: {case[0].n_particles} particles, dt = "
         f"{0.9 * float(stable_dt(case[0], case[1])):.3g} s"
     )
     if a.quick:
-        memory_table(case, [1000, 3000], ["none", "nested"], 10)
-        time_table(case, [1000], 10, "small tank")
-        return
-    memory_table(case, [1000, 10_000, 100_000], ["none", "steps", "nested", 3], 10)
-    time_table(case, [1000, 10_000], 10, "small tank")
+        out["memory"] = memory_table(case, [1000, 3000], ["none", "nested"], 10)
+    else:
+        out["memory"] = memory_table(
+            case, [1000, 10_000, 100_000], ["none", "steps", "nested", 3], 10
+        )
+    print("\n" + memory_markdown(out["memory"]) + "\n", flush=True)
+    if not a.memory_only:
+        columns = []
+        for n in [1000] if a.quick else [1000, 10_000]:
+            label = f"{case[0].n_particles} particles, {_steps_label(n)} steps"
+            columns.append(time_column(case, n, 10, label))
+        if not a.quick:
+            columns += cli_case(out)
+        out["times"] = columns
+        print(time_markdown(columns), flush=True)
+    if a.json:
+        docs_tables.write_json(a.json, dict(docs_tables.meta("bench_grad", argv, **vars(a)), **out))
 
-    # The CLI default case, 10 periods: memory compiled at full length, time per step
-    # measured on 500 steps and extrapolated.
+
+def cli_case(out: dict) -> list:
+    """The CLI default case, 10 periods: memory compiled at full length (into ``out``), time
+    per step measured on 500 steps and extrapolated; returns its time column."""
     scene, params, depth = big = cli_default()
     period = 2 * math.pi / float(params.omega)
     dt = 0.9 * float(stable_dt(scene, params))
@@ -164,17 +256,24 @@ def main(argv=None):
         f"\nCLI default case: {scene.n_particles} particles, glycerine, dt = {dt:.3g} s "
         f"(acoustic limit), 10 periods = {10 * period:.2f} s = {n10} steps, record every {rec}"
     )
-    print("\n| policy | compiled memory, 10 periods [MiB] |\n|---|---|")
+    mib = {}
     for p in ("nested", 3):
         ob = objective(big, n10, p, rec)
         grad = jax.value_and_grad(lambda x, ob=ob: ob.fn(x)[0])
-        print(f"| {p} | {memory_mb(grad, ob.vector()):.0f} |", flush=True)
-    r = time_table(big, [500], 100, "CLI default case, 500 steps")
-    hours = r["seconds"] / 500 * n10 / 3600
-    print(
-        f"\nextrapolated to 10 periods ({n10} steps): forward {hours:.1f} h, reverse (nested) "
-        f"{r['nested'] * hours:.1f} h, forward mode (1 parameter) {r['jvp1'] * hours:.1f} h"
+        mib[str(p)] = memory_mb(grad, ob.vector())
+    out["cli_memory"] = dict(particles=scene.n_particles, steps=n10, mib=mib)
+    print("\n" + cli_memory_markdown(out["cli_memory"]) + "\n", flush=True)
+    col = time_column(big, 500, 100, f"{scene.n_particles} (CLI case), 500 steps")
+    hours = col["forward_s"] / 500 * n10 / 3600
+    col["extrapolated_10_periods_h"] = dict(
+        forward=hours, nested=col["ratios"]["nested"] * hours, jvp1=col["ratios"]["jvp1"] * hours
     )
+    print(
+        f"extrapolated to 10 periods ({n10} steps): forward {hours:.1f} h, reverse (nested) "
+        f"{col['ratios']['nested'] * hours:.1f} h, forward mode (1 parameter) "
+        f"{col['ratios']['jvp1'] * hours:.1f} h"
+    )
+    return [col]
 
 
 if __name__ == "__main__":
