@@ -9,13 +9,21 @@ at the wall probe x = 0 and mid-tank (sphjax.probes.depth_at, whose weight is tr
 
     python benchmarks/fd_check.py                  # 10⁴ steps, Gaussian and Wendland C2
     python benchmarks/fd_check.py --steps 1000 --kernel gaussian --loss probe
+    python benchmarks/fd_check.py --steps 1000 --json docs/fd-check.json
+    python benchmarks/fd_check.py --report docs/fd-check.json   # docs/gradients.md's table
+
+``--json FILE`` writes the table's figures with the command, XLA_FLAGS and jax version;
+``--report FILE`` rewrites the table of ``docs/gradients.md`` from it, running nothing.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 import time
 
+import docs_tables
 import jax
 import jax.numpy as jnp
 
@@ -26,6 +34,7 @@ from sphjax.kernels import Kernel
 from sphjax.probes import depth_at
 
 DEPTH = 0.03
+PAGE = os.path.join(docs_tables.DOCS, "gradients.md")
 PROBES = (0.0, 0.09)
 
 
@@ -83,6 +92,23 @@ def check(name, kernel, steps, loss, rel_step=1e-3):
     return val, g[name], gf[name], fd4, fd2
 
 
+def table(rows) -> str:
+    """The markdown table of the checks (``--json``'s ``checks``)."""
+    lines = [
+        "| kernel | parameter | steps | loss | reverse | forward | FD 4-point | "
+        "rel err (4-pt) | rel err (2-pt) | rev vs fwd | time [s] |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        g, gf, fd4, fd2 = r["reverse"], r["forward"], r["fd4"], r["fd2"]
+        lines.append(
+            f"| {r['kernel']} | {r['parameter']} | {r['steps']} | {r['loss']:.6g} | {g:.8g} "
+            f"| {gf:.8g} | {fd4:.8g} | {abs(g - fd4) / abs(fd4):.2e} "
+            f"| {abs(g - fd2) / abs(fd2):.2e} | {abs(g - gf) / abs(g):.1e} | {r['time_s']:.0f} |"
+        )
+    return "\n".join(lines)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=10_000)
@@ -90,27 +116,33 @@ def main(argv=None):
     ap.add_argument("--params", default="alpha,mu,omega")
     ap.add_argument("--rel-step", type=float, default=1e-3)
     ap.add_argument("--loss", choices=sorted(LOSSES), default="moment")
-    a = ap.parse_args(argv)
-    kernels = [Kernel.GAUSSIAN, Kernel.WENDLAND_C2] if a.kernel == "both" else [Kernel(a.kernel)]
-    print(
-        "| kernel | parameter | steps | loss [mm²] | reverse | forward | FD 4-point | "
-        "rel err (4-pt) | rel err (2-pt) | rev vs fwd | time [s] |"
+    ap.add_argument("--json", default=None, metavar="FILE", help="also write the figures here")
+    ap.add_argument(
+        "--report", default=None, metavar="FILE", help="rewrite the page's table from this JSON"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    ap.add_argument("--page", default=PAGE, help="the page --report rewrites")
+    a = ap.parse_args(argv)
+    if a.report:
+        docs_tables.report(a.report, a.page, "fd_check", {"checks": table})
+        return
+    kernels = [Kernel.GAUSSIAN, Kernel.WENDLAND_C2] if a.kernel == "both" else [Kernel(a.kernel)]
+    rows = []
     with jax.enable_x64(True):
         for kernel in kernels:
             for name in a.params.split(","):
                 t0 = time.perf_counter()
                 val, g, gf, fd4, fd2 = check(name, kernel, a.steps, LOSSES[a.loss], a.rel_step)
-                e4 = abs(g - fd4) / abs(fd4)
-                e2 = abs(g - fd2) / abs(fd2)
-                ef = abs(g - gf) / abs(g)
-                print(
-                    f"| {kernel.value} | {name} | {a.steps} | {val:.6g} | {g:.8g} | {gf:.8g} | "
-                    f"{fd4:.8g} | {e4:.2e} | {e2:.2e} | {ef:.1e} | "
-                    f"{time.perf_counter() - t0:.0f} |",
-                    flush=True,
-                )
+                rows.append(
+                    dict(kernel=kernel.value, parameter=name, steps=a.steps, loss=float(val),
+                         reverse=float(g), forward=float(gf), fd4=float(fd4), fd2=float(fd2),
+                         time_s=time.perf_counter() - t0)
+                )  # fmt: skip
+                print(table(rows[-1:]).splitlines()[-1], file=sys.stderr, flush=True)
+    print(table(rows))
+    if a.json:
+        docs_tables.write_json(
+            a.json, dict(docs_tables.meta("fd_check", argv, **vars(a)), checks=rows)
+        )
 
 
 if __name__ == "__main__":
