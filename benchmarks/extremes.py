@@ -127,7 +127,7 @@ def water(rows_list=(6,), alphas=(0.005, 0.01, 0.05), periods=3.0):
             t0 = time.perf_counter()
             try:
                 case = run_case(scene, params, (0.05,), periods=periods, snapshots=1)
-                error, steps, emax = None, case.steps, 1e3 * float(np.max(case.eta))
+                error, steps, emax = None, int(case.steps), 1e3 * float(np.max(case.eta))
             except sj.SimulationError as e:
                 error, steps, emax = str(e).split(";")[0], None, None
             rows.append(
