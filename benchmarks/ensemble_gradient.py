@@ -200,7 +200,7 @@ def merge(files):
                 agrees=agrees(g, se, row["fd"], row["fd_se"]), parts=es,
             ))  # fmt: skip
         out["results"].append(row)
-    out["merged_from"] = [os.path.relpath(f) for f in files]
+    out["merged_from"] = [os.path.basename(f) for f in files]
     return out
 
 
@@ -259,7 +259,7 @@ def main(argv=None):
         row = {"m": m}
         if m in known:  # the reference computed before, with its timing
             row.update({k: v for k, v in known[m].items() if k != "estimates"})
-            row["fd_from"] = os.path.relpath(a.fd_from)
+            row["fd_from"] = os.path.basename(a.fd_from)
         else:
             nb = reference(row, a, case, m, nb)
         row["estimates"] = []
