@@ -260,15 +260,15 @@ def first_step_table(repeat=2):
         for name, where in cases:
             got = []
             for i in range(repeat):
-                cache = where or os.path.join(tmp, f"cold{i}")
+                # the first cold run fills the directory the warm runs read, in place (a
+                # directory moved elsewhere was found not to be read back)
+                cache = where or os.path.join(tmp, "xla" if i == 0 else f"cold{i}")
                 env = dict(base, SPHJAX_COMPILE_CACHE=cache)
                 cmd = [sys.executable, "-m", "sphjax.cli", *FIRST_STEP,
                        "--output", os.path.join(tmp, f"{name}{i}.h5")]  # fmt: skip
                 out, cpu, wall = _child_cpu(cmd, env)
                 rep = json.loads(out.stdout)
                 got.append((cpu, wall, rep["compile_time_s"], rep["wall_time_s"], rep["steps"]))
-                if name == "cold" and i == 0:  # the warm runs read what this one wrote
-                    os.rename(cache, os.path.join(tmp, "xla"))
             med = [statistics.median(g[k] for g in got) for k in range(4)]
             rows.append(dict(cache=name, cpu_s=med[0], wall_s=med[1], compile_s=med[2],
                              run_wall_s=med[3], steps=got[0][4],
