@@ -208,11 +208,7 @@ def main(argv=None):
         help="only the small tank's memory table (XLA's analysis: nothing is run, and the "
         "figures do not depend on the machine's load)",
     )
-    ap.add_argument("--json", default=None, metavar="FILE", help="also write the figures here")
-    ap.add_argument(
-        "--report", default=None, metavar="FILE", help="rewrite the page's tables from this JSON"
-    )
-    ap.add_argument("--page", default=PAGE, help="the page --report rewrites")
+    docs_tables.add_arguments(ap, PAGE)
     a = ap.parse_args(argv)
     if a.report:
         docs_tables.report(a.report, a.page, "bench_grad", RENDER)

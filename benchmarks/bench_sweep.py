@@ -260,11 +260,7 @@ def main():
     )
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--child-batch", type=int, default=8, help=argparse.SUPPRESS)
-    ap.add_argument("--json", default=None, metavar="FILE", help="also write the figures here")
-    ap.add_argument(
-        "--report", default=None, metavar="FILE", help="rewrite the page's tables from this JSON"
-    )
-    ap.add_argument("--page", default=PAGE, help="the page --report rewrites")
+    docs_tables.add_arguments(ap, PAGE)
     args = ap.parse_args()
     if args.report:
         docs_tables.report(args.report, args.page, "bench_sweep", RENDER)

@@ -44,6 +44,16 @@ def meta(script: str, argv: list[str] | None = None, **args) -> dict:
     )
 
 
+def add_arguments(ap, page: str) -> None:
+    """A script's ``--json FILE`` (also write the figures there), ``--report FILE`` (rewrite
+    the page's tables from that JSON, running nothing) and ``--page`` (default ``page``)."""
+    ap.add_argument("--json", default=None, metavar="FILE", help="also write the figures here")
+    ap.add_argument(
+        "--report", default=None, metavar="FILE", help="rewrite the page's tables from this JSON"
+    )
+    ap.add_argument("--page", default=page, help="the page --report rewrites")
+
+
 def write_json(path: str, data) -> None:
     """Write ``data`` as JSON whole: to a temporary file beside ``path``, renamed over it."""
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)

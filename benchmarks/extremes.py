@@ -173,11 +173,7 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=1_000_000)
     ap.add_argument("--rows", default="6", help="--water: resolutions H/dx (multiples of 3)")
     ap.add_argument("--alphas", default="0.005,0.01,0.05", help="--water: α values")
-    ap.add_argument("--json", default=None, metavar="FILE", help="also write the figures here")
-    ap.add_argument(
-        "--report", default=None, metavar="FILE", help="rewrite the page's tables from this JSON"
-    )
-    ap.add_argument("--page", default=PAGE, help="the page --report rewrites")
+    docs_tables.add_arguments(ap, PAGE)
     a = ap.parse_args(argv)
     if a.report:
         docs_tables.report(a.report, a.page, "extremes", RENDER)

@@ -116,11 +116,7 @@ def main(argv=None):
     ap.add_argument("--params", default="alpha,mu,omega")
     ap.add_argument("--rel-step", type=float, default=1e-3)
     ap.add_argument("--loss", choices=sorted(LOSSES), default="moment")
-    ap.add_argument("--json", default=None, metavar="FILE", help="also write the figures here")
-    ap.add_argument(
-        "--report", default=None, metavar="FILE", help="rewrite the page's table from this JSON"
-    )
-    ap.add_argument("--page", default=PAGE, help="the page --report rewrites")
+    docs_tables.add_arguments(ap, PAGE)
     a = ap.parse_args(argv)
     if a.report:
         docs_tables.report(a.report, a.page, "fd_check", {"checks": table})

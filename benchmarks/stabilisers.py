@@ -54,11 +54,7 @@ def main(argv=None):
     ap.add_argument("--periods", type=float, default=6.0)
     ap.add_argument("--liquid", default="oil")
     ap.add_argument("--omega-ratio", type=float, default=1.0)
-    ap.add_argument("--json", default=None, metavar="FILE", help="also write the figures here")
-    ap.add_argument(
-        "--report", default=None, metavar="FILE", help="rewrite the page's table from this JSON"
-    )
-    ap.add_argument("--page", default=PAGE, help="the page --report rewrites")
+    docs_tables.add_arguments(ap, PAGE)
     a = ap.parse_args(argv)
     if a.report:
         docs_tables.report(a.report, a.page, "stabilisers", {"stabilisers": table})
