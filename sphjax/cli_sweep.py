@@ -32,6 +32,7 @@ from .sweep import (
     sweep_params,
     write_sweep,
 )
+from .tank import still_depth
 from .theory import omega1
 
 QUICK_ROWS = 3  # H/dx of the quick default (150 particles; glycerine is stable to H/dx ≈ 2.1)
@@ -333,11 +334,10 @@ def _plot_run(path, base):
     rec, snaps, meta, scene = res["records"], res["snapshots"], res["meta"], res["scene"]
     if not rec or "elevation" not in rec or not snaps:
         raise ValueError(f"{path}: no probe records or snapshots to plot (a checkpoint?)")
-    block = scene["fluid"][0]
     liquid = meta.get("liquid", "?")
     wall = meta.get("wall", scene.get("wall_condition", "?"))
     probes = tuple(float(x) for x in rec["probe_x"])
     return run_figures(
-        base + ".h5", scene["length"], block["y1"] - block["y0"], rec["t"], rec["elevation"],
+        base + ".h5", scene["length"], still_depth(scene), rec["t"], rec["elevation"],
         probes, snaps, title=f"{liquid}, {wall}, ω/ω1 = {meta.get('omega_ratio', '?')}",
     )  # fmt: skip

@@ -31,10 +31,15 @@ __all__ = [
 ]
 
 
-def still_depth(scene: Scene) -> float:
+def still_depth(scene: Scene | dict) -> float:
     """The still liquid depth H [m]: the top of the highest fluid block on the floor (the
-    level the probes' elevation is measured from)."""
-    tops = [b.y1 for b in scene.fluid if b.y0 == 0.0]
+    level the probes' elevation is measured from). ``scene``: a :class:`Scene`, or the
+    scene dict a result file holds (:func:`sphjax.io.read_result`)."""
+    if isinstance(scene, dict):
+        blocks = [(float(b["y0"]), float(b["y1"])) for b in scene["fluid"]]
+    else:
+        blocks = [(b.y0, b.y1) for b in scene.fluid]
+    tops = [y1 for y0, y1 in blocks if y0 == 0.0]
     if not tops:
         raise ConfigError("the scene has no fluid block on the floor (y0 = 0): no still depth")
     return float(max(tops))
