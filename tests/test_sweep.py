@@ -157,6 +157,10 @@ def test_sweep_over_two_processes_equals_unsharded(tiny, tmp_path):
     args = ["sweep", *CLI_TANK, *CLI_SWEEP[:-2], "--output", str(out), "--no-figures"]
     args += ["--json", "--distributed", "--coordinator", address, "--num-processes", "2"]
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    # Both processes compile: with the persistent cache one of them could load a program
+    # while the other compiles it, and reach the first collective more than gloo's 30 s
+    # ahead on a loaded machine (seen once: "Gloo context initialization failed").
+    env["SPHJAX_COMPILE_CACHE"] = "off"
     code = "import sys; from sphjax.cli import main; sys.exit(main(sys.argv[1:]))"
     procs = [
         subprocess.Popen(
