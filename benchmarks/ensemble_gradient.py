@@ -43,6 +43,7 @@ import os
 import time
 from pathlib import Path
 
+import docs_tables
 import numpy as np
 
 DATA = Path(__file__).resolve().parents[1] / "tests" / "data"
@@ -241,9 +242,7 @@ def main(argv=None):
         return
     if a.merge:
         out = merge(a.merge)
-        with open(a.json + ".tmp", "w") as fh:
-            json.dump(out, fh, indent=1)
-        os.replace(a.json + ".tmp", a.json)
+        docs_tables.write_json(a.json, out)
         report(out, os.path.splitext(a.json)[0] + ".md")
         return
     known = {}
@@ -284,10 +283,7 @@ def main(argv=None):
                   f"{est['cost_per_member_run']:.2f} × a forward run per member; agrees "
                   f"within 2 SE: {est['agrees']})", flush=True)  # fmt: skip
         out["results"].append(row)
-        tmp = a.json + ".tmp"
-        with open(tmp, "w") as fh:
-            json.dump(out, fh, indent=1)
-        os.replace(tmp, a.json)
+        docs_tables.write_json(a.json, out)
         report(out, os.path.splitext(a.json)[0] + ".md")
 
 
