@@ -77,6 +77,11 @@ def load(path, scene: Scene, params: Params, n_steps, record_every, batch) -> Ch
         )
     if "nbrs" not in meta:
         _upgrade(path, ck["sphjax_version"], arrays, meta)
+    nbrs = arrays["nbrs"]
+    if "band_need" not in nbrs:  # written when the list kept one band-overflow flag
+        nbrs.pop("band_overflow", None)
+        shape = nbrs["reference_position"].shape[:-2] + (len(meta["nbrs"]["band_capacity"]),)
+        nbrs["band_need"] = np.zeros(shape, np.int32)  # clear: a checkpoint never overflowed
     kinds = typing.get_type_hints(Checkpoint)
     fields = {}
     for f in dataclasses.fields(Checkpoint):
@@ -112,13 +117,12 @@ def _join(kind: type, arrays: dict, static: dict):
 
 def _upgrade(path, version: str, arrays: dict, meta: dict) -> None:
     """A checkpoint of the earlier layout, in place: the list's static fields were kept at
-    the metadata's top level and its band-overflow flag was not written (it is clear in every
-    checkpoint). Older files, without the list's cell depth, are refused."""
+    the metadata's top level (its bands' populations, clear in every checkpoint, were not
+    written: :func:`load` adds them). Older files, without the list's cell depth, are
+    refused."""
     if "cell_depth" not in meta:
         raise ConfigError(
             f"{path}: checkpoint from sphjax {version}, whose neighbour lists this "
             "version does not read; rerun from the start"
         )
     meta["nbrs"] = {"cell_depth": meta["cell_depth"], "band_capacity": meta["band_capacity"]}
-    nbrs = arrays["nbrs"]
-    nbrs["band_overflow"] = np.zeros(nbrs["reference_position"].shape[:-2], bool)

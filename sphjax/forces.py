@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from .blocks import in_blocks
 from .config import GhostPressure, Params, Scene
 from .eos import pressure_over_rho0
 from .equations import Fields, pair_sums
@@ -12,7 +13,7 @@ from .motion import body_force
 from .neighbours import Neighbours
 from .walls import ImageMap, band_mask, image_map, images
 
-__all__ = ["rates", "concentration"]
+__all__ = ["rates", "rates_and_bands", "concentration"]
 
 _FAR = 1.0e4  # [m] the padding particle sits here: outside every support, in every scene
 
@@ -39,13 +40,13 @@ def _ghost_slots(scene: Scene, params: Params, x, nb: Neighbours):
     """Ghost pairs: the fluid particles near each wall and corner (see walls.py), all families
     in one pass. Returns (band [M] the target particles, cand [M, K+1] the particles whose
     images are their ghost neighbours (list + self), the affine map of each slot's family
-    [M, 1] per component, band overflow)."""
+    [M, 1] per component, the members of each family [families])."""
     n = x.shape[0]
-    overflow = jnp.array(False)
+    need = []
     bands, maps = [], []
     for im, cap in zip(images(scene), nb.band_capacity, strict=True):
         mask = band_mask(scene, im, x[:, 0], x[:, 1])
-        overflow = overflow | (jnp.sum(mask) > cap)
+        need.append(jnp.sum(mask, dtype=jnp.int32))
         bands.append(jnp.nonzero(mask, size=cap, fill_value=n)[0])
         m = image_map(scene, params, im)
         maps.append([jnp.full((cap,), c, x.dtype) for c in m])
@@ -54,7 +55,7 @@ def _ghost_slots(scene: Scene, params: Params, x, nb: Neighbours):
     idx = nb.idx
     idx_pad = jnp.concatenate([idx, jnp.full((1, idx.shape[1]), n, idx.dtype)], axis=0)
     cand = jnp.concatenate([idx_pad[band], band[:, None]], axis=1)  # neighbours + self
-    return band, cand, m, overflow
+    return band, cand, m, jnp.stack(need)
 
 
 def concentration(scene: Scene, params: Params, x, nb: Neighbours):
@@ -89,6 +90,14 @@ def concentration(scene: Scene, params: Params, x, nb: Neighbours):
 def rates(scene: Scene, params: Params, x, v, delta, t, nb: Neighbours):
     """(dv/dt [n, 2], dδ/dt [n], band_overflow) at positions x [n, 2], velocities v [n, 2],
     relative densities δ [n] and time t, with neighbour list ``nb`` valid for ``x``."""
+    a, d, need = rates_and_bands(scene, params, x, v, delta, t, nb)
+    return a, d, jnp.any(need > jnp.asarray(nb.band_capacity, jnp.int32))
+
+
+def rates_and_bands(scene: Scene, params: Params, x, v, delta, t, nb: Neighbours):
+    """:func:`rates` with the members of each ghost band [families] as its third value (what
+    :attr:`Neighbours.band_need` records). The pairs are evaluated in blocks of targets
+    (:func:`sphjax.blocks.in_blocks`)."""
     n = x.shape[0]
     p = pressure_over_rho0(delta, params.c_s)
     inv = 1.0 / (1.0 + delta)
@@ -97,32 +106,39 @@ def rates(scene: Scene, params: Params, x, v, delta, t, nb: Neighbours):
     f_body = body_force(scene, params, t)
 
     # Fluid-fluid pairs: the [n, K] Dense list, each field gathered on its own.
-    idx = nb.idx
-    a = Fields(*(f[:n, None] for f in fp))
-    ax, ay, dd = pair_sums(scene, params, a, _take(fp, idx), f_body)
+    def fluid(me, idx):
+        a = Fields(*(f[me][:, None] for f in fp))
+        return pair_sums(scene, params, a, _take(fp, idx), f_body)
 
-    overflow = jnp.array(False)
+    ax, ay, dd = in_blocks(fluid, jnp.arange(n), nb.idx)
+
+    need = jnp.zeros((len(nb.band_capacity),), jnp.int32)
     if images(scene):
-        band, cand, m, overflow = _ghost_slots(scene, params, x, nb)
-        b = _take(fp, cand)
-        gx, gy = m.ox + m.sx * b.x, m.oy + m.sy * b.y
-        gu, gv = m.cu + m.su * b.u, m.cv + m.sv * b.v
-        if scene.ghost_pressure is GhostPressure.HYDROSTATIC:
-            # P_g = P_b + ρ_b f·(x_g − x_b): the wall's Neumann condition ∂P/∂n = ρ f·n.
-            raw_p = jnp.concatenate([p, jnp.zeros((1,), p.dtype)])
-            head = f_body[0] * (gx - b.x) + f_body[1] * (gy - b.y)
-            g_pterm = (raw_p[cand] + (1.0 + b.delta) * head) * b.inv * b.inv
-            # The ghost's density carries the same head (first order), so that density
-            # diffusion sees the hydrostatic state across the wall.
-            g_delta = b.delta + head / params.c_s**2 if scene.density_diffusion else b.delta
-        else:
-            g_pterm, g_delta = b.pterm, b.delta
-        ghost = Fields(gx, gy, gu, gv, g_pterm, b.inv, g_delta)
-        target = Fields(*(f[band][:, None] for f in fp))
-        gax, gay, gdd = pair_sums(scene, params, target, ghost, f_body)
+        band, cand, m, need = _ghost_slots(scene, params, x, nb)
+        raw_p = jnp.concatenate([p, jnp.zeros((1,), p.dtype)])
+
+        def ghosts(band, cand, *m):
+            m = ImageMap(*m)
+            b = _take(fp, cand)
+            gx, gy = m.ox + m.sx * b.x, m.oy + m.sy * b.y
+            gu, gv = m.cu + m.su * b.u, m.cv + m.sv * b.v
+            if scene.ghost_pressure is GhostPressure.HYDROSTATIC:
+                # P_g = P_b + ρ_b f·(x_g − x_b): the wall's Neumann condition ∂P/∂n = ρ f·n.
+                head = f_body[0] * (gx - b.x) + f_body[1] * (gy - b.y)
+                g_pterm = (raw_p[cand] + (1.0 + b.delta) * head) * b.inv * b.inv
+                # The ghost's density carries the same head (first order), so that density
+                # diffusion sees the hydrostatic state across the wall.
+                g_delta = b.delta + head / params.c_s**2 if scene.density_diffusion else b.delta
+            else:
+                g_pterm, g_delta = b.pterm, b.delta
+            ghost = Fields(gx, gy, gu, gv, g_pterm, b.inv, g_delta)
+            target = Fields(*(f[band][:, None] for f in fp))
+            return pair_sums(scene, params, target, ghost, f_body)
+
+        gax, gay, gdd = in_blocks(ghosts, band, cand, *m)
         ax = ax.at[band].add(gax, mode="drop")
         ay = ay.at[band].add(gay, mode="drop")
         dd = dd.at[band].add(gdd, mode="drop")
 
     dvdt = jnp.stack([ax + f_body[0], ay + f_body[1]], axis=-1)
-    return dvdt, dd, overflow
+    return dvdt, dd, need

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from .config import Params, Scene, Viscosity, Wall
-from .forces import concentration, rates
+from .forces import concentration, rates_and_bands
 from .motion import max_body_force
 from .neighbours import Neighbours, needs_rebuild, rebuild
 from .rezone import rezone
@@ -89,15 +89,15 @@ def _wrap(scene: Scene, x, v):
 
 
 def prime(scene: Scene, params: Params, state: State, nb: Neighbours) -> State:
-    """The state with its rates evaluated (needed once before the first step). The ghost-band
-    overflow of this evaluation is recorded in the returned list: use :func:`prime_checked`."""
+    """The state with its rates evaluated (needed once before the first step). The ghost bands'
+    populations in this evaluation are recorded in the returned list: use :func:`prime_checked`."""
     return prime_checked(scene, params, state, nb)[0]
 
 
 def prime_checked(scene: Scene, params: Params, state: State, nb: Neighbours):
-    """(primed state, nb with the band overflow of this evaluation recorded)."""
-    a, d, overflow = rates(scene, params, state.x, state.v, state.delta, state.t, nb)
-    nb = dataclasses.replace(nb, band_overflow=nb.band_overflow | overflow)
+    """(primed state, nb with the band populations of this evaluation recorded)."""
+    a, d, need = rates_and_bands(scene, params, state.x, state.v, state.delta, state.t, nb)
+    nb = dataclasses.replace(nb, band_need=jnp.maximum(nb.band_need, need))
     return dataclasses.replace(state, dvdt=a, ddelta=d), nb
 
 
@@ -137,7 +137,7 @@ def kick(scene: Scene, params: Params, state: State, x1, vh, dh, nb: Neighbours,
     vp = vh + (0.5 * dt) * state.dvdt
     dp = dh + (0.5 * dt) * state.ddelta
     t1, t_err = _add(state.t, state.t_err, dt)
-    a1, d1, overflow = rates(scene, params, x1, vp, dp, t1, nb)
+    a1, d1, need = rates_and_bands(scene, params, x1, vp, dp, t1, nb)
     if scene.shifting:
         x1, vh = _wrap(scene, x1 + _shift(scene, params, x1, vh, nb, dt), vh)
     new = State(
@@ -150,7 +150,7 @@ def kick(scene: Scene, params: Params, state: State, x1, vh, dh, nb: Neighbours,
         dvdt=a1,
         ddelta=d1,
     )
-    return new, dataclasses.replace(nb, band_overflow=nb.band_overflow | overflow)
+    return new, dataclasses.replace(nb, band_need=jnp.maximum(nb.band_need, need))
 
 
 def step(scene: Scene, params: Params, state: State, nb: Neighbours, dt, *, batched=False):

@@ -36,6 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .blocks import in_blocks
 from .config import Scene
 from .walls import band_mask, images
 
@@ -54,7 +55,9 @@ class Neighbours(eqx.Module):
         build since allocation: the list overflowed if a list needed more than K slots or a
         cell held more particles than ``cell_depth`` bisection steps resolve, and
         :func:`enlarged` sizes a new list from them.
-    band_overflow: bool scalar, set once any ghost band had more members than its capacity.
+    band_need: int [families], the most members each ghost band of ``walls.images(scene)``
+        had in any evaluation since allocation (more than its capacity: it overflowed, and
+        :func:`enlarged` grows that band alone).
     cell_depth: static bisection steps within a cell (cells of up to 2**cell_depth − 1).
     band_capacity: static capacity of each ghost family of ``walls.images(scene)``.
     """
@@ -63,7 +66,7 @@ class Neighbours(eqx.Module):
     reference_position: jax.Array
     longest: jax.Array
     fullest: jax.Array
-    band_overflow: jax.Array
+    band_need: jax.Array
     cell_depth: int = eqx.field(static=True)
     band_capacity: tuple[int, ...] = eqx.field(static=True)
 
@@ -75,6 +78,12 @@ class Neighbours(eqx.Module):
     def list_overflow(self):
         """True when a list or a cell ran out of room."""
         return (self.longest > self.width) | (self.fullest >= 2**self.cell_depth)
+
+    @property
+    def band_overflow(self):
+        """True when a ghost band had more members than its capacity."""
+        room = jnp.broadcast_to(jnp.asarray(self.band_capacity, jnp.int32), self.band_need.shape)
+        return jnp.any(self.band_need > room, axis=-1)
 
     @property
     def overflowed(self):
@@ -179,15 +188,20 @@ def _build(scene: Scene, x, width: int, depth: int):
     total = end[:, -1]
     # Slot t of a row lies in the run k with end[k-1] ≤ t < end[k]; its sorted index is
     # lo[k] − end[k-1] + t: a sum of steps over the runs (no pair distance, no compaction).
+    # Assembled in blocks of rows (:func:`sphjax.blocks.in_blocks`): the [n, width] sums
+    # over the runs stay in cache.
     base = lo - (end - count)
-    t = jnp.arange(width, dtype=jnp.int32)[None, :]
-    js = base[:, :1] + t
-    for k in range(1, base.shape[1]):
-        js = js + jnp.where(t >= end[:, k - 1 : k], base[:, k : k + 1] - base[:, k - 1 : k], 0)
-    valid = t < total[:, None]
-    j = order[jnp.clip(js, 0, n - 1)]
-    me = jnp.arange(n, dtype=jnp.int32)[:, None]
-    idx = jnp.where(valid & (j != me), j, n)
+
+    def assemble(base, end, total, me):
+        t = jnp.arange(width, dtype=jnp.int32)[None, :]
+        js = base[:, :1] + t
+        for k in range(1, base.shape[1]):
+            js = js + jnp.where(t >= end[:, k - 1 : k], base[:, k : k + 1] - base[:, k - 1 : k], 0)
+        valid = t < total[:, None]
+        j = order[jnp.clip(js, 0, n - 1)]
+        return (jnp.where(valid & (j != me[:, None]), j, n),)
+
+    (idx,) = in_blocks(assemble, base, end, total, jnp.arange(n, dtype=jnp.int32))
     fullest = _cell_max(starts)
     return idx, jnp.max(total).astype(jnp.int32), fullest.astype(jnp.int32)
 
@@ -285,7 +299,7 @@ def _assemble(scene, x, width, cell_depth, band_capacity, built=None):
         reference_position=x,
         longest=longest,
         fullest=fullest,
-        band_overflow=jnp.array(False),
+        band_need=jnp.zeros((len(band_capacity),), jnp.int32),
         cell_depth=cell_depth,
         band_capacity=tuple(band_capacity),
     )
@@ -302,23 +316,26 @@ def enlarged(scene: Scene, x, old: Neighbours, factor: float = 1.5) -> Neighbour
     the list the overflowed run returned (members of a batch included), which knows what ran
     out of room, and only that grows: the width becomes ``GROWTH`` × the longest list any
     build needed, rounded up to a multiple of 8 (fewer distinct shapes, more compiled
-    programs reused), the cells as deep as the fullest one needs, and the ghost bands, when
-    one of them overflowed, ``factor`` × their capacity or their population now. A list that
-    does not know why it overflowed (the run's own list was lost) grows everything: width by
-    ``factor``, cells by one bisection step, bands as above. Every slot costs a pair
-    evaluation in every later step, so room that was not needed is not given (growing the
-    bands after a list overflow made the quick-default sweep's steps 2× dearer)."""
+    programs reused), the cells as deep as the fullest one needs, and each ghost band that
+    overflowed ``GROWTH`` × the most members it had. A list that does not know why it
+    overflowed (the run's own list was lost) grows everything: width and bands by
+    ``factor``, cells by one bisection step. Every slot costs a pair evaluation in every
+    later step, so room that was not needed is not given (growing every band by 1.5 when a
+    side wall's band overflowed left the oil tank's floor band 3.4× fuller than it could
+    ever be, and its ghost pairs as dear as the fluid pairs)."""
     x = jnp.asarray(x)
-    need = _band_counts(scene, x)
+    now = _band_counts(scene, x)
+    seen_bands = np.asarray(old.band_need).reshape(-1, len(old.band_capacity)).max(axis=0)
     lists_full = bool(jnp.any(old.list_overflow))
     bands_full = bool(jnp.any(old.band_overflow))
     unknown = not (lists_full or bands_full)
-    if bands_full or unknown:
-        caps = tuple(
-            max(int(factor * c), int(factor * n) + 8) for c, n in zip(old.band_capacity, need)
-        )
-    else:  # room for the bands' population now, which the new list starts from
-        caps = tuple(max(c, int(1.1 * n) + 8) for c, n in zip(old.band_capacity, need))
+    caps = []
+    for c, n, seen in zip(old.band_capacity, now, seen_bands.tolist(), strict=True):
+        if unknown:
+            c = max(int(factor * c), int(factor * n) + 8)
+        elif seen > c:
+            c = int(math.ceil(GROWTH * seen)) + 8
+        caps.append(max(c, int(1.1 * n) + 8))  # room for the population the list starts from
     longest, fullest = _sizes(scene, x)
     seen = max(int(jnp.max(old.longest)), longest)
     full = max(int(jnp.max(old.fullest)), fullest)
@@ -328,7 +345,7 @@ def enlarged(scene: Scene, x, old: Neighbours, factor: float = 1.5) -> Neighbour
     elif unknown:
         width, depth = factor * old.width, depth + 1
     width = 8 * int(math.ceil(width / 8))
-    return _assemble(scene, x, width, depth, caps)
+    return _assemble(scene, x, width, depth, tuple(caps))
 
 
 def _wrap_dx(scene: Scene, d):

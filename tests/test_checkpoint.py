@@ -93,7 +93,7 @@ def test_checkpoint_of_the_earlier_layout_resumes(tank, tmp_path):
         meta.update(meta.pop("nbrs"))
         del meta["state"]
         f.attrs["meta"] = json.dumps(meta)
-        del f["arrays/nbrs/band_overflow"]
+        del f["arrays/nbrs/band_need"]
     res = sj.run(scene, params, resume=ck, **kw)
     assert res.neighbours.band_capacity == ref.neighbours.band_capacity
     np.testing.assert_array_equal(np.asarray(res.state.x), np.asarray(ref.state.x))

@@ -8,14 +8,24 @@ neighbour, would count twice or add a self term: neither may happen.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from sphjax import initial_state, scenes
-from sphjax.forces import rates
-from sphjax.neighbours import allocate, brute_force_pairs, needs_rebuild, rebuild
+from sphjax.config import Wall
+from sphjax.forces import rates, rates_and_bands
+from sphjax.neighbours import (
+    GROWTH,
+    allocate,
+    brute_force_pairs,
+    enlarged,
+    needs_rebuild,
+    rebuild,
+)
 from sphjax.walls import band_mask, images, reflect
 
 
@@ -209,6 +219,27 @@ def test_band_overflow_is_data():
     assert not bool(over_ok)
     assert bool(over_tiny)
     assert np.all(np.isfinite(np.asarray(dvdt)))
+
+
+def test_enlarged_grows_only_the_band_that_overflowed():
+    """After one ghost band overflows, :func:`enlarged` gives that band room for what it held
+    (× GROWTH) and leaves the others, and the list's width, as they were."""
+    scene, params = _tank()
+    state = initial_state(scene, params)
+    nb = allocate(scene, state.x)
+    caps = list(nb.band_capacity)
+    floor = [im.walls for im in images(scene)].index((Wall.BOTTOM,))
+    caps[floor] = 3
+    nb = allocate(scene, state.x, band_capacity=tuple(caps))
+    _, _, need = rates_and_bands(scene, params, state.x, state.v, state.delta, state.t, nb)
+    out = dataclasses.replace(nb, band_need=need)
+    assert bool(out.band_overflow) and not bool(out.list_overflow)
+    new = enlarged(scene, state.x, out)
+    grown = [i for i, (a, b) in enumerate(zip(nb.band_capacity, new.band_capacity)) if b != a]
+    assert grown == [floor]
+    assert new.band_capacity[floor] >= int(need[floor])
+    assert new.band_capacity[floor] <= GROWTH * int(need[floor]) + 9
+    assert new.width == nb.width
 
 
 def test_periodic_list_survives_an_x64_context():
