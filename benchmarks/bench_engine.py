@@ -5,6 +5,8 @@
     python benchmarks/bench_engine.py --terms    # only the cost of each optional term
     python benchmarks/bench_engine.py --first-step --json FILE   # only the time to first step
     python benchmarks/bench_engine.py --report FILE   # docs/benchmarks.md's tables from FILE
+    python benchmarks/bench_engine.py --layouts --json FILE  # blocked pair loop against whole
+    python benchmarks/bench_engine.py --profile --json FILE  # where the oil tank's step goes
 
 Prints, for a dam-break column (walls on all four sides) of N ≈ 2k, 8k, 16k particles:
 particle-evaluations/s and pair-interactions/s of one force evaluation (fluid pairs + ghost
@@ -25,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import resource
 import statistics
@@ -191,6 +194,204 @@ def full_step_markdown(rows) -> str:
     return "\n".join(lines)
 
 
+def _layout_cases(quick: bool):
+    """(name, scene, params, state, nb, dt, n_steps) of the cases the layouts are compared on:
+    the 16.5k dam break with both kernels (T ∈ [0, 0.3]), and the swaying tank (no-slip,
+    ω/ω1 = 1.2, the defaults of ``sphjax run``: rezoning, δ-SPH for oil) of glycerine at
+    H/dx = 9 and of oil at the paper's dx = 2 mm (H/dx = 30), from rest, over 0.05 periods."""
+    from sphjax.rezone import with_rezoning
+    from sphjax.sloshing import CaseOptions, build_case
+
+    out = []
+    for kernel in (Kernel.GAUSSIAN, Kernel.WENDLAND_C2):
+        scene, params = _column(2000 if quick else 16500, kernel, "float32")
+        dt = float(stable_dt(scene, params))
+        n_steps = int(np.ceil(0.3 / np.sqrt(2 * 9.81 / 0.05715) / dt))
+        out.append((f"dam break, {kernel.value}", scene, params, dt, n_steps))
+    tanks = [("glycerine", dict(rows=9))] + ([] if quick else [("oil", dict(dx=0.002))])
+    for liquid, size in tanks:
+        case = build_case(CaseOptions(liquid=liquid, wall="no-slip", omega_ratio=1.2, **size))
+        scene, params = case.scene, case.params
+        dt = float(stable_dt(scene, params))
+        scene = with_rezoning(scene, case.rezone_interval, dt)
+        period = 2 * np.pi / float(params.omega)
+        rows = round(0.06 / scene.dx)
+        out.append((f"tank, {liquid}, H/dx = {rows}", scene, params, dt,
+                    int(np.ceil(0.05 * period / dt))))  # fmt: skip
+    cases = []
+    for name, scene, params, dt, n_steps in out:
+        s = initial_state(scene, params)
+        nb = allocate(scene, s.x)
+        cases.append((name, scene, params, prime(scene, params, s, nb), nb, dt, n_steps))
+    return cases
+
+
+def layouts_table(rounds=2, quick=False):
+    """The full step with the pair loop in blocks of ``sphjax.blocks.ROWS`` targets (the
+    default) against the whole [n, K] arrays at once (``ROWS = 0``, the earlier layout): per
+    case, each layout compiled once, then ``rounds`` interleaved timed runs; the rows hold
+    every round's CPU seconds and the median of the per-round ratios."""
+    from sphjax import blocks
+
+    default = blocks.ROWS
+    rows = []
+    for name, scene, params, s, nb, dt, n_steps in _layout_cases(quick):
+        sims = {}
+        for layout in (default, 0):  # each traced with its own setting, then kept compiled
+            blocks.ROWS = layout
+            sim = jax.jit(lambda s, nb, sc=scene, p=params, k=n_steps, d=dt: simulate(
+                sc, p, s, nb, n_steps=k, dt=d))  # fmt: skip
+            while bool((out := jax.block_until_ready(sim(s, nb)))[1].overflowed):
+                nb = enlarged(scene, s.x, out[1])
+            sims[layout] = sim
+        blocks.ROWS = default
+        cpu = {layout: [] for layout in sims}
+        for _ in range(rounds):
+            for layout, sim in sims.items():
+                out, _, c = _timed(sim, s, nb)
+                cpu[layout].append(c)
+        ratios = [w / b for b, w in zip(cpu[default], cpu[0], strict=True)]
+        row = dict(case=name, n=scene.n_particles, kernel=scene.kernel.value,
+                   width=nb.width, bands=sum(nb.band_capacity), steps=n_steps,
+                   rebuilds=int(out[3]), rows=default, cpu_blocked_s=cpu[default],
+                   cpu_whole_s=cpu[0], speedup=statistics.median(ratios))  # fmt: skip
+        print(f"layouts: {row}", file=sys.stderr, flush=True)
+        rows.append(row)
+    return rows
+
+
+def layouts_markdown(rows) -> str:
+    """The table of :func:`layouts_table`'s rows."""
+    lines = [
+        "| case | N | list width K | ghost-band rows | steps | rebuilds "
+        "| whole: particle-steps per CPU-second | blocks of 128: particle-steps per CPU-second "
+        "| speed-up (median of rounds) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        work = r["n"] * r["steps"]
+        whole, blocked = statistics.median(r["cpu_whole_s"]), statistics.median(r["cpu_blocked_s"])
+        lines.append(
+            f"| {r['case']} | {r['n']} | {r['width']} | {r['bands']} | {r['steps']} "
+            f"| {r['rebuilds']} | {work / whole:.3g} | {work / blocked:.3g} "
+            f"| **{r['speedup']:.2f}×** |"
+        )
+    return "\n".join(lines)
+
+
+def _cpu_per_call(fn, *args, repeat=10):
+    """CPU seconds of one call after compilation (the least of three batches of ``repeat``)."""
+    jax.block_until_ready(fn(*args))
+    best = math.inf
+    for _ in range(3):
+        c0 = time.process_time()
+        for _ in range(repeat):
+            out = fn(*args)
+        jax.block_until_ready(out)
+        best = min(best, (time.process_time() - c0) / repeat)
+    return best
+
+
+def profile_table(advance_steps=300, n_steps=200, state_path=None):
+    """Where the oil tank's step goes (dx = 2 mm, no-slip, ω/ω1 = 1.2, the defaults of
+    ``sphjax run``), after ``advance_steps`` steps from rest, or at the state of a checkpoint
+    of that run (``state_path``, e.g. ``benchmarks/oil_runs.py``'s): CPU seconds of each part,
+    compiled on its own, and of the whole step over ``n_steps`` steps."""
+    from sphjax import blocks
+    from sphjax.eos import pressure_over_rho0
+    from sphjax.equations import Fields, pair_sums
+    from sphjax.forces import _padded, _take
+    from sphjax.motion import body_force
+
+    ((_, scene, params, s, nb, dt, _),) = [c for c in _layout_cases(False) if "oil" in c[0]]
+    sim = jax.jit(lambda s, nb, k: simulate(scene, params, s, nb, n_steps=k, dt=dt),
+                  static_argnums=2)  # fmt: skip
+    if state_path is None:
+        s, nb, _, _ = sim(s, nb, advance_steps)
+    else:
+        from sphjax.checkpoint import load
+        from sphjax.io import read_checkpoint
+
+        stored = read_checkpoint(state_path)
+        meta = stored["meta"]  # the run's own rezoning interval in steps (its Δt)
+        scene = scene.replace(rezone_every=stored["scene"]["rezone_every"])
+        ck = load(state_path, scene, params, meta["n_steps"], meta["record_every"], None)
+        s, nb = prime(scene, params, ck.state, ck.nbrs), ck.nbrs
+    x, v, d, t = s.x, s.v, s.delta, s.t
+    n = x.shape[0]
+    fp = jax.jit(lambda x, v, d: _padded(x, v, d, *(lambda p, i: (p * i * i, i))(
+        pressure_over_rho0(d, params.c_s), 1.0 / (1.0 + d))))(x, v, d)  # fmt: skip
+    f_body = body_force(scene, params, t)
+    nowalls = scene.replace(walls=frozenset())
+
+    def fluid(me, idx):
+        a = Fields(*(f[me][:, None] for f in fp))
+        return pair_sums(scene, params, a, _take(fp, idx), f_body)
+
+    def arithmetic(me, *b):  # the pair terms on fields gathered beforehand
+        a = Fields(*(f[me][:, None] for f in fp))
+        return pair_sums(scene, params, a, Fields(*b), f_body)
+
+    gathered = jax.jit(lambda idx: _take(fp, idx))(nb.idx)
+    me = jnp.arange(n)
+    parts = {
+        "force evaluation (fluid + ghost pairs, body force)": jax.jit(
+            lambda x, v, d, nb: rates(scene, params, x, v, d, t, nb)[:2]),
+        "fluid pairs only": jax.jit(
+            lambda x, v, d, nb: rates(nowalls, params, x, v, d, t, nb)[:2]),
+        "fluid pairs only, whole (ROWS = 0)": "whole",
+        "fluid pairs: gathers of the 7 fields (summed per row)": jax.jit(lambda idx: (
+            blocks.in_blocks(lambda i: tuple(jnp.sum(g, axis=1) for g in _take(fp, i)), idx))),
+        "fluid pairs: arithmetic on fields gathered beforehand (read from memory)": jax.jit(
+            lambda *b: blocks.in_blocks(arithmetic, me, *b)),
+        "neighbour rebuild": jax.jit(lambda x, nb: rebuild(scene, x, nb).idx),
+    }  # fmt: skip
+    args = {
+        "fluid pairs: gathers of the 7 fields (summed per row)": (nb.idx,),
+        "fluid pairs: arithmetic on fields gathered beforehand (read from memory)": tuple(gathered),
+        "neighbour rebuild": (x + 1e-7, nb),
+    }
+    rows = []
+    for name, fn in parts.items():
+        if fn == "whole":
+            blocks.ROWS, default = 0, blocks.ROWS
+            fn = jax.jit(lambda x, v, d, nb: rates(nowalls, params, x, v, d, t, nb)[:2])
+            jax.block_until_ready(fn(x, v, d, nb))  # traced with ROWS = 0
+            blocks.ROWS = default
+        c = _cpu_per_call(fn, *args.get(name, (x, v, d, nb)))
+        rows.append(dict(part=name, cpu_s=c))
+        print(f"profile: {rows[-1]}", file=sys.stderr, flush=True)
+    jax.block_until_ready(sim(s, nb, n_steps))
+    c0 = time.process_time()
+    out = jax.block_until_ready(sim(s, nb, n_steps))
+    rows.append(dict(part="whole step (scan)", cpu_s=(time.process_time() - c0) / n_steps,
+                     rebuilds_per_step=int(out[3]) / n_steps))  # fmt: skip
+    slots = n * nb.width
+    for r in rows:
+        r.update(n=n, width=nb.width, bands=sum(nb.band_capacity), slots=slots,
+                 time_s=float(s.t), state="checkpoint" if state_path else "from rest")  # fmt: skip
+    return rows
+
+
+def profile_markdown(rows) -> str:
+    """The table of :func:`profile_table`'s rows."""
+    r0 = rows[0]
+    lines = [
+        f"State: {r0['state']}, t = {r0['time_s']:.3f} s; N = {r0['n']}, K = {r0['width']} "
+        f"({r0['slots']} fluid slots), ghost-band rows {r0['bands']}\n",
+        "| part | CPU per call [ms] | per fluid slot [ns] |",
+        "|---|---|---|",
+    ]
+    for r in rows:
+        extra = ""
+        if "rebuilds_per_step" in r:
+            extra = f" ({r['rebuilds_per_step']:.3f} rebuilds per step)"
+        lines.append(
+            f"| {r['part']}{extra} | {r['cpu_s'] * 1e3:.2f} | {r['cpu_s'] / r['slots'] * 1e9:.1f} |"
+        )
+    return "\n".join(lines)
+
+
 def terms_table(rows=15):
     """What each optional term costs in one force evaluation of the swaying tank (L = 1 m,
     H/dx = ``rows``): a scene without a term pays nothing for it."""
@@ -299,6 +500,8 @@ RENDER = {
     "skins": full_step_markdown,
     "first_step": first_step_markdown,
     "terms": terms_markdown,
+    "layouts": layouts_markdown,
+    "profile": profile_markdown,
 }
 
 
@@ -314,6 +517,9 @@ def main():
     ap.add_argument("--skins", action="store_true", help="also the skin/capacity study")
     ap.add_argument("--terms", action="store_true", help="only the cost of each optional term")
     ap.add_argument("--first-step", action="store_true", help="only the time to first step")
+    ap.add_argument("--layouts", action="store_true", help="only blocked against whole pairs")
+    ap.add_argument("--profile", action="store_true", help="only where the oil step's time goes")
+    ap.add_argument("--state", default=None, help="--profile at this oil-run checkpoint's state")
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
     ap.add_argument("--report", default=None, help="rewrite the docs' tables from this JSON")
     ap.add_argument("--page", default=os.path.join(docs_tables.DOCS, "benchmarks.md"))
@@ -327,6 +533,18 @@ def main():
         return
     if args.terms:
         _write_json(args.json, args, terms=terms_table())
+        return
+    if args.profile:
+        rows = profile_table(state_path=args.state)
+        print("\n## Where the oil tank's step goes\n")
+        print(profile_markdown(rows))
+        _write_json(args.json, args, profile=rows)
+        return
+    if args.layouts:
+        rows = layouts_table(quick=args.quick)
+        print("\n## Full step: pair loop in blocks against whole\n")
+        print(layouts_markdown(rows))
+        _write_json(args.json, args, layouts=rows)
         return
     sizes = (2000,) if args.quick else (2000, 8000, 16500)
     cores = len(os.sched_getaffinity(0))
@@ -354,10 +572,17 @@ def main():
 
 def _write_json(path, args, **figures):
     """The figures with the command, arguments, XLA_FLAGS, jax version and cores they were
-    measured with, written whole (nothing when ``path`` is None)."""
+    measured with, written whole (nothing when ``path`` is None). A ``--state`` file is
+    recorded by its name alone (``OUT/NAME``: where it lies is this machine's business)."""
     if path:
+        given = dict(vars(args))
+        argv = sys.argv[1:]
+        if given.get("state"):
+            named = "OUT/" + os.path.basename(given["state"])
+            argv = [named if a == given["state"] else a for a in argv]
+            given["state"] = named
         docs_tables.write_json(
-            path, dict(docs_tables.meta("bench_engine", **vars(args)), **figures)
+            path, dict(docs_tables.meta("bench_engine", argv, **given), **figures)
         )
 
 
