@@ -103,8 +103,9 @@ def misfit(scene, params, ref, members):
     """Ensemble-mean rms misfit [m] of the per-period maxima at ``params`` (no fit)."""
     from sphjax.calibrate import calibrate
 
-    r = calibrate(scene, params, ref, names=("mu",), iterations=1, learning_rate=1e-9,
-                  estimator="perturbation", members=members)  # fmt: skip
+    # iterations=0: forward runs only, no gradient
+    r = calibrate(scene, params, ref, names=("mu",), iterations=0, estimator="perturbation",
+                  members=members)  # fmt: skip
     return r.rms, r.loss
 
 

@@ -342,6 +342,8 @@ def calibrate(
     maximum). ``mode``: "reverse" (checkpointed by ``remat``), "forward" (one jvp per
     parameter) or "auto" (forward for up to 2 parameters, where it is cheaper).
     ``tol``: stop when an iteration changes every log-parameter by less than this.
+    ``iterations=0`` fits nothing: the result holds the loss and misfit at ``params``, from
+    forward runs alone (no gradient is taken).
     ``log(entry)`` is called after every iteration. ``rezone_interval`` [s]: rezone onto the
     lattice this often (:mod:`sphjax.rezone`).
 
@@ -373,8 +375,8 @@ def calibrate(
     if mode == "auto":  # measured (bench_grad.py, 80 / 1350 particles): 1 jvp costs 2.5 /
         # 2.6 forward runs, 2 jvps 4.0 / 6.1, the checkpointed vjp 5-6.4 for any number
         mode = "forward" if len(names) <= 2 else "reverse"
-    if not (isinstance(iterations, int) and iterations >= 1):
-        raise ConfigError(f"iterations={iterations!r} must be an int ≥ 1")
+    if not (isinstance(iterations, int) and iterations >= 0):
+        raise ConfigError(f"iterations={iterations!r} must be an int ≥ 0 (0: evaluate only)")
     if not learning_rate > 0:
         raise ConfigError(f"learning_rate={learning_rate} must be > 0")
     if "alpha" in names and scene.viscosity.value != "artificial":
@@ -432,7 +434,7 @@ def calibrate(
         )  # fmt: skip
         grad_fn = obj.value_and_grad
         member0 = lambda r: jax.tree.map(lambda a: a[0], r)
-        obj.values([float(getattr(params, n)) for n in names])
+        start_losses = obj.values([float(getattr(params, n)) for n in names])
         first = member0(obj.last_records)["depth"] - depth  # the first member at the start
     p0 = np.array([float(getattr(params, n)) for n in names])
     theta = jnp.zeros(len(names))
@@ -482,13 +484,15 @@ def calibrate(
         rec = obj.records(values)
         final_loss = float(loss(jax.tree.map(jnp.asarray, rec)))
         rms = float(np.sqrt(np.mean(np.asarray(misfit(jnp.asarray(rec["depth"] - depth))) ** 2)))
-    else:
-        final_loss = obj.value(values)
+    else:  # with no iteration, the runs at the start are the final ones
+        final_loss = float(np.mean(start_losses)) if not history else obj.value(values)
         etas = obj.last_records["depth"] - depth
         rms = float(np.sqrt(np.mean([np.mean(np.asarray(misfit(jnp.asarray(e))) ** 2)
                                      for e in etas])))  # fmt: skip
         rec = member0(obj.last_records)
     eta = rec["depth"] - depth
+    if first is None:  # exact, no iteration: the start is the end
+        first = eta
     entry = {"iteration": len(history), "loss": final_loss, **dict(zip(names, values.tolist()))}
     if log is not None:
         log(entry)

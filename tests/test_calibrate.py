@@ -198,6 +198,28 @@ def test_twin_recovers_alpha_with_the_ensemble_perturbation_estimator():
     assert fit.history[-1]["loss"] < 0.1 * fit.history[0]["loss"]
 
 
+def test_zero_iterations_evaluate_the_start_without_a_gradient(monkeypatch):
+    """iterations=0 fits nothing: the values stay, the loss is the ensemble's at the start
+    (the members' forward runs at θ: what a fit that does not move reports at its end; its
+    iterations report the mean over the θ·e^(±σ) runs instead), and no gradient is taken."""
+    from sphjax.ensemble import EnsembleObjective
+
+    scene, params = _tank(alpha=0.1)
+    ref = _twin_reference(scene, params)
+    kw = dict(names=("alpha",), records_per_period=200, estimator="perturbation", members=2)
+    one = calibrate(scene, params, ref, iterations=1, learning_rate=1e-9, **kw)
+
+    def no_gradient(self, values=None):
+        raise AssertionError("a gradient was taken")
+
+    monkeypatch.setattr(EnsembleObjective, "value_and_grad", no_gradient)
+    zero = calibrate(scene, params, ref, iterations=0, **kw)
+    assert zero.values == zero.initial and len(zero.history) == 1
+    np.testing.assert_allclose(zero.loss, one.loss, rtol=1e-6)
+    np.testing.assert_allclose(zero.rms, one.rms, rtol=1e-6)
+    assert zero.rms > 0 and np.all(np.isfinite(zero.fitted))
+
+
 # ---- the CLI -----------------------------------------------------------------------------
 
 
