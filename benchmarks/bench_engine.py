@@ -534,18 +534,17 @@ def main():
     if args.terms:
         _write_json(args.json, args, terms=terms_table())
         return
-    if args.profile:
-        rows = profile_table(state_path=args.state)
-        print("\n## Where the oil tank's step goes\n")
-        print(profile_markdown(rows))
-        _write_json(args.json, args, profile=rows)
-        return
-    if args.layouts:
-        rows = layouts_table(quick=args.quick)
-        print("\n## Full step: pair loop in blocks against whole\n")
-        print(layouts_markdown(rows))
-        _write_json(args.json, args, layouts=rows)
-        return
+    studies = {  # one study alone: (its table, its heading)
+        "profile": (lambda: profile_table(state_path=args.state), "Where the oil tank's step goes"),
+        "layouts": (lambda: layouts_table(quick=args.quick), "Full step: blocks against whole"),
+    }
+    for name, (table, heading) in studies.items():
+        if getattr(args, name):
+            rows = table()
+            print(f"\n## {heading}\n")
+            print(RENDER[name](rows))
+            _write_json(args.json, args, **{name: rows})
+            return
     sizes = (2000,) if args.quick else (2000, 8000, 16500)
     cores = len(os.sched_getaffinity(0))
     forces = force_table(sizes, ("float32", "float64"))
