@@ -365,7 +365,9 @@ outer flow. Volume error: the largest |V0 Σ 1/(1 + δ) / (L H) − 1| over the 
 neighbour overflow or to locate a blow-up, of all steps advanced. Overturning snapshots: those
 with liquid attached to the main body above air (`sphjax.fields.overhangs`); in brackets,
 those where this happens more than 2 cm from a side wall (a crest curling over, not the
-run-up jet folding back onto the wall).
+run-up jet folding back onto the wall). Wall / CPU: "over N steps" when the run was
+resumed by a later, faster version of sphjax: only the steps that version advanced are
+timed, and the whole run is priced at their cost per step.
 
 """
 FOOTER = """
