@@ -16,17 +16,21 @@ import jax.numpy as jnp
 
 __all__ = ["ROWS", "in_blocks"]
 
-# Rows per block; 0 evaluates every computation whole (the earlier layout, kept selectable
-# for ``benchmarks/bench_engine.py --layouts``). Read when a function is traced.
+# Rows per block on a CPU; 0 evaluates every computation whole (the earlier layout, kept
+# selectable for ``benchmarks/bench_engine.py --layouts``). Read when a function is traced.
+# On other backends the default is whole: a GPU runs a whole [M, K] array in parallel, and
+# a loop of blocks would serialise it (not measured here: no GPU was at hand).
 ROWS = 128
 
 
 def in_blocks(fn, *rows, size: int | None = None):
     """``fn(*rows)`` (arrays with a leading axis M; ``fn`` returns a tuple of arrays with the
-    same leading axis) evaluated ``size`` (default :data:`ROWS`) rows at a time in a loop,
-    results joined; whole when M ≤ ``size``. The last block is padded by repeating the last
+    same leading axis) evaluated ``size`` rows at a time in a loop, results joined; whole
+    when M ≤ ``size`` or ``size`` ≤ 0. The default is :data:`ROWS` on a CPU and whole on
+    other backends. The last block is padded by repeating the last
     row, whose results are dropped. Differentiable and vmappable (a ``lax.map``)."""
-    size = ROWS if size is None else size
+    if size is None:
+        size = ROWS if jax.default_backend() == "cpu" else 0
     m = rows[0].shape[0]
     if size <= 0 or m <= size:
         return fn(*rows)
