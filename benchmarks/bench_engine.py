@@ -26,6 +26,7 @@ ratios within one run rather than absolute figures across runs.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -226,6 +227,18 @@ def _layout_cases(quick: bool):
     return cases
 
 
+@contextlib.contextmanager
+def _rows(value):
+    """``sphjax.blocks.ROWS`` set to ``value`` for what is traced inside (restored after)."""
+    from sphjax import blocks
+
+    default, blocks.ROWS = blocks.ROWS, value
+    try:
+        yield
+    finally:
+        blocks.ROWS = default
+
+
 def layouts_table(rounds=2, quick=False):
     """The full step with the pair loop in blocks of ``sphjax.blocks.ROWS`` targets (the
     default) against the whole [n, K] arrays at once (``ROWS = 0``, the earlier layout): per
@@ -238,13 +251,12 @@ def layouts_table(rounds=2, quick=False):
     for name, scene, params, s, nb, dt, n_steps in _layout_cases(quick):
         sims = {}
         for layout in (default, 0):  # each traced with its own setting, then kept compiled
-            blocks.ROWS = layout
             sim = jax.jit(lambda s, nb, sc=scene, p=params, k=n_steps, d=dt: simulate(
                 sc, p, s, nb, n_steps=k, dt=d))  # fmt: skip
-            while bool((out := jax.block_until_ready(sim(s, nb)))[1].overflowed):
-                nb = enlarged(scene, s.x, out[1])
+            with _rows(layout):
+                while bool((out := jax.block_until_ready(sim(s, nb)))[1].overflowed):
+                    nb = enlarged(scene, s.x, out[1])
             sims[layout] = sim
-        blocks.ROWS = default
         cpu = {layout: [] for layout in sims}
         for _ in range(rounds):
             for layout, sim in sims.items():
@@ -324,10 +336,6 @@ def profile_table(advance_steps=300, n_steps=200, state_path=None):
     f_body = body_force(scene, params, t)
     nowalls = scene.replace(walls=frozenset())
 
-    def fluid(me, idx):
-        a = Fields(*(f[me][:, None] for f in fp))
-        return pair_sums(scene, params, a, _take(fp, idx), f_body)
-
     def arithmetic(me, *b):  # the pair terms on fields gathered beforehand
         a = Fields(*(f[me][:, None] for f in fp))
         return pair_sums(scene, params, a, Fields(*b), f_body)
@@ -354,10 +362,9 @@ def profile_table(advance_steps=300, n_steps=200, state_path=None):
     rows = []
     for name, fn in parts.items():
         if fn == "whole":
-            blocks.ROWS, default = 0, blocks.ROWS
             fn = jax.jit(lambda x, v, d, nb: rates(nowalls, params, x, v, d, t, nb)[:2])
-            jax.block_until_ready(fn(x, v, d, nb))  # traced with ROWS = 0
-            blocks.ROWS = default
+            with _rows(0):
+                jax.block_until_ready(fn(x, v, d, nb))  # traced with ROWS = 0
         c = _cpu_per_call(fn, *args.get(name, (x, v, d, nb)))
         rows.append(dict(part=name, cpu_s=c))
         print(f"profile: {rows[-1]}", file=sys.stderr, flush=True)
