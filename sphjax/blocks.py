@@ -27,14 +27,16 @@ def in_blocks(fn, *rows, size: int | None = None):
     """``fn(*rows)`` (arrays with a leading axis M; ``fn`` returns a tuple of arrays with the
     same leading axis) evaluated ``size`` rows at a time in a loop, results joined; whole
     when M ≤ ``size`` or ``size`` ≤ 0. The default is :data:`ROWS` on a CPU and whole on
-    other backends. The last block is padded by repeating the last
-    row, whose results are dropped. Differentiable and vmappable (a ``lax.map``)."""
+    other backends. The rows are shared evenly among ceil(M / ``size``) blocks (150 rows
+    make two blocks of 75, not 128 + 22 padded to 256); the last block is padded by
+    repeating the last row, whose results are dropped. Differentiable and vmappable (a ``lax.map``)."""
     if size is None:
         size = ROWS if jax.default_backend() == "cpu" else 0
     m = rows[0].shape[0]
     if size <= 0 or m <= size:
         return fn(*rows)
     blocks = -(-m // size)
+    size = -(-m // blocks)  # the blocks evened out: at most blocks - 1 padded rows
 
     def split(a):
         pad = [(0, blocks * size - m)] + [(0, 0)] * (a.ndim - 1)
