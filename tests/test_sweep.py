@@ -142,6 +142,27 @@ def test_sharded_over_two_host_devices_equals_unsharded(tiny, tmp_path):
     np.testing.assert_allclose(got["eta"], sw.eta, atol=2e-5)
 
 
+def test_the_sweep_command_splits_a_cpu_host_into_a_device_per_core():
+    """``sphjax sweep`` asks JAX for one CPU device per core it may run on (at most one per
+    member; ``--devices`` when given), and keeps the user's own XLA_FLAGS split."""
+    from sphjax.cli_sweep import cpu_devices
+
+    cores = len(os.sched_getaffinity(0))
+    assert cpu_devices(8, None) == min(cores, 8)
+    assert cpu_devices(1, None) == 1
+    assert cpu_devices(8, 3) == 3
+    code = (
+        "from sphjax.cli_sweep import _split_cpu; import jax; _split_cpu(3); "
+        "print(jax.device_count())"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES")}
+    for flags, want in ((None, "3"), ("--xla_force_host_platform_device_count=2", "2")):
+        e = dict(env, **({"XLA_FLAGS": flags} if flags else {}), JAX_PLATFORMS="cpu")
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=e)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        assert proc.stdout.split()[-1] == want, (flags, proc.stdout)
+
+
 def test_sweep_over_two_processes_equals_unsharded(tiny, tmp_path):
     """Several hosts, as two processes on this one (``sphjax sweep --distributed``: CPU
     collectives over gloo, one device each): the mesh spans both processes, every process
