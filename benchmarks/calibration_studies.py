@@ -8,6 +8,7 @@ with ``sphjax.calibrate`` and its ensemble perturbation estimator (``estimator=
     python benchmarks/calibration_studies.py twin       # glycerine, H/dx = 6, ω/ω1 = 1.0
     python benchmarks/calibration_studies.py interfoam  # glycerine 1.0 → 1.1, oil 0.9
     python benchmarks/calibration_studies.py twin --rows 3 --seeds 1   # a quicker look
+    python benchmarks/calibration_studies.py interfoam --rows 3 --liquids glycerine
 
 ``twin``: the reference is the same scene at m = 1 from a start of its own (perturbed by
 10⁻³ dx, seeds 101, 102, 103: a statistical twin, not a bit-identical one); the fit starts
@@ -145,8 +146,11 @@ def interfoam(a):
     g10 = DATA / "interfoam_glycerine_noslip_w1.0.csv"
     g11 = DATA / "interfoam_glycerine_noslip_w1.1.csv"
     oil = DATA / "interfoam_oil_noslip_w0.9.csv"
-    for key, path, liquid, ratio, rows in (("glycerine_1.0", g10, "glycerine", 1.0, a.rows),
-                                           ("oil_0.9", oil, "oil", 0.9, a.oil_rows)):  # fmt: skip
+    cases = (
+        ("glycerine_1.0", g10, "glycerine", 1.0, a.rows),
+        ("oil_0.9", oil, "oil", 0.9, a.oil_rows),
+    )
+    for key, path, liquid, ratio, rows in (c for c in cases if c[2] in a.liquids.split(",")):
         scene, params = tank(liquid, rows, ratio)
         period = 2 * math.pi / float(params.omega)
         ref = load_reference(path, probes=PROBES, scene=scene).maxima(period)
@@ -175,6 +179,7 @@ def main(argv=None):
     ap.add_argument("what", choices=["twin", "interfoam"])
     ap.add_argument("--rows", type=int, default=6)
     ap.add_argument("--oil-rows", type=int, default=6)
+    ap.add_argument("--liquids", default="glycerine,oil", help="interfoam: which fits to run")
     ap.add_argument("--periods", type=float, default=10.0)
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--members", type=int, default=4)

@@ -231,7 +231,9 @@ def presets_table(entry: dict) -> str:
     ]
     for name, p in PRESETS.items():
         i, r = find(p)
-        tag = name + (" (default)" if name == "balanced" else "")
+        tag = name + {"balanced": " (calibrate's default)", "accurate": " (run's default)"}.get(
+            name, ""
+        )
         if r is None:
             lines.append(f"| {tag} | {p['rows']} | {p['kernel']} | - | (not run) | - | - |")
             continue

@@ -29,7 +29,8 @@ def in_blocks(fn, *rows, size: int | None = None):
     when M ≤ ``size`` or ``size`` ≤ 0. The default is :data:`ROWS` on a CPU and whole on
     other backends. The rows are shared evenly among ceil(M / ``size``) blocks (150 rows
     make two blocks of 75, not 128 + 22 padded to 256); the last block is padded by
-    repeating the last row, whose results are dropped. Differentiable and vmappable (a ``lax.map``)."""
+    repeating the last row, whose results are dropped. Differentiable and vmappable (a
+    ``lax.map``)."""
     if size is None:
         size = ROWS if jax.default_backend() == "cpu" else 0
     m = rows[0].shape[0]

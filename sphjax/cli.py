@@ -1,7 +1,8 @@
 """The ``sphjax`` command. ``sphjax run`` simulates the paper's swaying tank.
 
-The default is small: glycerine, no-slip walls, ω/ω1 = 1.2, H/dx = 9, 3 periods (about two
-minutes on 2 CPU cores). Other subcommands register themselves from ``COMMAND_MODULES``.
+The default is small: glycerine, no-slip walls, ω/ω1 = 1.2, H/dx = 12 (the accurate preset),
+3 periods (about 4 minutes of one CPU core). Other subcommands register themselves from
+``COMMAND_MODULES``.
 """
 
 from __future__ import annotations
@@ -57,7 +58,7 @@ def _parser():
     t.add_argument("--json", action="store_true", help="print a machine-readable summary")
     t.set_defaults(func=cmd_theory)
     r = sub.add_parser("run", help="simulate the swaying tank of the paper")
-    add_case_arguments(r)
+    add_case_arguments(r, preset="accurate")
     r.add_argument("--snapshots", type=int, default=6, help="number of state snapshots")
     r.add_argument(
         "--checkpoint",

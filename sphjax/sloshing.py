@@ -71,7 +71,9 @@ def stable_rows(depth: float, length: float, dx_max: float) -> int:
 
 
 # Named by their measured trade (benchmarks/convergence.py; errors and costs in
-# docs/speed-accuracy.md, "Presets"). "balanced" is the default of every command.
+# docs/speed-accuracy.md, "Presets"). "accurate" is the default of ``sphjax run`` (3 periods
+# in about 4 minutes of one core), "balanced" of ``sphjax calibrate``; ``sphjax sweep`` has a
+# quicker default of its own.
 PRESETS = {
     "fast": dict(rows=6, kernel="wendland-c2", sound_speed_factor=20.0, dt_factor=1.0),
     "balanced": dict(rows=9, kernel="gaussian", sound_speed_factor=20.0, dt_factor=1.0),
@@ -79,9 +81,11 @@ PRESETS = {
 }
 
 
-def add_case_arguments(p, *, omega_ratio: bool = True, output: str = "sphjax-out/run.h5"):
+def add_case_arguments(
+    p, *, omega_ratio: bool = True, output: str = "sphjax-out/run.h5", preset: str = "balanced"
+):
     """The tank-case options shared by the commands (``--omega-ratio`` unless a command
-    brings its own frequencies)."""
+    brings its own frequencies; ``preset``: the command's default resolution)."""
     p.add_argument("--liquid", choices=sorted(LIQUIDS), default="glycerine")
     p.add_argument("--wall", choices=["free-slip", "no-slip", "no-slip-takeda"], default="no-slip")
     if omega_ratio:
@@ -93,9 +97,10 @@ def add_case_arguments(p, *, omega_ratio: bool = True, output: str = "sphjax-out
     p.add_argument(
         "--preset",
         choices=sorted(PRESETS),
-        default="balanced",
+        default=preset,
         help="resolution, kernel and sound speed by their measured speed/accuracy trade "
-        "(docs/speed-accuracy.md); explicit --rows/--kernel/--sound-speed-factor/--dt-factor win",
+        "(docs/speed-accuracy.md; default: %(default)s); explicit --rows/--kernel/"
+        "--sound-speed-factor/--dt-factor win",
     )
     p.add_argument(
         "--rows",

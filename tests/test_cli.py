@@ -102,7 +102,7 @@ def test_options_are_read_once_and_the_namespace_is_left_as_it_is(tmp_path):
     o = CaseOptions.from_args(a)
     build_case(o)
     assert vars(a) == before
-    assert o.rows == PRESETS["balanced"]["rows"] and o.output == str(tmp_path / "run.h5")
+    assert o.rows == PRESETS["accurate"]["rows"] and o.output == str(tmp_path / "run.h5")
     with pytest.raises(dataclasses.FrozenInstanceError):
         o.rows = 3
 
@@ -197,7 +197,9 @@ def test_presets_set_resolution_and_kernel_and_explicit_options_win():
     scene, _ = case_from_args(a)
     assert (scene.dx, scene.kernel.value) == (pytest.approx(0.02), "gaussian")
     default, _ = case_from_args(_parser().parse_args(["run"]))
-    assert default.dx == pytest.approx(0.06 / PRESETS["balanced"]["rows"])
+    assert default.dx == pytest.approx(0.06 / PRESETS["accurate"]["rows"])
+    fit, _ = case_from_args(_parser().parse_args(["calibrate", "--reference", "r.csv"]))
+    assert fit.dx == pytest.approx(0.06 / PRESETS["balanced"]["rows"])
 
 
 def test_output_directory_gets_the_file_name_and_a_file_parent_is_refused(tmp_path, capsys):
