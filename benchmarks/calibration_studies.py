@@ -125,8 +125,12 @@ def save(path, key, value):
 
 def twin(a):
     scene, params = tank("glycerine", a.rows, 1.0)
-    rows = []
-    for seed in range(101, 101 + a.seeds):
+    done = {}
+    if os.path.exists(a.json):
+        with open(a.json) as f:
+            done = json.load(f).get(f"twin_rows{a.rows}", {})
+    rows = [r for r in done.get("rows", []) if r["seed"] < a.first_seed]  # earlier seeds kept
+    for seed in range(a.first_seed, a.first_seed + a.seeds):
         ref = twin_reference(scene, params, a.periods, seed, a.out)
         res, wall = fit(f"twin-rows{a.rows}-seed{seed}", scene, params, ref, 3.0, a, a.out)
         m = res.values["mu"] / float(params.mu)
@@ -182,6 +186,7 @@ def main(argv=None):
     ap.add_argument("--liquids", default="glycerine,oil", help="interfoam: which fits to run")
     ap.add_argument("--periods", type=float, default=10.0)
     ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--first-seed", type=int, default=101, help="twin: seeds from this one on")
     ap.add_argument("--members", type=int, default=4)
     ap.add_argument("--sigma", type=float, default=0.1)
     ap.add_argument("--iterations", type=int, default=20)
