@@ -5,6 +5,14 @@
     python benchmarks/bench_sweep.py --quick --cpu-time   # CPU seconds: a shared machine
     python benchmarks/bench_sweep.py --quick --cpu-time --json docs/sweep-batch.json
     python benchmarks/bench_sweep.py --report docs/sweep-batch.json   # docs/sweeps.md's tables
+    python benchmarks/bench_sweep.py --responses --json docs/sweep-responses.json
+                                                # the default sweep and --preset fast, timed
+
+``--responses`` runs ``sphjax sweep --json`` as a user would (the default, then ``--preset
+fast``), each in a child process timed by its wall and CPU seconds, and tabulates the mean
+per-period maximum at 5 cm per member and where it peaks (``--responses-from A.json,B.json``
+tabulates earlier ``sphjax sweep --json`` outputs instead; ``--sweep-args`` replaces the
+option sets, ';'-separated).
 
 ``--json FILE`` writes every figure of the tables with the command, XLA_FLAGS and jax
 version; ``--report FILE`` rewrites the tables of docs/sweeps.md that the file holds,
@@ -242,7 +250,66 @@ def sharded_markdown(entry) -> str:
     return "\n".join(lines)
 
 
-RENDER = {"batch": batch_markdown, "sharded": sharded_markdown}
+def _response_row(out: dict, args: str, timing: dict | None) -> dict:
+    """One sweep's row: what it ran, its time and its 5 cm response per member."""
+    members = out["members"]
+    at5 = [m["probes"]["0.05"]["mean"] for m in members]
+    ratios = [round(m["omega_ratio"], 4) for m in members]
+    return dict(
+        args=args, dx=out["dx"], particles=out["particles"], steps=out["steps"],
+        devices=len(out["devices"]), wall_s=(timing or {}).get("wall_s", out["wall_time_s"]),
+        cpu_s=(timing or {}).get("cpu_s"), omega_ratios=ratios, eta5_mean=at5,
+        eta5_std=[m["probes"]["0.05"]["std"] for m in members], peak=ratios[at5.index(max(at5))],
+        retries=out["n_retries"], timing=timing,
+    )  # fmt: skip
+
+
+def responses(sets: list[str]) -> dict:
+    """Run ``sphjax sweep --json`` with each option set in a child process, timed."""
+    import resource
+    import shlex
+    import tempfile
+
+    rows = []
+    for opts in sets:
+        with tempfile.TemporaryDirectory() as tmp:
+            cmd = [sys.executable, "-m", "sphjax.cli", "sweep", *shlex.split(opts), "--json",
+                   "--no-figures", "--output", os.path.join(tmp, "sweep.h5")]  # fmt: skip
+            before = resource.getrusage(resource.RUSAGE_CHILDREN)
+            t0 = time.perf_counter()
+            proc = subprocess.run(cmd, capture_output=True, text=True, check=True)
+            wall = time.perf_counter() - t0
+            after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+        row = _response_row(json.loads(proc.stdout), opts, dict(wall_s=wall, cpu_s=cpu))
+        print(f"sphjax sweep {opts}: peak at {row['peak']:g}, {wall:.0f} s wall", flush=True)
+        rows.append(row)
+    return dict(rows=rows)
+
+
+def responses_markdown(entry: dict) -> str:
+    rows = entry["rows"]
+    ratios = rows[0]["omega_ratios"]
+    lines = [
+        "| `sphjax sweep` | H/dx | N | steps | devices | wall [min] | CPU [min] | "
+        + " | ".join(f"{r:g}" for r in ratios) + " | peak |",
+        "|---|---|---|---|---|---|---|" + "---|" * len(ratios) + "---|",
+    ]  # fmt: skip
+    for r in rows:
+        cells = []
+        for v, sd in zip(r["eta5_mean"], r["eta5_std"], strict=True):
+            cell = f"{v * 1e3:.1f} ± {sd * 1e3:.1f}"
+            cells.append(f"**{cell}**" if v == max(r["eta5_mean"]) else cell)
+        cpu = f"{r['cpu_s'] / 60:.1f}" if r.get("cpu_s") else "-"
+        lines.append(
+            f"| {r['args'] or '(default)'} | {0.06 / r['dx']:.0f} | {r['particles']} | "
+            f"{r['steps']} | {r['devices']} | {r['wall_s'] / 60:.1f} | {cpu} | "
+            + " | ".join(cells) + f" | **{r['peak']:g}** |"
+        )  # fmt: skip
+    return "\n".join(lines)
+
+
+RENDER = {"batch": batch_markdown, "sharded": sharded_markdown, "responses": responses_markdown}
 
 
 def main():
@@ -258,12 +325,32 @@ def main():
         help="time by this process's CPU seconds (both cores count) instead of wall seconds: "
         "steadier on a shared machine",
     )
+    ap.add_argument("--responses", action="store_true", help="time `sphjax sweep` runs")
+    ap.add_argument("--sweep-args", default=";--preset fast", help="--responses: option sets")
+    ap.add_argument(
+        "--responses-from", default=None, help="--responses: earlier `sphjax sweep --json` files"
+    )
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--child-batch", type=int, default=8, help=argparse.SUPPRESS)
     docs_tables.add_arguments(ap, PAGE)
     args = ap.parse_args()
     if args.report:
         docs_tables.report(args.report, args.page, "bench_sweep", RENDER)
+        return
+    if args.responses:
+        if args.responses_from:
+            rows = []
+            for path in args.responses_from.split(","):
+                with open(path) as f:
+                    out = json.load(f)
+                rows.append(_response_row(out, out.get("args", ""), out.get("process_time")))
+            entry = dict(rows=rows)
+        else:
+            entry = responses(args.sweep_args.split(";"))
+        print(responses_markdown(entry))
+        if args.json:
+            meta = docs_tables.meta("bench_sweep", **vars(args))
+            docs_tables.write_json(args.json, dict(meta, responses=entry))
         return
     if args.cpu_time:
         CLOCK["clock"] = time.process_time
