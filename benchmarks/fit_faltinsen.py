@@ -37,6 +37,7 @@ import argparse
 import json
 import math
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -202,6 +203,7 @@ def main(argv=None):
     )
     ap.add_argument("--members", type=int, default=4, help="ensemble members (pairs of runs)")
     ap.add_argument("--output", default="sphjax-out/faltinsen-fit.h5")
+    ap.add_argument("--json", default=None, help="also write the summary to this file")
     a = ap.parse_args(argv)
     t0 = time.perf_counter()
     t, eta = merged(DATA)
@@ -267,7 +269,16 @@ def main(argv=None):
         "estimator": fit.estimator,
         "members": fit.members,
     }
+    summary["command"] = "python benchmarks/fit_faltinsen.py " + " ".join(
+        sys.argv[1:] if argv is None else argv
+    )
+    summary["xla_flags"] = os.environ.get("XLA_FLAGS", "")
+    summary["history"] = fit.history
     print(json.dumps(summary, indent=2))
+    if a.json:
+        with open(a.json + ".tmp", "w") as f:
+            json.dump(summary, f, indent=1)
+        os.replace(a.json + ".tmp", a.json)
 
 
 if __name__ == "__main__":
