@@ -59,9 +59,9 @@ def register(sub) -> None:
         "optionally amplitudes, μ or α per member) in one compiled, vmapped program, sharded "
         "over all visible devices; write one HDF5 file and the Fig. 4 response curves.",
     )
-    add_case_arguments(p, omega_ratio=False, output="sphjax-out/sweep.h5")
     # The quick default is H/dx = 3 unless --preset, --rows or --dx say otherwise.
-    p.set_defaults(periods=10.0, preset=None)
+    add_case_arguments(p, omega_ratio=False, output="sphjax-out/sweep.h5", preset=None)
+    p.set_defaults(periods=10.0)
     p.add_argument(
         "--omega-ratios",
         default=",".join(f"{r:g}" for r in DEFAULT_RATIOS),

@@ -82,10 +82,15 @@ PRESETS = {
 
 
 def add_case_arguments(
-    p, *, omega_ratio: bool = True, output: str = "sphjax-out/run.h5", preset: str = "balanced"
+    p,
+    *,
+    omega_ratio: bool = True,
+    output: str = "sphjax-out/run.h5",
+    preset: str | None = "balanced",
 ):
     """The tank-case options shared by the commands (``--omega-ratio`` unless a command
-    brings its own frequencies; ``preset``: the command's default resolution)."""
+    brings its own frequencies; ``preset``: the command's default resolution, None for a
+    command that picks its own)."""
     p.add_argument("--liquid", choices=sorted(LIQUIDS), default="glycerine")
     p.add_argument("--wall", choices=["free-slip", "no-slip", "no-slip-takeda"], default="no-slip")
     if omega_ratio:
@@ -99,8 +104,8 @@ def add_case_arguments(
         choices=sorted(PRESETS),
         default=preset,
         help="resolution, kernel and sound speed by their measured speed/accuracy trade "
-        "(docs/speed-accuracy.md; default: %(default)s); explicit --rows/--kernel/"
-        "--sound-speed-factor/--dt-factor win",
+        "(docs/speed-accuracy.md" + (f"; default: {preset}" if preset else "") + "); explicit "
+        "--rows/--kernel/--sound-speed-factor/--dt-factor win",
     )
     p.add_argument(
         "--rows",
