@@ -21,7 +21,9 @@ then oil at ω/ω1 = 0.9 fitted the same way (``--oil-rows``).
 
 Each fit appends its iterations to ``OUT/<name>.jsonl`` as they come and its summary to the
 JSON (``--json``, default docs/calibration-studies.json), so an interrupted study keeps what
-it measured. Costs: wall seconds of each fit and of one gradient against one forward run.
+it measured. ``python benchmarks/calibration_studies.py --report FILE`` writes the tables of
+docs/gradients.md from that JSON. Costs: wall seconds of each fit and of one gradient against
+one forward run.
 """
 
 from __future__ import annotations
@@ -162,6 +164,7 @@ def interfoam(a):
         m = res.values["mu"] / float(params.mu)
         first = res.history[0]
         out[key] = dict(rows=rows, m_fitted=m, loss_initial=first["loss"], loss=res.loss,
+                        rms_m_initial=misfit(scene, params, ref, a.members)[0],
                         rms_m=res.rms, iterations=len(res.history) - 1, wall_s=wall,
                         members=a.members)  # fmt: skip
         if key == "glycerine_1.0":
@@ -178,7 +181,64 @@ def interfoam(a):
         print(json.dumps(out, indent=1), flush=True)
 
 
+def twin_markdown(entry) -> str:
+    lines = [
+        "| reference seed | fitted m (true 1, start 3) | error | iterations | loss start → end "
+        "| rms misfit of the maxima [mm] | wall [min] | members (pairs) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in entry["rows"]:
+        lines.append(
+            f"| {r['seed']} | **{r['m_fitted']:.4f}** | {r['error'] * 100:+.1f} % | "
+            f"{r['iterations']} | {r['loss_initial']:.4g} → {r['loss']:.4g} | "
+            f"{r['rms_m'] * 1e3:.2f} | {r['wall_s'] / 60:.0f} | {r['members']} |"
+        )
+    n = len(entry["rows"])
+    lines.append(
+        f"\n{n} reference(s), {entry['particles']} particles, {entry['periods']:g} periods: "
+        f"mean fitted m {entry['mean']:.4f}, spread (std) {entry['spread']:.4f}."
+    )
+    return "\n".join(lines)
+
+
+def interfoam_markdown(entry) -> str:
+    lines = [
+        "| fit | H/dx | fitted m | rms misfit before → after [mm] | loss before → after "
+        "| iterations | wall [min] |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for key in ("glycerine_1.0", "oil_0.9"):
+        if key in entry:
+            r = entry[key]
+            before = r.get("rms_m_initial")
+            b = f"{before * 1e3:.2f}" if before is not None else "-"
+            lines.append(
+                f"| {key.replace('_', ' ω/ω1 = ')} | {r['rows']} | **{r['m_fitted']:.4f}** | "
+                f"{b} → {r['rms_m'] * 1e3:.2f} | {r['loss_initial']:.4g} → {r['loss']:.4g} | "
+                f"{r['iterations']} | {r['wall_s'] / 60:.0f} |"
+            )
+    t = entry.get("glycerine_1.1_transfer")
+    if t:
+        lines.append(
+            f"\nTransfer to ω/ω1 = 1.1 (not fitted): rms misfit {t['rms_m_at_1'] * 1e3:.2f} mm "
+            f"at m = 1, {t['rms_m_fitted'] * 1e3:.2f} mm at the fitted m."
+        )
+    return "\n".join(lines)
+
+
+RENDER = {"twin_rows3": twin_markdown, "twin_rows6": twin_markdown, "interfoam": interfoam_markdown}
+
+
 def main(argv=None):
+    import sys
+
+    if argv is None and "--report" in sys.argv:
+        sys.path.insert(0, str(ROOT / "benchmarks"))
+        import docs_tables
+
+        src = sys.argv[sys.argv.index("--report") + 1]
+        docs_tables.report(src, str(ROOT / "docs" / "gradients.md"), "calibration_studies", RENDER)
+        return
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("what", choices=["twin", "interfoam"])
     ap.add_argument("--rows", type=int, default=6)
