@@ -9,6 +9,8 @@ with ``sphjax.calibrate`` and its ensemble perturbation estimator (``estimator=
     python benchmarks/calibration_studies.py interfoam  # glycerine 1.0 → 1.1, oil 0.9
     python benchmarks/calibration_studies.py twin --rows 3 --seeds 1   # a quicker look
     python benchmarks/calibration_studies.py interfoam --rows 3 --liquids glycerine
+    python benchmarks/calibration_studies.py collect --rows 3   # twin fits stopped early, from
+                                                                # their logs
 
 ``twin``: the reference is the same scene at m = 1 from a start of its own (perturbed by
 10⁻³ dx, seeds 101, 102, 103: a statistical twin, not a bit-identical one); the fit starts
@@ -145,6 +147,29 @@ def twin(a):
              spread=float(np.std(ms)), periods=a.periods, particles=scene.n_particles))  # fmt: skip
 
 
+def collect(a):
+    """The twin rows of fits that were stopped before their end, from their logs
+    (``OUT/twin-rows<R>-seed<S>.jsonl``): the last logged iterate, marked as stopped."""
+    scene, _ = tank("glycerine", a.rows, 1.0)
+    rows = []
+    for seed in range(a.first_seed, a.first_seed + a.seeds):
+        path = os.path.join(a.out, f"twin-rows{a.rows}-seed{seed}.jsonl")
+        if not os.path.exists(path):
+            continue
+        with open(path) as f:
+            log = [json.loads(line) for line in f if line.strip()]
+        last = log[-1]
+        rows.append(dict(seed=seed, m_fitted=last["m"], error=last["m"] - 1.0,
+                         iterations=last["iteration"], loss_initial=log[0]["loss"],
+                         loss=last["loss"], rms_m=None, wall_s=last["t_wall"],
+                         members=a.members, stopped=f"stopped after iteration "
+                         f"{last['iteration']} of {a.iterations}",
+                         m_path=[e["m"] for e in log]))  # fmt: skip
+    ms = [r["m_fitted"] for r in rows]
+    save(a.json, f"twin_rows{a.rows}", dict(rows=rows, mean=float(np.mean(ms)),
+         spread=float(np.std(ms)), periods=a.periods, particles=scene.n_particles))  # fmt: skip
+
+
 def interfoam(a):
     from sphjax.calibrate import load_reference
 
@@ -188,11 +213,16 @@ def twin_markdown(entry) -> str:
         "|---|---|---|---|---|---|---|---|",
     ]
     for r in entry["rows"]:
+        rms = "-" if r["rms_m"] is None else f"{r['rms_m'] * 1e3:.2f}"
+        its = f"{r['iterations']} ({r['stopped']})" if r.get("stopped") else r["iterations"]
         lines.append(
             f"| {r['seed']} | **{r['m_fitted']:.4f}** | {r['error'] * 100:+.1f} % | "
-            f"{r['iterations']} | {r['loss_initial']:.4g} → {r['loss']:.4g} | "
-            f"{r['rms_m'] * 1e3:.2f} | {r['wall_s'] / 60:.0f} | {r['members']} |"
+            f"{its} | {r['loss_initial']:.4g} → {r['loss']:.4g} | {rms} | "
+            f"{r['wall_s'] / 60:.0f} | {r['members']} |"
         )
+        if r.get("m_path"):
+            path = ", ".join(f"{m:.3f}" for m in r["m_path"])
+            lines.append(f"| | m by iteration: {path} | | | | | | |")
     n = len(entry["rows"])
     lines.append(
         f"\n{n} reference(s), {entry['particles']} particles, {entry['periods']:g} periods: "
@@ -240,7 +270,7 @@ def main(argv=None):
         docs_tables.report(src, str(ROOT / "docs" / "gradients.md"), "calibration_studies", RENDER)
         return
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("what", choices=["twin", "interfoam"])
+    ap.add_argument("what", choices=["twin", "interfoam", "collect"])
     ap.add_argument("--rows", type=int, default=6)
     ap.add_argument("--oil-rows", type=int, default=6)
     ap.add_argument("--liquids", default="glycerine,oil", help="interfoam: which fits to run")
@@ -256,7 +286,7 @@ def main(argv=None):
     ap.add_argument("--json", default=str(ROOT / "docs" / "calibration-studies.json"))
     a = ap.parse_args(argv)
     os.makedirs(a.out, exist_ok=True)
-    (twin if a.what == "twin" else interfoam)(a)
+    {"twin": twin, "interfoam": interfoam, "collect": collect}[a.what](a)
 
 
 if __name__ == "__main__":
