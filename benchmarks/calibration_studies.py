@@ -121,6 +121,9 @@ def save(path, key, value):
             data = json.load(f)
     data.setdefault("command", "python benchmarks/calibration_studies.py")
     data["xla_flags"] = os.environ.get("XLA_FLAGS", "")
+    import jax
+
+    data["jax_version"] = jax.__version__
     data[key] = value
     with open(path + ".tmp", "w") as f:
         json.dump(data, f, indent=1)
