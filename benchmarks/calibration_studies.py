@@ -145,9 +145,14 @@ def twin(a):
                          loss_initial=res.history[0]["loss"], loss=res.loss, rms_m=res.rms,
                          wall_s=wall, steps=res.n_steps, members=a.members))  # fmt: skip
         print(f"twin seed {seed}: m = {m:.4f} ({(m - 1) * 100:+.1f} %)", flush=True)
-        ms = [r["m_fitted"] for r in rows]
-        save(a.json, f"twin_rows{a.rows}", dict(rows=rows, mean=float(np.mean(ms)),
-             spread=float(np.std(ms)), periods=a.periods, particles=scene.n_particles))  # fmt: skip
+        save_twin(a, scene, rows)
+
+
+def save_twin(a, scene, rows):
+    """The twin study's entry: its rows, the mean fitted m and its spread."""
+    ms = [r["m_fitted"] for r in rows]
+    save(a.json, f"twin_rows{a.rows}", dict(rows=rows, mean=float(np.mean(ms)),
+         spread=float(np.std(ms)), periods=a.periods, particles=scene.n_particles))  # fmt: skip
 
 
 def collect(a):
@@ -168,9 +173,7 @@ def collect(a):
                          members=a.members, stopped=f"stopped after iteration "
                          f"{last['iteration']} of {a.iterations}",
                          m_path=[e["m"] for e in log]))  # fmt: skip
-    ms = [r["m_fitted"] for r in rows]
-    save(a.json, f"twin_rows{a.rows}", dict(rows=rows, mean=float(np.mean(ms)),
-         spread=float(np.std(ms)), periods=a.periods, particles=scene.n_particles))  # fmt: skip
+    save_twin(a, scene, rows)
 
 
 def interfoam(a):
