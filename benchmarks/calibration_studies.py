@@ -179,7 +179,10 @@ def collect(a):
 def interfoam(a):
     from sphjax.calibrate import load_reference
 
-    out = {}
+    out = {}  # what earlier invocations measured is kept (one liquid at a time)
+    if os.path.exists(a.json):
+        with open(a.json) as f:
+            out = json.load(f).get("interfoam", {})
     g10 = DATA / "interfoam_glycerine_noslip_w1.0.csv"
     g11 = DATA / "interfoam_glycerine_noslip_w1.1.csv"
     oil = DATA / "interfoam_oil_noslip_w0.9.csv"
