@@ -11,11 +11,19 @@ from __future__ import annotations
 import os
 
 import numpy as np
-from matplotlib.figure import Figure
 
 from .tank import period_maxima
 
 __all__ = ["run_figures", "response_figure", "fit_figure"]
+
+
+def Figure(**kw):
+    """A new :class:`matplotlib.figure.Figure`. matplotlib is imported here, at the first
+    figure, not with the package: it costs about a second, which every command would
+    otherwise pay before its first step."""
+    from matplotlib.figure import Figure as _Figure
+
+    return _Figure(**kw)
 
 
 def run_figures(out, length, depth, t, eta, probes, snaps, title="") -> list[str]:

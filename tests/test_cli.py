@@ -393,3 +393,15 @@ def test_calibrate_json_keeps_the_iteration_lines_on_stderr_unless_quiet(
     assert json.loads(out.out)["iterations"] == 2
     lines = [line for line in out.err.splitlines() if "iter" in line]
     assert len(lines) == (0 if quiet else 2), out.err
+
+
+def test_the_commands_start_without_matplotlib():
+    # matplotlib costs about a second of import; the figures import it when they draw, so a
+    # command's time to its first step does not carry it
+    import subprocess
+    import sys
+
+    code = "import sys, sphjax.cli, sphjax.cli_sweep, sphjax.cli_calibrate; " \
+        "print('matplotlib' in sys.modules)"  # fmt: skip
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
