@@ -49,6 +49,7 @@ CASES = {
 }
 DEPTH, LENGTH, DX = 0.06, 1.0, 0.002
 WALL_BAND = 0.02  # [m]: overhangs closer than this to a side wall are counted as at the wall
+OVERHANG_COLUMN = 2.0  # the column width of sphjax.fields.overhangs, in dx (its default)
 PROBES = (0.01, 0.05, 0.5)
 SNAPSHOTS_PER_PERIOD = 16
 ONE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
@@ -141,6 +142,17 @@ def run_case(case: str, out: str, poll_s: float = 60.0) -> int:
 # ---- report ---------------------------------------------------------------------------------
 
 
+def _longest_run(xs, width) -> float:
+    """Length [m] of the longest run of adjacent columns ``width`` wide among the column
+    centres ``xs`` [m]; 0 for none."""
+    cols = sorted({int(round(x / width - 0.5)) for x in xs})
+    best = run = 0
+    for k, c in enumerate(cols):
+        run = run + 1 if k and c == cols[k - 1] + 1 else 1
+        best = max(best, run)
+    return best * width
+
+
 def _load(case: str, out: str):
     """(status, scene dict, records t/eta, snapshots, meta) of a finished run or of the
     checkpoint of one under way; None when neither exists."""
@@ -200,7 +212,9 @@ def analyse(case: str, out: str) -> dict | None:
         res["probes"] = {f"{p:g}": {"per_period_max": []} for p in PROBES}
     st, sx, sv, sd, sw = (np.asarray(snaps[k]) for k in ("t", "x", "v", "delta", "vort"))
     res["snapshots"] = len(st)
-    found = [[f for f in overhangs(sx[i], DX) if f[4]] for i in range(len(st))]  # attached
+    found = [
+        [f for f in overhangs(sx[i], DX, column=OVERHANG_COLUMN) if f[4]] for i in range(len(st))
+    ]  # attached
     over = [float(st[i]) for i in range(len(st)) if found[i]]
     res["overturning_snapshots"] = len(over)
     res["overturning_periods"] = [round(s / period, 2) for s in over]
@@ -209,6 +223,14 @@ def analyse(case: str, out: str) -> dict | None:
     crest = [i for i in range(len(st)) if any(WALL_BAND < f[0] < LENGTH - WALL_BAND
                                                for f in found[i])]  # fmt: skip
     res["crest_overturning_snapshots"] = len(crest)
+    # how far each crest's overhang reaches along the tank: its longest run of adjacent
+    # overhanging columns (overhangs() bins in columns of 2 dx); a plunging crest reaches
+    # a good part of the depth, a few particles tipping over at a bore's front do not
+    extent = [_longest_run([f[0] for f in found[i] if WALL_BAND < f[0] < LENGTH - WALL_BAND],
+                           OVERHANG_COLUMN * DX) for i in crest]  # fmt: skip
+    res["crest_overhang_extent_max"] = max(extent, default=0.0)
+    res["crest_overhang_extent_median"] = float(np.median(extent)) if extent else 0.0
+    res["crest_overhangs_over_half_depth"] = sum(e >= DEPTH / 2 for e in extent)
     res["crest_overturning_periods"] = [round(float(st[i]) / period, 2) for i in crest]
     res["_crests"] = [(i, [f[0] for f in found[i] if WALL_BAND < f[0] < LENGTH - WALL_BAND])
                       for i in crest]  # fmt: skip
@@ -310,10 +332,11 @@ def _crest_figure(results, path, per_case=3):
 def _markdown(results) -> str:
     lines = [
         "| case | status | periods | η max 1 / 5 / 50 cm [mm] (mean ± std) | overturning "
-        "snapshots (crests) | δ99 / δ* at 4H [mm] (left, right) | eq. 9 at 4H [mm] "
+        "snapshots (crests) | crest overhang: longest, median [mm]; ≥ H/2 "
+        "| δ99 / δ* at 4H [mm] (left, right) | eq. 9 at 4H [mm] "
         "| max volume error | particles outside | re-run share | longest chunk [steps] "
         "| wall / CPU [h] |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         pr = r["probes"]
@@ -341,7 +364,10 @@ def _markdown(results) -> str:
             f"| {r['case']} | {r['status']} | {r['periods_reached']:.2f} of {r['periods']} "
             f"| {eta or '- (under 2 periods)'} "
             f"| {r['overturning_snapshots']}/{r['snapshots']} "
-            f"({r['crest_overturning_snapshots']}) | {bl or '-'} "
+            f"({r['crest_overturning_snapshots']}) "
+            f"| {r['crest_overhang_extent_max'] * 1e3:.0f}, "
+            f"{r['crest_overhang_extent_median'] * 1e3:.0f}; "
+            f"{r['crest_overhangs_over_half_depth']} | {bl or '-'} "
             f"| {r['blasius_eq9_4H'] * 1e3:.1f} | {r['volume_error_max'] * 100:.3f} % "
             f"| {r['particles_outside_max']} | {'-' if share is None else f'{share:.3f}'} "
             f"| {r.get('longest_chunk_steps', '-')} (bound {r['chunk_bound_steps_max']}) "
@@ -365,7 +391,10 @@ outer flow. Volume error: the largest |V0 Σ 1/(1 + δ) / (L H) − 1| over the 
 neighbour overflow or to locate a blow-up, of all steps advanced. Overturning snapshots: those
 with liquid attached to the main body above air (`sphjax.fields.overhangs`); in brackets,
 those where this happens more than 2 cm from a side wall (a crest curling over, not the
-run-up jet folding back onto the wall). Wall / CPU: "over N steps" when the run was
+run-up jet folding back onto the wall). Crest overhang: how far the overhang of a crest
+reaches along the tank (its longest run of adjacent overhanging columns, 2 dx each), the
+longest and the median over those snapshots, and the number of snapshots where it reaches
+H/2 = 30 mm or more. Wall / CPU: "over N steps" when the run was
 resumed by a later, faster version of sphjax: only the steps that version advanced are
 timed, and the whole run is priced at their cost per step.
 
@@ -373,9 +402,33 @@ timed, and the whole run is priced at their cost per step.
 FOOTER = """
 The paper (§VI-B/C): no-slip oil does not overturn, free-slip oil does; the no-slip boundary
 layer is 8 mm thick at 4H, against 7 mm from Blasius (eq. 9 here is the scale √(2xH/Re);
-a Blasius layer's δ99 is ≈ 4.9 √(νx/U)). Here the no-slip run's crests do curl over (the
-close-ups below): on that point sphjax disagrees with the paper.
+a Blasius layer's δ99 is ≈ 4.9 √(νx/U)).
 """
+
+
+def _overturning_text(results) -> str:
+    """What the overhangs of the no-slip and free-slip runs at ω/ω1 = 1.2 show, in numbers."""
+    by = {r["case"]: r for r in results}
+    ns, fs = by.get("no-slip-1.2"), by.get("free-slip-1.2")
+    if ns is None or fs is None:
+        return ""
+    mm = lambda r, k: f"{r[k] * 1e3:.0f} mm"  # noqa: E731
+    return (
+        f"\nAt ω/ω1 = 1.2 the no-slip crests do tip over, in {ns['crest_overturning_snapshots']}"
+        f" of {ns['snapshots']} snapshots against free-slip's "
+        f"{fs['crest_overturning_snapshots']} of {fs['snapshots']} (the close-ups below), so "
+        "sphjax does not reproduce the paper's no-slip wave that does not overturn. The "
+        "overhangs differ in size as much as in number: the no-slip ones reach at most "
+        f"{mm(ns, 'crest_overhang_extent_max')} along the tank (median "
+        f"{mm(ns, 'crest_overhang_extent_median')}) and "
+        f"{ns['crest_overhangs_over_half_depth'] or 'none'} reach H/2; the free-slip ones "
+        "reach up to "
+        f"{mm(fs, 'crest_overhang_extent_max')} (median "
+        f"{mm(fs, 'crest_overhang_extent_median')}), {fs['crest_overhangs_over_half_depth']} "
+        "of them H/2 or more.\n"
+    )
+
+
 FIGURE = "\n![vorticity, free-slip beside no-slip at the same times](oil-vorticity.png)\n"
 CRESTS = """
 The first crests counted as overturning, per run (particles coloured by vorticity):
@@ -394,7 +447,14 @@ def report(out: str, docs: str) -> None:
     table = _markdown(results)
     figure = _vorticity_figure(results, os.path.join(docs, "oil-vorticity.png"))
     crests = _crest_figure(results, os.path.join(docs, "oil-crests.png"))
-    text = HEADER + table + FOOTER + (FIGURE if figure else "") + (CRESTS if crests else "")
+    text = (
+        HEADER
+        + table
+        + FOOTER
+        + _overturning_text(results)
+        + (FIGURE if figure else "")
+        + (CRESTS if crests else "")
+    )
     with open(os.path.join(docs, "oil-runs.md.tmp"), "w") as f:
         f.write(text)
     os.replace(os.path.join(docs, "oil-runs.md.tmp"), os.path.join(docs, "oil-runs.md"))
