@@ -38,7 +38,7 @@ import numpy as np
 import optax
 
 from .config import ConfigError, Params, Scene
-from .ensemble import EnsembleObjective
+from .ensemble import EnsembleObjective, ensemble_mesh
 from .figures import fit_figure
 from .grad import Objective, period_soft_maxima
 from .io import _write_params, atomic_h5, scene_to_dict
@@ -332,6 +332,7 @@ def calibrate(
     tangent_filter: str = "reset",
     scale: float = 1e-3,
     seed: int = 0,
+    mesh="auto",
 ) -> FitResult:
     """Fit ``names`` (from α, μ, ω, A, c_s) of ``params`` to ``reference`` by Adam.
 
@@ -356,7 +357,9 @@ def calibrate(
     (``window_periods`` excitation periods, filter ``tangent_filter``; biased, for study);
     "auto" (default) is "exact" up to ``EXACT_STEPS`` steps and "perturbation" beyond. With an
     ensemble the loss, the gradient and ``rms`` are ensemble means, and ``fitted``/``first``
-    are the first member's series.
+    are the first member's series. ``mesh``: the devices the ensemble's runs are shared
+    over (:func:`sphjax.ensemble.ensemble_mesh`; "auto": all visible devices that divide
+    them, None: one device).
     Adam (optax) steps θ = log(p/p0) with a
     cosine-decayed ``learning_rate`` and momentum ``b1`` = 0.5 (optax's 0.9 overshoots a
     near-quadratic minimum by tens of percent and needs ≫ 30 iterations to settle).
@@ -430,7 +433,9 @@ def calibrate(
         window = max(1, round(window_periods * period / (record_every * dt))) * record_every
         obj = EnsembleObjective(
             scene, params, loss, members=members, estimator=estimator, sigma=sigma,
-            window=window, filter=tangent_filter, scale=scale, seed=seed, **common,
+            window=window, filter=tangent_filter, scale=scale, seed=seed,
+            mesh=ensemble_mesh(2 * members if estimator == "perturbation" else members, mesh),
+            **common,
         )  # fmt: skip
         grad_fn = obj.value_and_grad
         member0 = lambda r: jax.tree.map(lambda a: a[0], r)

@@ -18,8 +18,13 @@ import os
 import sys
 import time
 
+import jax
+import numpy as np
+
 from .calibrate import ESTIMATORS, calibrate, load_reference, plot_fit, write_fit
 from .config import ConfigError
+from .devices import cpu_devices, split_cpu
+from .ensemble import ensemble_mesh
 from .progress import Progress, format_seconds
 from .sloshing import CaseOptions, add_case_arguments, build_case, refuse
 from .tank import excitation_period
@@ -92,6 +97,14 @@ def register(subparsers) -> None:
         help="tangent estimator: window [excitation periods] after which the tangent is reset",
     )
     c.add_argument("--seed", type=int, default=0, help="ensemble: the starts' seed")
+    c.add_argument(
+        "--devices",
+        type=int,
+        default=None,
+        metavar="N",
+        help="ensemble: share its runs over N devices (default: on a CPU host one device per "
+        "core, at most one per run; elsewhere all visible devices that divide the runs)",
+    )
     c.set_defaults(dt_factor=0.9)  # --dt-factor comes with the case options
     # Not used by a fit (the probes are the reference's, the duration the reference's or
     # --t-end): None unless given, and refused when given.
@@ -138,6 +151,13 @@ class CalibrateOptions:
     sigma: float
     window_periods: float
     seed: int
+    devices: int | None = None
+
+    @property
+    def runs(self) -> int:
+        """Systems one gradient estimate advances: 2 per member (perturbation, and auto, which
+        is perturbation over a whole record), 1 per member (tangent) or 1 (exact)."""
+        return _runs(self.estimator, self.members)
 
     @classmethod
     def from_args(cls, a) -> CalibrateOptions:
@@ -177,6 +197,15 @@ class CalibrateOptions:
             raise ConfigError(f"--window-periods {a.window_periods}: give a value > 0, e.g. 0.05")
         if not (math.isfinite(a.sigma) and 0 < a.sigma <= 1):
             raise ConfigError(f"--sigma {a.sigma}: give a value in (0, 1], e.g. 0.1")
+        if a.devices is not None and a.devices < 1:
+            raise ConfigError(f"--devices {a.devices} must be ≥ 1 (e.g. --devices 1)")
+        runs = _runs(a.estimator, a.members)
+        if a.devices is not None and runs % a.devices:
+            fits = [d for d in range(1, runs + 1) if runs % d == 0 and d <= 2 * a.devices]
+            raise ConfigError(
+                f"--devices {a.devices} does not divide the ensemble's {runs} runs: use "
+                + " or ".join(f"--devices {d}" for d in fits[-2:])
+            )
         names = tuple(s.strip() for s in a.fit.split(",") if s.strip())
         if not names:
             raise ConfigError(f"--fit {a.fit!r}: name a parameter to fit, e.g. --fit alpha")
@@ -185,7 +214,7 @@ class CalibrateOptions:
             CaseOptions.from_args(a), a.reference, _probe_map(a.reference_probes), names,
             a.iterations, a.learning_rate, a.t_end, a.fit_from, a.records_per_period, a.mode,
             int(a.remat) if a.remat.isdigit() else a.remat, a.statistic, a.estimator,
-            a.members, a.sigma, a.window_periods, a.seed,
+            a.members, a.sigma, a.window_periods, a.seed, a.devices,
         )  # fmt: skip
 
 
@@ -212,9 +241,27 @@ def iteration_log(names, iterations: int, enabled: bool, stream=None):
     return log
 
 
+def _runs(estimator: str, members: int) -> int:
+    return {"exact": 1, "tangent": members}.get(estimator, 2 * members)
+
+
+def _mesh(runs: int, devices: int | None):
+    """The ensemble's mesh: all visible devices that divide the runs, or the first
+    ``devices`` of them (refused when fewer are visible)."""
+    if devices is None:
+        return "auto"
+    visible = jax.devices()
+    if devices > len(visible):
+        raise ConfigError(f"--devices {devices}: only {len(visible)} visible")
+    if devices == 1:
+        return None
+    return jax.sharding.Mesh(np.asarray(visible[:devices]), ("member",))
+
+
 def cmd_calibrate(a) -> int:
     o = CalibrateOptions.from_args(a)
     c = o.case
+    split_cpu(cpu_devices(o.runs, o.devices))  # before JAX starts (the case's arrays)
     tc = build_case(c)
     scene, params = tc.scene, tc.params
     if c.omega is not None:
@@ -226,6 +273,7 @@ def cmd_calibrate(a) -> int:
     ref = load_reference(o.reference, probes=o.reference_probes, scene=scene)
     if o.statistic == "maxima":
         ref = ref.maxima(float(excitation_period(params)))
+    mesh = ensemble_mesh(o.runs, _mesh(o.runs, o.devices))
     fit = calibrate(
         scene,
         params,
@@ -247,6 +295,7 @@ def cmd_calibrate(a) -> int:
         sigma=o.sigma,
         window_periods=o.window_periods,
         seed=o.seed,
+        mesh=mesh,
     )
     write_fit(c.output, fit, scene, params)
     figure = None
@@ -262,6 +311,7 @@ def cmd_calibrate(a) -> int:
         "iterations": len(fit.history) - 1,
         "estimator": fit.estimator,
         "members": fit.members,
+        "devices": 1 if mesh is None or fit.estimator == "exact" else mesh.size,
         "reference": ref.path,
         "reference_kind": ref.kind,
         "probes": ref.probe_x.tolist(),

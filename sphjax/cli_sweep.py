@@ -17,6 +17,7 @@ import jax
 
 from . import __version__
 from .config import ConfigError
+from .devices import cpu_devices, split_cpu
 from .figures import response_figure, run_figures
 from .io import read_result
 from .sloshing import CaseOptions, add_case_arguments, build_case, refuse
@@ -211,42 +212,14 @@ class SweepOptions:
         )  # fmt: skip
 
 
-def cpu_devices(members: int, devices: int | None) -> int:
-    """How many CPU devices the sweep asks JAX for: ``--devices`` when given, else one per
-    core this process may run on, at most one per member. Two host devices ran a batch of 8
-    1.7-1.8× faster than one on 2 cores (docs/sweeps.md), where XLA's own threads gain little
-    at these sizes."""
-    if devices is not None:
-        return devices
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        cores = os.cpu_count() or 1
-    return max(1, min(cores, members))
-
-
-def _split_cpu(n: int) -> None:
-    """Make the CPU backend ``n`` devices, unless the user chose (XLA_FLAGS'
-    xla_force_host_platform_device_count, JAX_NUM_CPU_DEVICES) or JAX has started already
-    (a sweep called from Python, where the devices are the caller's)."""
-    if n <= 1 or "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
-        return
-    if jax.config.jax_num_cpu_devices != -1:
-        return
-    try:
-        jax.config.update("jax_num_cpu_devices", n)
-    except RuntimeError:  # backends already initialised: keep their devices
-        pass
-
-
 def _start_devices(o: SweepOptions) -> None:
-    """Before the devices are listed: on one host, a CPU device per core (:func:`cpu_devices`);
-    with ``--distributed``, the multi-process start."""
+    """Before the devices are listed: on one host, a CPU device per core
+    (:func:`sphjax.devices.cpu_devices`); with ``--distributed``, the multi-process start."""
     given = [o.coordinator, o.num_processes, o.process_id]
     if not o.distributed:
         if any(v is not None for v in given):
             raise ConfigError("--coordinator, --num-processes and --process-id need --distributed")
-        _split_cpu(cpu_devices(len(o.omega_ratios), o.devices))
+        split_cpu(cpu_devices(len(o.omega_ratios), o.devices))
         return
     env = ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID")
     for i, name in enumerate(env):

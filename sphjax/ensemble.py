@@ -48,9 +48,17 @@ from .integrate import prime
 from .kernels import kernel_w
 from .neighbours import Neighbours, allocate, enlarged
 from .run import simulate
+from .scan import simulate_members
 from .state import State, initial_state
 
-__all__ = ["ESTIMATORS", "FILTERS", "perturbed_states", "tangent_filter", "EnsembleObjective"]
+__all__ = [
+    "ESTIMATORS",
+    "FILTERS",
+    "perturbed_states",
+    "tangent_filter",
+    "ensemble_mesh",
+    "EnsembleObjective",
+]
 
 FILTERS = ("none", "reset", "smooth")
 
@@ -67,6 +75,19 @@ def perturbed_states(scene: Scene, params: Params, members: int, scale: float = 
     noise = jax.random.normal(jax.random.PRNGKey(seed), (members,) + s0.x.shape, s0.x.dtype)
     xs = s0.x[None] + (scale * scene.dx) * noise
     return jax.vmap(lambda x: dataclasses.replace(s0, x=x))(xs)
+
+
+def ensemble_mesh(runs: int, mesh="auto"):
+    """The mesh an ensemble of ``runs`` systems is sharded over. ``"auto"``: a one-axis mesh
+    ``("member",)`` over the most visible devices, up to ``runs``, that divide ``runs``
+    (None on one device); None: one device; a :class:`jax.sharding.Mesh` as it is."""
+    if mesh is None or isinstance(mesh, jax.sharding.Mesh):
+        return mesh
+    if mesh != "auto":
+        raise ConfigError(f"mesh={mesh!r} must be 'auto', None or a jax.sharding.Mesh")
+    devices = jax.devices()
+    d = max(k for k in range(1, min(len(devices), runs) + 1) if runs % k == 0)
+    return None if d == 1 else jax.sharding.Mesh(np.asarray(devices[:d]), ("member",))
 
 
 def _smooth(scene: Scene, x, idx, fields):
@@ -175,7 +196,10 @@ class EnsembleObjective:
     [M, len(names)]; ``values(v)`` the members' losses at ``v`` itself (forward only, M runs).
     ``neighbours``: one member's list to start from (e.g. ``first_list()`` of an objective
     whose runs enlarged it), else one allocated for the start; an overflow re-runs with a
-    larger list.
+    larger list. ``mesh``: a one-axis :class:`jax.sharding.Mesh` whose devices share the
+    runs (each advances its own, with its own rebuild decision; the runs, and the members
+    for ``values``, a multiple of its size, else that call runs on one device), or None
+    (one device; :func:`ensemble_mesh` picks one). The estimates are the same to rounding.
     """
 
     scene: Scene
@@ -198,9 +222,12 @@ class EnsembleObjective:
     seed: int = 0
     allow_unstable: bool = False
     neighbours: Neighbours | None = None
+    mesh: jax.sharding.Mesh | None = None
 
     def __post_init__(self):
         self.names = _check_names(self.params, self.names)
+        if self.mesh is not None and len(self.mesh.axis_names) != 1:
+            raise ConfigError(f"mesh must have one axis (the runs), not {self.mesh.axis_names}")
         check_run(self.scene, self.params, allow_unstable=self.allow_unstable)
         if self.params.rho0.ndim != 0:
             raise ConfigError("EnsembleObjective takes one parameter set, not a batch")
@@ -239,7 +266,7 @@ class EnsembleObjective:
         return 2 * self.members if self.estimator == "perturbation" else self.members
 
     def _compile(self):
-        scene, base, names, nb1 = self.scene, self.params, self.names, self._nb1
+        scene, base, names, nb1, mesh = self.scene, self.params, self.names, self._nb1, self.mesh
         dt = jnp.asarray(self.dt, base.dtype)
         starts = self.starts
 
@@ -250,11 +277,14 @@ class EnsembleObjective:
             pb = pb.replace(**{n: pvals[:, i] for i, n in enumerate(names)})
             nb0 = jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + a.shape), nb1)
             s = jax.vmap(lambda pp, st, nn: prime(scene, pp, st, nn))(pb, states, nb0)
-            _, nb_out, records, _ = simulate(
-                scene, pb, s, nb0, n_steps=self.n_steps, dt=jnp.broadcast_to(dt, (b,)),
-                observe=self.observe, record_every=self.record_every, batched=True,
-                remat="none", between_records=self._filter,
-            )  # fmt: skip
+            kw = dict(n_steps=self.n_steps, dt=jnp.broadcast_to(dt, (b,)), observe=self.observe,
+                      record_every=self.record_every, batched=True, remat="none",
+                      between_records=self._filter)  # fmt: skip
+            if mesh is not None and b % mesh.size == 0:  # each device its share of the runs
+                _, nb_out, records, _ = simulate_members(scene, pb, s, nb0, mesh=mesh, block=None,
+                                                         **kw)  # fmt: skip
+            else:
+                _, nb_out, records, _ = simulate(scene, pb, s, nb0, **kw)
             return jax.vmap(self.loss)(records), (records, nb_out)
 
         m = self.members

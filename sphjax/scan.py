@@ -181,10 +181,11 @@ simulate_jit = jax.jit(
 
 @functools.partial(
     jax.jit,
-    static_argnames=("scene", "n_steps", "observe", "record_every", "batched", "mesh", "block"),
-)
+    static_argnames=("scene", "n_steps", "observe", "record_every", "batched", "mesh", "block",
+                     "remat", "between_records"),
+)  # fmt: skip
 def simulate_members(
-    scene, params, state, nb, *, n_steps, dt, observe, record_every, batched, mesh, block
+    scene, params, state, nb, *, n_steps, dt, observe, record_every, batched, mesh, block, **extra
 ):
     """:func:`simulate` of a batch split over the devices of ``mesh`` (``shard_map`` over its
     one axis: each device advances its own members, with its own rebuild decision and no
@@ -192,7 +193,8 @@ def simulate_members(
     together, the blocks one after another (``lax.map``) in the same program. Returns what
     ``simulate(batched=True)`` returns, the rebuild count summed over devices and blocks.
     Blocks of one run the unbatched step (no vmap at all: its gathers are the single-system
-    ones, and each member rebuilds only when it needs to)."""
+    ones, and each member rebuilds only when it needs to). ``extra`` goes to :func:`simulate`
+    (``remat``, ``between_records``)."""
     assert batched
 
     def local(params, state, nb, dt):
@@ -201,7 +203,7 @@ def simulate_members(
 
         def one(args):
             p, s, n, d = args
-            kw = dict(n_steps=n_steps, observe=observe, record_every=record_every)
+            kw = dict(n_steps=n_steps, observe=observe, record_every=record_every, **extra)
             return simulate(scene, p, s, n, dt=d, batched=m > 1, **kw)
 
         if m == 1:

@@ -305,6 +305,14 @@ REF_ARGS += ["--tank-height", "0.05", "--rows", "4", "--amplitude", "0.004", "--
             ["calibrate", *REF_ARGS, "--rows", "0"],
             "--rows 0 must be ≥ 1",
         ),
+        (
+            ["calibrate", *REF_ARGS, "--estimator", "perturbation", "--devices", "3"],
+            "--devices 3 does not divide the ensemble's 8 runs: use --devices 2 or --devices 4",
+        ),
+        (
+            ["calibrate", *REF_ARGS, "--devices", "0"],
+            "--devices 0 must be ≥ 1 (e.g. --devices 1)",
+        ),
     ],
 )
 def test_bad_input_is_refused_by_option_value_and_fix(argv, says, tmp_path, capsys):

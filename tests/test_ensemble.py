@@ -2,6 +2,10 @@
 the ensemble-averaged loss against central differences."""
 
 import math
+import os
+import subprocess
+import sys
+import textwrap
 
 import jax
 import jax.numpy as jnp
@@ -137,3 +141,49 @@ def test_the_perturbation_estimate_follows_central_differences_of_the_ensemble_l
     assert np.sign(est) == np.sign(fd)
     assert abs(est - fd) < 3 * math.hypot(est_se, fd_se)
     assert ens.runs == 12 and ens.last_grads.shape == (6, 1)
+
+
+SHARDED = textwrap.dedent(
+    """
+    import os, sys
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    import jax, jax.numpy as jnp, numpy as np
+    from sphjax import scenes
+    from sphjax.ensemble import EnsembleObjective, ensemble_mesh
+    from sphjax.probes import depth_at
+    assert len(jax.devices()) == 2, jax.devices()
+    scene, params = scenes.sloshing_tank(length=0.3, depth=0.06, rows=3, omega_ratio=1.0)
+    obs = lambda sc, p, s: {"depth": depth_at(sc, s.x, jnp.asarray([0.02, 0.15], s.x.dtype))}
+    loss = lambda r: jnp.mean((r["depth"] - 0.06) ** 2) * 1e4
+    kw = dict(names=("mu",), n_steps=600, dt=2e-4, observe=obs, record_every=20, members=2)
+    mesh = ensemble_mesh(4)
+    assert mesh.size == 2 and ensemble_mesh(3) is None and ensemble_mesh(4, None) is None
+    out = {}
+    for name, m in (("one", None), ("two", mesh)):
+        ens = EnsembleObjective(scene, params, loss, mesh=m, **kw)
+        val, g = ens.value_and_grad()
+        out[name] = np.r_[ens.last_losses, ens.last_grads[:, 0], ens.values()]
+    np.savez(sys.argv[1], mu=float(params.mu), **out)
+    """
+)
+
+
+def test_the_ensemble_shared_over_two_devices_equals_one_device(tmp_path):
+    """The runs of an estimate (2 pairs: 4 runs) over two CPU devices, each advancing its
+    own with its own rebuild decisions: the losses, the members' gradients and the forward
+    values equal the one-device ones to float32 rounding (600 steps, before the chaos)."""
+    out = tmp_path / "ens.npz"
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    proc = subprocess.run(
+        [sys.executable, "-c", SHARDED, str(out)], capture_output=True, text=True, env=env
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    got = np.load(out)
+    one, two = got["one"], got["two"]
+    losses = np.r_[0:4, 6:8]
+    np.testing.assert_allclose(two[losses], one[losses], rtol=1e-4)
+    # a member's gradient is (L+ - L-)/(2σ μ): the losses' rounding over 2σ μ
+    grads = slice(4, 6)
+    np.testing.assert_allclose(
+        two[grads], one[grads], atol=1e-4 * one[losses].max() / (0.2 * got["mu"])
+    )

@@ -145,15 +145,14 @@ def test_sharded_over_two_host_devices_equals_unsharded(tiny, tmp_path):
 def test_the_sweep_command_splits_a_cpu_host_into_a_device_per_core():
     """``sphjax sweep`` asks JAX for one CPU device per core it may run on (at most one per
     member; ``--devices`` when given), and keeps the user's own XLA_FLAGS split."""
-    from sphjax.cli_sweep import cpu_devices
+    from sphjax.devices import cpu_devices
 
     cores = len(os.sched_getaffinity(0))
     assert cpu_devices(8, None) == min(cores, 8)
     assert cpu_devices(1, None) == 1
     assert cpu_devices(8, 3) == 3
     code = (
-        "from sphjax.cli_sweep import _split_cpu; import jax; _split_cpu(3); "
-        "print(jax.device_count())"
+        "from sphjax.devices import split_cpu; import jax; split_cpu(3); print(jax.device_count())"
     )
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES")}
     for flags, want in ((None, "3"), ("--xla_force_host_platform_device_count=2", "2")):

@@ -1,0 +1,41 @@
+"""CPU devices for batches: one per core, asked for before JAX starts.
+
+XLA's CPU backend is one device that runs one program at a time; its own threads gain little
+on the small arrays of a step. A batch (a sweep's members, a calibration ensemble's runs)
+sharded over one CPU device per core runs its shares side by side: two host devices ran a
+batch of 8 1.7-1.8× faster than one on 2 cores (docs/sweeps.md).
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax
+
+__all__ = ["cpu_devices", "split_cpu"]
+
+
+def cpu_devices(runs: int, devices: int | None) -> int:
+    """How many CPU devices a command asks JAX for: ``devices`` when given, else one per core
+    this process may run on, at most one per run of the batch."""
+    if devices is not None:
+        return devices
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, runs))
+
+
+def split_cpu(n: int) -> None:
+    """Make the CPU backend ``n`` devices, unless the user chose (XLA_FLAGS'
+    xla_force_host_platform_device_count, JAX_NUM_CPU_DEVICES) or JAX has started already
+    (a command called from Python, where the devices are the caller's)."""
+    if n <= 1 or "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+        return
+    if jax.config.jax_num_cpu_devices != -1:
+        return
+    try:
+        jax.config.update("jax_num_cpu_devices", n)
+    except RuntimeError:  # backends already initialised: keep their devices
+        pass
