@@ -82,7 +82,15 @@ def twin_reference(scene, params, periods, seed, out):
     )
 
 
-def fit(name, scene, params, ref, m0, a, out):
+def method(liquid) -> dict:
+    """What ``calibrate`` needs for a liquid beyond the scene: oil is rezoned every 0.1 s, the
+    paper's method (and the default of ``sphjax run --liquid oil``). At H/dx = 3 and 6 eq. 7
+    refuses it, but rezoned it ran the 10 periods at ω/ω1 = 0.9 (without rezoning it blew up
+    at t ≈ 8.3 s at both)."""
+    return dict(rezone_interval=0.1, allow_unstable=True) if liquid == "oil" else {}
+
+
+def fit(name, scene, params, ref, m0, a, out, **extra):
     from sphjax.calibrate import calibrate
 
     log_path = os.path.join(out, name + ".jsonl")
@@ -99,18 +107,18 @@ def fit(name, scene, params, ref, m0, a, out):
     res = calibrate(
         scene, params.replace(mu=mu_liquid * m0), ref, names=("mu",), iterations=a.iterations,
         learning_rate=a.learning_rate, estimator="perturbation", members=a.members,
-        sigma=a.sigma, log=log, tol=a.tol,
+        sigma=a.sigma, log=log, tol=a.tol, **extra,
     )  # fmt: skip
     return res, time.perf_counter() - t0
 
 
-def misfit(scene, params, ref, members):
+def misfit(scene, params, ref, members, **extra):
     """Ensemble-mean rms misfit [m] of the per-period maxima at ``params`` (no fit)."""
     from sphjax.calibrate import calibrate
 
     # iterations=0: forward runs only, no gradient
     r = calibrate(scene, params, ref, names=("mu",), iterations=0, estimator="perturbation",
-                  members=members)  # fmt: skip
+                  members=members, **extra)  # fmt: skip
     return r.rms, r.loss
 
 
@@ -194,11 +202,13 @@ def interfoam(a):
         scene, params = tank(liquid, rows, ratio)
         period = 2 * math.pi / float(params.omega)
         ref = load_reference(path, probes=PROBES, scene=scene).maxima(period)
-        res, wall = fit(f"interfoam-{key}-rows{rows}", scene, params, ref, 1.0, a, a.out)
+        extra = method(liquid)
+        res, wall = fit(f"interfoam-{key}-rows{rows}", scene, params, ref, 1.0, a, a.out, **extra)
         m = res.values["mu"] / float(params.mu)
         first = res.history[0]
         out[key] = dict(rows=rows, m_fitted=m, loss_initial=first["loss"], loss=res.loss,
-                        rms_m_initial=misfit(scene, params, ref, a.members)[0],
+                        rms_m_initial=misfit(scene, params, ref, a.members, **extra)[0],
+                        rezone_interval=extra.get("rezone_interval"),
                         rms_m=res.rms, iterations=len(res.history) - 1, wall_s=wall,
                         members=a.members)  # fmt: skip
         if key == "glycerine_1.0":
