@@ -48,7 +48,7 @@ from .integrate import prime
 from .kernels import kernel_w
 from .neighbours import Neighbours, allocate, enlarged
 from .run import simulate
-from .scan import simulate_members
+from .scan import resolve_member_block, simulate_members
 from .state import State, initial_state
 
 __all__ = [
@@ -199,7 +199,10 @@ class EnsembleObjective:
     larger list. ``mesh``: a one-axis :class:`jax.sharding.Mesh` whose devices share the
     runs (each advances its own, with its own rebuild decision; the runs, and the members
     for ``values``, a multiple of its size, else that call runs on one device), or None
-    (one device; :func:`ensemble_mesh` picks one). The estimates are the same to rounding.
+    (one device; :func:`ensemble_mesh` picks one). ``member_block``: runs vmapped together
+    on a device, the blocks one after another (:func:`sphjax.scan.resolve_member_block`;
+    "auto": one at a time on a CPU, all together elsewhere). The estimates are the same to
+    rounding whatever the mesh and the blocks.
     """
 
     scene: Scene
@@ -223,11 +226,13 @@ class EnsembleObjective:
     allow_unstable: bool = False
     neighbours: Neighbours | None = None
     mesh: jax.sharding.Mesh | None = None
+    member_block: int | str | None = "auto"
 
     def __post_init__(self):
         self.names = _check_names(self.params, self.names)
         if self.mesh is not None and len(self.mesh.axis_names) != 1:
             raise ConfigError(f"mesh must have one axis (the runs), not {self.mesh.axis_names}")
+        self._block = resolve_member_block(self.member_block)
         check_run(self.scene, self.params, allow_unstable=self.allow_unstable)
         if self.params.rho0.ndim != 0:
             raise ConfigError("EnsembleObjective takes one parameter set, not a batch")
@@ -266,7 +271,8 @@ class EnsembleObjective:
         return 2 * self.members if self.estimator == "perturbation" else self.members
 
     def _compile(self):
-        scene, base, names, nb1, mesh = self.scene, self.params, self.names, self._nb1, self.mesh
+        scene, base, names, nb1 = self.scene, self.params, self.names, self._nb1
+        mesh, block = self.mesh, self._block
         dt = jnp.asarray(self.dt, base.dtype)
         starts = self.starts
 
@@ -280,11 +286,14 @@ class EnsembleObjective:
             kw = dict(n_steps=self.n_steps, dt=jnp.broadcast_to(dt, (b,)), observe=self.observe,
                       record_every=self.record_every, batched=True, remat="none",
                       between_records=self._filter)  # fmt: skip
-            if mesh is not None and b % mesh.size == 0:  # each device its share of the runs
-                _, nb_out, records, _ = simulate_members(scene, pb, s, nb0, mesh=mesh, block=None,
-                                                         **kw)  # fmt: skip
-            else:
+            shard = mesh if mesh is not None and b % mesh.size == 0 else None
+            d = 1 if shard is None else shard.size
+            blk = block if block is not None and (b // d) % block == 0 else None
+            if shard is None and blk is None:
                 _, nb_out, records, _ = simulate(scene, pb, s, nb0, **kw)
+            else:  # each device its share of the runs, in blocks
+                _, nb_out, records, _ = simulate_members(scene, pb, s, nb0, mesh=shard, block=blk,
+                                                         **kw)  # fmt: skip
             return jax.vmap(self.loss)(records), (records, nb_out)
 
         m = self.members

@@ -224,6 +224,20 @@ def simulate_members(
     return s, n, rec, jnp.sum(count)
 
 
+def resolve_member_block(member_block):
+    """Members vmapped together on a device (:func:`simulate_members`' ``block``): ``"auto"``
+    → 1 on a CPU backend, where a vmapped step costs more per member than the members one
+    after another (docs/sweeps.md: vmapped 0.61-0.85× of sequential, blocks of one
+    0.93-1.05×), None (the whole batch vmapped) on others; checks numbers."""
+    if member_block == "auto":
+        return 1 if jax.default_backend() == "cpu" else None
+    if member_block is not None and (
+        isinstance(member_block, bool) or not isinstance(member_block, int) or member_block < 1
+    ):
+        raise ConfigError(f"member_block={member_block!r} must be an integer ≥ 1, None or 'auto'")
+    return member_block
+
+
 def chunk_runner(b: int | None, mesh=None, member_block: int | None = None):
     """The program that advances a chunk of a batch of ``b`` members (None: one system):
     :data:`simulate_jit`, or :func:`simulate_members` split over the devices of ``mesh`` and

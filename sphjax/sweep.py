@@ -49,6 +49,7 @@ from .probes import check_probes
 from .progress import Progress
 from .rezone import with_rezoning
 from .run import batch_size, run, stack_params
+from .scan import resolve_member_block
 from .tank import ProbeDepths, excitation_period, period_windows, plan_batch, still_depth
 from .theory import omega1 as first_mode
 
@@ -213,17 +214,6 @@ class ProgressBar(Progress):
     def __init__(self, members: int, stream=None, width: int = 30, enabled: bool | None = None):
         super().__init__(f"sweep of {members}", stream=stream, width=width, enabled=enabled)
         self.members = members
-
-
-def resolve_member_block(member_block):
-    """``"auto"`` → 1 on a CPU backend, None (whole batch vmapped) on others; checks numbers."""
-    if member_block == "auto":
-        return 1 if jax.default_backend() == "cpu" else None
-    if member_block is not None and (
-        isinstance(member_block, bool) or not isinstance(member_block, int) or member_block < 1
-    ):
-        raise ConfigError(f"member_block={member_block!r} must be an integer ≥ 1, None or 'auto'")
-    return member_block
 
 
 def run_sweep(

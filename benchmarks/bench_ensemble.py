@@ -1,0 +1,151 @@
+"""Cost of one ensemble gradient over a whole record, by layout, against one forward run.
+
+The calibration's estimate (:class:`sphjax.ensemble.EnsembleObjective`, "perturbation"):
+M pairs of runs at θ·e^(±σξ), 2M systems in one program. They can be vmapped together
+(``member_block=None``) or advanced one after another inside the program
+(``member_block=1``: each its own rebuilds and single-system gathers), and shared over
+devices (``--devices N``: one CPU device per core, set before JAX starts). The case is the
+calibration studies' tank: glycerine, no-slip, ω/ω1 = 1.0, H/dx = 3, a part of a period
+(``--periods``; the cost per step does not depend on the duration).
+
+    python benchmarks/bench_ensemble.py                      # one device, vmapped and blocks
+    python benchmarks/bench_ensemble.py --devices 2          # and over two CPU devices
+    python benchmarks/bench_ensemble.py --json docs/ensemble-layouts.json
+    python benchmarks/bench_ensemble.py --report docs/ensemble-layouts.json
+
+Every layout is timed in turn within each round (the machine's drift cancels), after its
+compilation; reported are medians of the wall and CPU seconds of one gradient estimate, the
+ratio to the vmapped layout, and the cost against one forward run of one system.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import time
+
+import docs_tables
+
+PAGE = os.path.join(docs_tables.DOCS, "gradients.md")
+
+
+def _devices_first(argv) -> None:
+    """``--devices N``: N CPU devices, asked for before JAX starts."""
+    if "--devices" in argv:
+        n = int(argv[argv.index("--devices") + 1])
+        from sphjax.devices import split_cpu
+
+        split_cpu(n)
+
+
+def measure(a) -> dict:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from sphjax import scenes
+    from sphjax.ensemble import EnsembleObjective, ensemble_mesh
+    from sphjax.probes import depth_at
+    from sphjax.run import run
+    from sphjax.tank import still_depth
+
+    scene, params = scenes.sloshing_tank(rows=a.rows, omega_ratio=1.0)
+    period = 2 * math.pi / float(params.omega)
+    px = (0.01, 0.05, 0.5)
+    depth = still_depth(scene)
+
+    def observe(sc, p, s):
+        return {"depth": depth_at(sc, s.x, jnp.asarray(px, s.x.dtype))}
+
+    def loss(records):
+        return jnp.mean((records["depth"] - depth) ** 2) * 1e4
+
+    kw = dict(names=("mu",), t_end=a.periods * period, observe=observe, record_every=50,
+              members=a.members)  # fmt: skip
+    layouts = {"vmapped": dict(member_block=None), "blocks of 1": dict(member_block=1)}
+    if len(jax.devices()) > 1:
+        mesh = ensemble_mesh(2 * a.members)
+        layouts[f"{mesh.size} devices, blocks of 1"] = dict(member_block=1, mesh=mesh)
+        layouts[f"{mesh.size} devices, vmapped"] = dict(member_block=None, mesh=mesh)
+    objs = {k: EnsembleObjective(scene, params, loss, **kw, **v) for k, v in layouts.items()}
+    n_steps, dt = objs["vmapped"].n_steps, objs["vmapped"].dt
+
+    def forward():
+        r = run(scene, params, n_steps=n_steps, dt=dt, observe=observe, record_every=50,
+                chunk_steps=n_steps)  # fmt: skip
+        return r.records["depth"]
+
+    fns = {"one forward run": forward}
+    fns.update({k: (lambda o=o: o.value_and_grad()) for k, o in objs.items()})
+    values = {}
+    for k, f in fns.items():  # compile
+        out = f()
+        if k != "one forward run":
+            values[k] = [out[0], out[1]["mu"]]
+    wall = {k: [] for k in fns}
+    cpu = {k: [] for k in fns}
+    for _ in range(a.rounds):
+        for k, f in fns.items():
+            t0, c0 = time.perf_counter(), time.process_time()
+            jax.block_until_ready(f())
+            wall[k].append(time.perf_counter() - t0)
+            cpu[k].append(time.process_time() - c0)
+    med = lambda v: float(np.median(v))  # noqa: E731
+    fwd = med(wall["one forward run"])
+    rows = []
+    for k in objs:
+        rows.append(dict(layout=k, wall_s=med(wall[k]), cpu_s=med(cpu[k]),
+                         speedup=med(wall["vmapped"]) / med(wall[k]),
+                         forward_runs=med(wall[k]) / fwd, loss=values[k][0],
+                         grad_mu=values[k][1]))  # fmt: skip
+    return dict(particles=scene.n_particles, steps=n_steps, members=a.members,
+                runs=2 * a.members, periods=a.periods, forward_wall_s=fwd,
+                forward_cpu_s=med(cpu["one forward run"]), rounds=a.rounds, rows=rows)  # fmt: skip
+
+
+def markdown(entry) -> str:
+    lines = [
+        f"{entry['particles']} particles, {entry['steps']} steps, {entry['members']} pairs "
+        f"({entry['runs']} runs) per estimate; one forward run {entry['forward_wall_s']:.2f} s "
+        f"wall; medians of {entry['rounds']} rounds.",
+        "",
+        "| layout | wall [s] | CPU [s] | speed against vmapped | forward runs per estimate "
+        "| ⟨L⟩ | d⟨L⟩/dμ |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in entry["rows"]:
+        lines.append(
+            f"| {r['layout']} | {r['wall_s']:.2f} | {r['cpu_s']:.2f} | {r['speedup']:.2f}× "
+            f"| {r['forward_runs']:.1f} | {r['loss']:.6g} | {r['grad_mu']:.6g} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+RENDER = {"ensemble_layouts": markdown}
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rows", type=int, default=3)
+    ap.add_argument("--periods", type=float, default=0.5)
+    ap.add_argument("--members", type=int, default=4, help="pairs of runs per estimate")
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--devices", type=int, default=1, help="CPU devices (set before JAX starts)")
+    docs_tables.add_arguments(ap, PAGE)
+    a = ap.parse_args(argv)
+    if a.report:
+        docs_tables.report(a.report, a.page, "bench_ensemble", RENDER)
+        return
+    _devices_first(argv)
+    entry = measure(a)
+    print(markdown(entry), flush=True)
+    if a.json:
+        out = dict(docs_tables.meta("bench_ensemble", argv, **vars(a)), ensemble_layouts=entry)
+        docs_tables.write_json(a.json, out)
+
+
+if __name__ == "__main__":
+    main()
