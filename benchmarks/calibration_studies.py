@@ -203,14 +203,27 @@ def interfoam(a):
         period = 2 * math.pi / float(params.omega)
         ref = load_reference(path, probes=PROBES, scene=scene).maxima(period)
         extra = method(liquid)
-        res, wall = fit(f"interfoam-{key}-rows{rows}", scene, params, ref, 1.0, a, a.out, **extra)
-        m = res.values["mu"] / float(params.mu)
-        first = res.history[0]
-        out[key] = dict(rows=rows, m_fitted=m, loss_initial=first["loss"], loss=res.loss,
-                        rms_m_initial=misfit(scene, params, ref, a.members, **extra)[0],
-                        rezone_interval=extra.get("rezone_interval"),
-                        rms_m=res.rms, iterations=len(res.history) - 1, wall_s=wall,
-                        members=a.members)  # fmt: skip
+        name = f"interfoam-{key}-rows{rows}"
+        if a.from_log:  # a fit stopped before its end: its last iterate, from its log
+            with open(os.path.join(a.out, name + ".jsonl")) as f:
+                log = [json.loads(line) for line in f if line.strip()]
+            last = log[-1]
+            fitted = params.replace(mu=last["mu"])
+            row = dict(m_fitted=last["m"], loss_initial=log[0]["loss"], loss=last["loss"],
+                       rms_m=misfit(scene, fitted, ref, a.members, **extra)[0],
+                       iterations=last["iteration"], wall_s=last["t_wall"],
+                       stopped=f"stopped after iteration {last['iteration']} of {a.iterations}",
+                       m_path=[e["m"] for e in log])  # fmt: skip
+        else:
+            res, wall = fit(name, scene, params, ref, 1.0, a, a.out, **extra)
+            fitted = params.replace(mu=res.values["mu"])
+            row = dict(m_fitted=res.values["mu"] / float(params.mu),
+                       loss_initial=res.history[0]["loss"], loss=res.loss, rms_m=res.rms,
+                       iterations=len(res.history) - 1, wall_s=wall,
+                       m_path=[h["mu"] / float(params.mu) for h in res.history])  # fmt: skip
+        out[key] = dict(rows=rows, rms_m_initial=misfit(scene, params, ref, a.members, **extra)[0],
+                        rezone_interval=extra.get("rezone_interval"), members=a.members,
+                        particles=scene.n_particles, **row)  # fmt: skip
         if key == "glycerine_1.0":
             s11, p11 = tank("glycerine", rows, 1.1)
             r11 = load_reference(g11, probes=PROBES, scene=s11).maxima(
@@ -219,7 +232,7 @@ def interfoam(a):
             out["glycerine_1.1_transfer"] = dict(
                 zip(("rms_m_at_1", "loss_at_1"), misfit(s11, p11, r11, a.members)),
                 **dict(zip(("rms_m_fitted", "loss_fitted"),
-                           misfit(s11, p11.replace(mu=res.values["mu"]), r11, a.members))),
+                           misfit(s11, p11.replace(mu=fitted.mu), r11, a.members))),
             )  # fmt: skip
         save(a.json, "interfoam", out)
         print(json.dumps(out, indent=1), flush=True)
@@ -261,11 +274,15 @@ def interfoam_markdown(entry) -> str:
             r = entry[key]
             before = r.get("rms_m_initial")
             b = f"{before * 1e3:.2f}" if before is not None else "-"
+            its = f"{r['iterations']} ({r['stopped']})" if r.get("stopped") else r["iterations"]
             lines.append(
                 f"| {key.replace('_', ' ω/ω1 = ')} | {r['rows']} | **{r['m_fitted']:.4f}** | "
                 f"{b} → {r['rms_m'] * 1e3:.2f} | {r['loss_initial']:.4g} → {r['loss']:.4g} | "
-                f"{r['iterations']} | {r['wall_s'] / 60:.0f} |"
+                f"{its} | {r['wall_s'] / 60:.0f} |"
             )
+            if r.get("m_path"):
+                path = ", ".join(f"{m:.3f}" for m in r["m_path"])
+                lines.append(f"| | m by iteration: {path} | | | | | |")
     t = entry.get("glycerine_1.1_transfer")
     if t:
         lines.append(
@@ -301,6 +318,12 @@ def main(argv=None):
     ap.add_argument("--iterations", type=int, default=20)
     ap.add_argument("--learning-rate", type=float, default=0.2)
     ap.add_argument("--tol", type=float, default=0.0)
+    ap.add_argument(
+        "--from-log",
+        action="store_true",
+        help="interfoam: fit nothing; take each fit's last iterate from its log (a fit stopped "
+        "before its end) and measure the misfits there",
+    )
     ap.add_argument("--out", default="sphjax-out/calibration")
     ap.add_argument("--json", default=str(ROOT / "docs" / "calibration-studies.json"))
     a = ap.parse_args(argv)
