@@ -51,6 +51,7 @@ DEPTH, LENGTH, DX = 0.06, 1.0, 0.002
 WALL_BAND = 0.02  # [m]: overhangs closer than this to a side wall are counted as at the wall
 OVERHANG_COLUMN = 2.0  # the column width of sphjax.fields.overhangs, in dx (its default)
 PROBES = (0.01, 0.05, 0.5)
+PROFILE_HEIGHTS = (0.5e-3, 1e-3, 2e-3, 4e-3, 8e-3, 16e-3, 32e-3)  # [m], the bottom profile
 SNAPSHOTS_PER_PERIOD = 16
 ONE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 
@@ -186,7 +187,7 @@ def analyse(case: str, out: str) -> dict | None:
     from paper_validation import _bl_profiles, _thicknesses
 
     from sphjax import scenes
-    from sphjax.fields import overhangs, slips
+    from sphjax.fields import layer_edge, overhangs, slips
     from sphjax.sloshing import probe_summary
     from sphjax.theory import blasius_thickness, liquid, omega1, reynolds
 
@@ -244,6 +245,8 @@ def analyse(case: str, out: str) -> dict | None:
     for station in (4 * DEPTH, LENGTH - 4 * DEPTH):
         prof = _bl_profiles(scene, sx, sv, station)
         th = np.array([_thicknesses(ys, u, slips(scene)) for ys, u in prof])
+        # against the outer flow's own line over the upper half of the local depth
+        edge = np.array([layer_edge(ys, u, 0.5 * ys[-1]) for ys, u in prof])
         ok = strong_late & np.isfinite(th[:, 0])
         if not np.any(ok):
             continue
@@ -252,7 +255,14 @@ def analyse(case: str, out: str) -> dict | None:
             snapshots=int(np.sum(strong)),
             d99_median=float(np.nanmedian(th[strong, 2])),
             d_star_median=float(np.nanmedian(th[strong, 1])),
-        )
+            edge_median=float(np.nanmedian(edge[strong])),
+            # the median profile u/U_e at fixed heights (each snapshot's u over its outer u)
+            profile_heights=list(PROFILE_HEIGHTS),
+            profile_median=np.nanmedian(
+                [np.interp(PROFILE_HEIGHTS, ys, u / u[-1])
+                 for (ys, u), k in zip(prof, strong, strict=True) if k], axis=0,
+            ).tolist(),
+        )  # fmt: skip
     res["bl"] = bl
     res["blasius_eq9_4H"] = blasius_thickness(4 * DEPTH, DEPTH, re)
     for k in ("rerun_steps", "rerun_share", "longest_chunk_steps", "steps", "wall_time_s"):
@@ -333,7 +343,7 @@ def _markdown(results) -> str:
     lines = [
         "| case | status | periods | η max 1 / 5 / 50 cm [mm] (mean ± std) | overturning "
         "snapshots (crests) | crest overhang: longest, median [mm]; ≥ H/2 "
-        "| δ99 / δ* at 4H [mm] (left, right) | eq. 9 at 4H [mm] "
+        "| δ99 / δ* / edge at 4H [mm] (left, right) | eq. 9 at 4H [mm] "
         "| max volume error | particles outside | re-run share | longest chunk [steps] "
         "| wall / CPU [h] |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
@@ -346,7 +356,8 @@ def _markdown(results) -> str:
             if pr[k]["per_period_max"]
         )
         bl = ", ".join(
-            f"{b['d99_median'] * 1e3:.1f} / {b['d_star_median'] * 1e3:.1f}"
+            f"{b['d99_median'] * 1e3:.1f} / {b['d_star_median'] * 1e3:.1f} / "
+            f"{b['edge_median'] * 1e3:.1f}"
             for b in r["bl"].values()
         )
         tm = r.get("times", {})
@@ -384,9 +395,13 @@ Oil (Re = 920), H/dx = 30 (15 000 particles), renormalised Gaussian, tank-rest s
 rezoned every 0.1 s: `sphjax run --liquid oil --dx 0.002` with its defaults, one XLA thread
 (`python benchmarks/oil_runs.py run`). A run still under way is reported from its last
 checkpoint (its status says so); repeating the `run` command resumes it. η max: the
-per-period maxima of the elevation after the first period. δ99 / δ*: the bottom layer at 4H
-from the left and the right wall, medians over the snapshots after 2 periods with a strong
-outer flow. Volume error: the largest |V0 Σ 1/(1 + δ) / (L H) − 1| over the snapshots
+per-period maxima of the elevation after the first period. δ99 / δ* / edge: the bottom
+layer at 4H from the left and the right wall, medians over the snapshots after 2 periods
+with a strong outer flow; δ99 and δ* take the velocity 1.5 dx below the surface as the
+outer flow, the edge (`sphjax.fields.layer_edge`) the straight line fitted to the profile
+over the upper half of the depth: the wave's velocity grows towards the surface, a shear
+that δ99 and δ* count as layer (they are as large with free-slip walls) and the edge does
+not. Volume error: the largest |V0 Σ 1/(1 + δ) / (L H) − 1| over the snapshots
 (the hydrostatic compression alone is 0.125 %). Re-run share: steps advanced again after a
 neighbour overflow or to locate a blow-up, of all steps advanced. Overturning snapshots: those
 with liquid attached to the main body above air (`sphjax.fields.overhangs`); in brackets,
@@ -404,6 +419,47 @@ The paper (§VI-B/C): no-slip oil does not overturn, free-slip oil does; the no-
 layer is 8 mm thick at 4H, against 7 mm from Blasius (eq. 9 here is the scale √(2xH/Re);
 a Blasius layer's δ99 is ≈ 4.9 √(νx/U)).
 """
+
+
+def _profiles_markdown(results) -> str:
+    """The median bottom profiles u/U_e at 4H from the left wall, one row per run."""
+    key = f"{4 * DEPTH:g}"
+    rows = [(r["case"], r["bl"][key]) for r in results if key in r["bl"]]
+    if not rows:
+        return ""
+    hs = rows[0][1]["profile_heights"]
+    lines = [
+        "\nThe bottom profile at 4H from the left wall: the median over the same snapshots of "
+        "u/U_e (U_e the velocity 1.5 dx below the surface) at heights y above the floor.\n",
+        "| case | " + " | ".join(f"y = {h * 1e3:g} mm" for h in hs) + " |",
+        "|---|" + "---|" * len(hs),
+    ]
+    for case, b in rows:
+        lines.append(f"| {case} | " + " | ".join(f"{v:.2f}" for v in b["profile_median"]) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _layer_text(results) -> str:
+    """What the bottom layers of the runs at ω/ω1 = 1.2 show against the paper, in numbers."""
+    by = {r["case"]: r for r in results}
+    ns, fs = by.get("no-slip-1.2"), by.get("free-slip-1.2")
+    if ns is None or fs is None or not ns["bl"] or not fs["bl"]:
+        return ""
+    edges = lambda r: " / ".join(f"{b['edge_median'] * 1e3:.1f}" for b in r["bl"].values())  # noqa: E731
+    left = lambda r: r["bl"][f"{4 * DEPTH:g}"]["profile_median"]  # noqa: E731
+    pn, pf = left(ns), left(fs)
+    return (
+        f"\nThe no-slip layer's edge at 4H is {edges(ns)} mm (left / right), against the "
+        "paper's 8 mm and Blasius' 7 mm. With free-slip walls the edge is "
+        f"{edges(fs)} mm, where there is no wall layer: the outer profile is curved, not "
+        "straight, and the edge counts that curvature as layer. So the no-slip edge's "
+        "agreement with the paper is suggestive, not a measurement to the millimetre. The "
+        "profiles tell the two apart: with no-slip u/U_e rises from "
+        f"{pn[0]:.2f} at 0.5 mm to {pn[4]:.2f} at 8 mm, with free-slip it is {pf[0]:.2f} at "
+        f"0.5 mm and {pf[4]:.2f} at 8 mm. δ99 and δ* against the velocity below the surface "
+        "are as large or larger with free-slip walls as with no-slip, so they measure the "
+        "wave's shear, not the layer.\n"
+    )
 
 
 def _overturning_text(results) -> str:
@@ -451,6 +507,8 @@ def report(out: str, docs: str) -> None:
         HEADER
         + table
         + FOOTER
+        + _profiles_markdown(results)
+        + _layer_text(results)
         + _overturning_text(results)
         + (FIGURE if figure else "")
         + (CRESTS if crests else "")

@@ -17,6 +17,7 @@ __all__ = [
     "bottom_profile",
     "slips",
     "displacement_thickness",
+    "layer_edge",
     "overhangs",
 ]
 
@@ -91,6 +92,37 @@ def displacement_thickness(heights, u, u_wall=0.0, slip=False):
         return float("nan")
     deficit = 1.0 - du / ue
     return float(np.sum(0.5 * (deficit[1:] + deficit[:-1]) * np.diff(y)))
+
+
+def layer_edge(heights, u, outer_from):
+    """δ99 [m] of a wall layer beneath an outer flow that has a shear of its own (a wave's
+    or a bore's velocity grows towards the surface, which a Blasius layer's outer flow does
+    not): the lowest height where u reaches 99 % of the outer flow U(y), the straight line
+    fitted by least squares to u over the ``heights`` ≥ ``outer_from`` [m] and extended
+    down to the wall (interpolated linearly between heights). For u = U(y)(1 − e^(−y/δ))
+    with δ small against ``outer_from`` it is δ ln 100. A profile at its outer flow from the
+    first height on gives the first height. NaN when fewer than 3 heights lie at or above
+    ``outer_from``, when U changes sign (or is within 1e-6 m/s of 0) below it, or when u
+    never reaches 99 % of U."""
+    y = np.asarray(heights, dtype=np.float64)
+    u = np.asarray(u, dtype=np.float64)
+    outer = y >= outer_from
+    if np.sum(outer) < 3 or not np.all(np.isfinite(u)):
+        return float("nan")
+    b, a = np.polyfit(y[outer], u[outer], 1)
+    U = a + b * y
+    below = U[~outer]
+    if below.size and (np.min(np.abs(below)) < 1e-6 or np.any(np.sign(below) != np.sign(a))):
+        return float("nan")
+    ratio = u / U
+    reach = np.flatnonzero(ratio >= 0.99)
+    if not len(reach):
+        return float("nan")
+    k = int(reach[0])
+    if k == 0:
+        return float(y[0])
+    r0, r1 = ratio[k - 1], ratio[k]
+    return float(y[k - 1] + (0.99 - r0) / (r1 - r0) * (y[k] - y[k - 1]))
 
 
 def overhangs(x, dx, *, column=2.0, gap=3.0, min_above=3, link=2.0):

@@ -9,7 +9,7 @@ import pytest
 
 from sphjax import scenes
 from sphjax.config import WallCondition
-from sphjax.fields import bottom_profile, displacement_thickness
+from sphjax.fields import bottom_profile, displacement_thickness, layer_edge
 
 
 @pytest.fixture(scope="module")
@@ -114,3 +114,19 @@ def test_overhangs_find_a_plunging_crest_and_not_a_steep_single_valued_wave():
     drop = _fill(lambda x, y: (y < depth) | ((x - 0.05) ** 2 + (y - 0.07) ** 2 < 0.006**2), dx)
     found = overhangs(drop, dx)
     assert found and not any(f[4] for f in found)
+
+
+def test_the_layer_edge_beneath_a_sheared_outer_flow():
+    """u = (a + b y)(1 − e^(−y/δ)): the edge against the outer line is δ ln 100, where the
+    99 % of the value at the top that a Blasius δ99 takes would lie far higher (the outer
+    flow's own shear)."""
+    ys = np.linspace(0.5e-3, 55e-3, 40)
+    a, b, delta = 0.3, 5.0, 1.5e-3
+    u = (a + b * ys) * (1 - np.exp(-ys / delta))
+    edge = layer_edge(ys, u, outer_from=27e-3)
+    assert edge == pytest.approx(delta * math.log(100), rel=0.03)
+    above = ys[np.flatnonzero(u / u[-1] >= 0.99)[0]]
+    assert above > 5 * edge  # what a δ99 against the top would say
+    assert layer_edge(ys, a + b * ys, outer_from=27e-3) == ys[0]  # no layer
+    assert math.isnan(layer_edge(ys, u - a - 0.1, outer_from=27e-3))  # U changes sign
+    assert math.isnan(layer_edge(ys[:5], u[:5], outer_from=27e-3))  # no outer flow
