@@ -19,11 +19,10 @@ import sys
 import time
 
 import jax
-import numpy as np
 
 from .calibrate import ESTIMATORS, calibrate, load_reference, plot_fit, write_fit
 from .config import ConfigError
-from .devices import cpu_devices, split_cpu
+from .devices import cpu_devices, device_mesh, split_cpu
 from .ensemble import ensemble_mesh
 from .progress import Progress, format_seconds
 from .sloshing import CaseOptions, add_case_arguments, build_case, refuse
@@ -255,7 +254,7 @@ def _mesh(runs: int, devices: int | None):
         raise ConfigError(f"--devices {devices}: only {len(visible)} visible")
     if devices == 1:
         return None
-    return jax.sharding.Mesh(np.asarray(visible[:devices]), ("member",))
+    return device_mesh(visible[:devices])
 
 
 def cmd_calibrate(a) -> int:

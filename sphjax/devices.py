@@ -11,8 +11,9 @@ from __future__ import annotations
 import os
 
 import jax
+import numpy as np
 
-__all__ = ["cpu_devices", "split_cpu"]
+__all__ = ["cpu_devices", "split_cpu", "device_mesh"]
 
 
 def cpu_devices(runs: int, devices: int | None) -> int:
@@ -39,3 +40,9 @@ def split_cpu(n: int) -> None:
         jax.config.update("jax_num_cpu_devices", n)
     except RuntimeError:  # backends already initialised: keep their devices
         pass
+
+
+def device_mesh(devices=None) -> jax.sharding.Mesh:
+    """A one-axis mesh ``("member",)`` over ``devices`` (default: all, on every host)."""
+    devices = jax.devices() if devices is None else list(devices)
+    return jax.sharding.Mesh(np.asarray(devices), ("member",))

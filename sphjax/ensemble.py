@@ -42,6 +42,7 @@ import numpy as np
 
 from .checks import check_run
 from .config import ConfigError, Params, Scene
+from .devices import device_mesh
 from .forces import rates
 from .grad import _check_names, fixed_steps, parameter_vector, stable_ratio
 from .integrate import prime
@@ -87,7 +88,7 @@ def ensemble_mesh(runs: int, mesh="auto"):
         raise ConfigError(f"mesh={mesh!r} must be 'auto', None or a jax.sharding.Mesh")
     devices = jax.devices()
     d = max(k for k in range(1, min(len(devices), runs) + 1) if runs % k == 0)
-    return None if d == 1 else jax.sharding.Mesh(np.asarray(devices[:d]), ("member",))
+    return None if d == 1 else device_mesh(devices[:d])
 
 
 def _smooth(scene: Scene, x, idx, fields):

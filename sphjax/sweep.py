@@ -43,6 +43,7 @@ import numpy as np
 
 from .checks import check_run
 from .config import ConfigError, Params, Scene, Viscosity
+from .devices import device_mesh
 from .figures import response_figure
 from .io import FORMAT_VERSION, atomic_h5, read_group, read_header, scene_to_dict
 from .probes import check_probes
@@ -179,12 +180,6 @@ def sweep_params(
             ch["alpha"] = al_l[i]
         members.append(params.replace(**ch))
     return stack_params(members)
-
-
-def device_mesh(devices=None) -> jax.sharding.Mesh:
-    """A one-axis mesh ``("member",)`` over ``devices`` (default: all, on every host)."""
-    devices = jax.devices() if devices is None else list(devices)
-    return jax.sharding.Mesh(np.asarray(devices), ("member",))
 
 
 def pad_batch(params: Params, multiple: int) -> tuple[Params, int]:
