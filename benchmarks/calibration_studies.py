@@ -163,6 +163,19 @@ def save_twin(a, scene, rows):
          spread=float(np.std(ms)), periods=a.periods, particles=scene.n_particles))  # fmt: skip
 
 
+def stopped_row(path, a) -> dict:
+    """What the per-iteration log ``path`` of a fit stopped before its end says: its last
+    iterate (m and μ), the first and last loss, the iterations, the wall time and m by
+    iteration, marked as stopped."""
+    with open(path) as f:
+        log = [json.loads(line) for line in f if line.strip()]
+    last = log[-1]
+    return dict(m_fitted=last["m"], mu=last["mu"], loss_initial=log[0]["loss"],
+                loss=last["loss"], iterations=last["iteration"], wall_s=last["t_wall"],
+                stopped=f"stopped after iteration {last['iteration']} of {a.iterations}",
+                m_path=[e["m"] for e in log])  # fmt: skip
+
+
 def collect(a):
     """The twin rows of fits that were stopped before their end, from their logs
     (``OUT/twin-rows<R>-seed<S>.jsonl``): the last logged iterate, marked as stopped."""
@@ -172,15 +185,10 @@ def collect(a):
         path = os.path.join(a.out, f"twin-rows{a.rows}-seed{seed}.jsonl")
         if not os.path.exists(path):
             continue
-        with open(path) as f:
-            log = [json.loads(line) for line in f if line.strip()]
-        last = log[-1]
-        rows.append(dict(seed=seed, m_fitted=last["m"], error=last["m"] - 1.0,
-                         iterations=last["iteration"], loss_initial=log[0]["loss"],
-                         loss=last["loss"], rms_m=None, wall_s=last["t_wall"],
-                         members=a.members, stopped=f"stopped after iteration "
-                         f"{last['iteration']} of {a.iterations}",
-                         m_path=[e["m"] for e in log]))  # fmt: skip
+        row = stopped_row(path, a)
+        row.pop("mu")
+        rows.append(dict(seed=seed, error=row["m_fitted"] - 1.0, rms_m=None,
+                         members=a.members, **row))  # fmt: skip
     save_twin(a, scene, rows)
 
 
@@ -205,15 +213,9 @@ def interfoam(a):
         extra = method(liquid)
         name = f"interfoam-{key}-rows{rows}"
         if a.from_log:  # a fit stopped before its end: its last iterate, from its log
-            with open(os.path.join(a.out, name + ".jsonl")) as f:
-                log = [json.loads(line) for line in f if line.strip()]
-            last = log[-1]
-            fitted = params.replace(mu=last["mu"])
-            row = dict(m_fitted=last["m"], loss_initial=log[0]["loss"], loss=last["loss"],
-                       rms_m=misfit(scene, fitted, ref, a.members, **extra)[0],
-                       iterations=last["iteration"], wall_s=last["t_wall"],
-                       stopped=f"stopped after iteration {last['iteration']} of {a.iterations}",
-                       m_path=[e["m"] for e in log])  # fmt: skip
+            row = stopped_row(os.path.join(a.out, name + ".jsonl"), a)
+            fitted = params.replace(mu=row.pop("mu"))
+            row["rms_m"] = misfit(scene, fitted, ref, a.members, **extra)[0]
         else:
             res, wall = fit(name, scene, params, ref, 1.0, a, a.out, **extra)
             fitted = params.replace(mu=res.values["mu"])

@@ -221,20 +221,18 @@ def analyse(case: str, out: str) -> dict | None:
     res["overturning_periods"] = [round(s / period, 2) for s in over]
     # an overhang in a column next to a side wall is the run-up jet folding back onto the
     # wall; one further in is a crest curling over (or the air it traps)
-    crest = [i for i in range(len(st)) if any(WALL_BAND < f[0] < LENGTH - WALL_BAND
-                                               for f in found[i])]  # fmt: skip
+    crest_x = [[f[0] for f in fs if WALL_BAND < f[0] < LENGTH - WALL_BAND] for fs in found]
+    crest = [i for i in range(len(st)) if crest_x[i]]
     res["crest_overturning_snapshots"] = len(crest)
     # how far each crest's overhang reaches along the tank: its longest run of adjacent
     # overhanging columns (overhangs() bins in columns of 2 dx); a plunging crest reaches
     # a good part of the depth, a few particles tipping over at a bore's front do not
-    extent = [_longest_run([f[0] for f in found[i] if WALL_BAND < f[0] < LENGTH - WALL_BAND],
-                           OVERHANG_COLUMN * DX) for i in crest]  # fmt: skip
+    extent = [_longest_run(crest_x[i], OVERHANG_COLUMN * DX) for i in crest]
     res["crest_overhang_extent_max"] = max(extent, default=0.0)
     res["crest_overhang_extent_median"] = float(np.median(extent)) if extent else 0.0
     res["crest_overhangs_over_half_depth"] = sum(e >= DEPTH / 2 for e in extent)
     res["crest_overturning_periods"] = [round(float(st[i]) / period, 2) for i in crest]
-    res["_crests"] = [(i, [f[0] for f in found[i] if WALL_BAND < f[0] < LENGTH - WALL_BAND])
-                      for i in crest]  # fmt: skip
+    res["_crests"] = [(i, crest_x[i]) for i in crest]
     volume = DX * DX * np.sum(1.0 / (1.0 + sd), axis=-1)
     res["volume_error_max"] = float(np.max(np.abs(volume / (LENGTH * DEPTH) - 1.0)))
     outside = (sx[..., 0] < 0) | (sx[..., 0] > LENGTH) | (sx[..., 1] < 0)
