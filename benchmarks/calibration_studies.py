@@ -107,7 +107,7 @@ def fit(name, scene, params, ref, m0, a, out, **extra):
     res = calibrate(
         scene, params.replace(mu=mu_liquid * m0), ref, names=("mu",), iterations=a.iterations,
         learning_rate=a.learning_rate, estimator="perturbation", members=a.members,
-        sigma=a.sigma, log=log, tol=a.tol, **extra,
+        sigma=a.sigma, log=log, tol=a.tol, average_last=a.average_last, **extra,
     )  # fmt: skip
     return res, time.perf_counter() - t0
 
@@ -163,17 +163,25 @@ def save_twin(a, scene, rows):
          spread=float(np.std(ms)), periods=a.periods, particles=scene.n_particles))  # fmt: skip
 
 
-def stopped_row(path, a) -> dict:
+def stopped_row(path, a, average=0) -> dict:
     """What the per-iteration log ``path`` of a fit stopped before its end says: its last
     iterate (m and μ), the first and last loss, the iterations, the wall time and m by
-    iteration, marked as stopped."""
+    iteration, marked as stopped. ``average`` K ≥ 2: m and μ are the geometric mean of the
+    last K iterates instead (``averaged``: K, ``m_last``: the last one; ``loss`` stays the
+    last logged one, for the caller to measure anew)."""
     with open(path) as f:
         log = [json.loads(line) for line in f if line.strip()]
     last = log[-1]
-    return dict(m_fitted=last["m"], mu=last["mu"], loss_initial=log[0]["loss"],
-                loss=last["loss"], iterations=last["iteration"], wall_s=last["t_wall"],
-                stopped=f"stopped after iteration {last['iteration']} of {a.iterations}",
-                m_path=[e["m"] for e in log])  # fmt: skip
+    row = dict(m_fitted=last["m"], mu=last["mu"], loss_initial=log[0]["loss"],
+               loss=last["loss"], iterations=last["iteration"], wall_s=last["t_wall"],
+               stopped=f"stopped after iteration {last['iteration']} of {a.iterations}",
+               m_path=[e["m"] for e in log])  # fmt: skip
+    if average > 1:  # the geometric mean of the last K iterates, as calibrate's
+        k = min(average, len(log) - 1)  # (the start is no iterate)
+        scale = math.exp(np.mean([math.log(e["m"]) for e in log[-k:]])) / last["m"]
+        row.update(m_fitted=last["m"] * scale, mu=last["mu"] * scale, averaged=k,
+                   m_last=last["m"])  # fmt: skip
+    return row
 
 
 def collect(a):
@@ -213,26 +221,42 @@ def interfoam(a):
         extra = method(liquid)
         name = f"interfoam-{key}-rows{rows}"
         if a.from_log:  # a fit stopped before its end: its last iterate, from its log
-            row = stopped_row(os.path.join(a.out, name + ".jsonl"), a)
+            row = stopped_row(os.path.join(a.out, name + ".jsonl"), a, a.average_last)
             fitted = params.replace(mu=row.pop("mu"))
-            row["rms_m"] = misfit(scene, fitted, ref, a.members, **extra)[0]
+            rms_loss = misfit(scene, fitted, ref, a.members, **extra)
+            row["rms_m"] = rms_loss[0]
+            if row.get("averaged"):  # measured at the mean
+                row["loss"] = rms_loss[1]
         else:
             res, wall = fit(name, scene, params, ref, 1.0, a, a.out, **extra)
             fitted = params.replace(mu=res.values["mu"])
-            row = dict(m_fitted=res.values["mu"] / float(params.mu),
+            row = dict(m_fitted=res.values["mu"] / float(params.mu), averaged=res.averaged,
+                       m_last=res.last["mu"] / float(params.mu),
                        loss_initial=res.history[0]["loss"], loss=res.loss, rms_m=res.rms,
                        iterations=len(res.history) - 1, wall_s=wall,
                        m_path=[h["mu"] / float(params.mu) for h in res.history])  # fmt: skip
-        out[key] = dict(rows=rows, rms_m_initial=misfit(scene, params, ref, a.members, **extra)[0],
-                        rezone_interval=extra.get("rezone_interval"), members=a.members,
-                        particles=scene.n_particles, **row)  # fmt: skip
+        # an averaged fit is a row of its own beside the last iterate's; what both share
+        # (the misfit at m = 1, here and at 1.1) is measured once
+        tail = "_averaged" if row.get("averaged", 1) > 1 else ""
+        before = out.get(key, {})
+        same = before.get("rows") == rows and before.get("members") == a.members
+        initial = before["rms_m_initial"] if same else None
+        if initial is None:
+            initial = misfit(scene, params, ref, a.members, **extra)[0]
+        out[key + tail] = dict(rows=rows, rms_m_initial=initial, members=a.members,
+                               rezone_interval=extra.get("rezone_interval"),
+                               particles=scene.n_particles, **row)  # fmt: skip
         if key == "glycerine_1.0":
             s11, p11 = tank("glycerine", rows, 1.1)
             r11 = load_reference(g11, probes=PROBES, scene=s11).maxima(
                 2 * math.pi / float(p11.omega)
             )
-            out["glycerine_1.1_transfer"] = dict(
-                zip(("rms_m_at_1", "loss_at_1"), misfit(s11, p11, r11, a.members)),
+            t11 = out.get("glycerine_1.1_transfer", {}) if same else {}
+            at_1 = (
+                (t11["rms_m_at_1"], t11["loss_at_1"]) if t11 else misfit(s11, p11, r11, a.members)
+            )
+            out["glycerine_1.1_transfer" + tail] = dict(
+                zip(("rms_m_at_1", "loss_at_1"), at_1),
                 **dict(zip(("rms_m_fitted", "loss_fitted"),
                            misfit(s11, p11.replace(mu=fitted.mu), r11, a.members))),
             )  # fmt: skip
@@ -271,27 +295,39 @@ def interfoam_markdown(entry) -> str:
         "| iterations | wall [min] |",
         "|---|---|---|---|---|---|---|",
     ]
-    for key in ("glycerine_1.0", "oil_0.9"):
-        if key in entry:
-            r = entry[key]
-            before = r.get("rms_m_initial")
-            b = f"{before * 1e3:.2f}" if before is not None else "-"
-            its = f"{r['iterations']} ({r['stopped']})" if r.get("stopped") else r["iterations"]
-            lines.append(
-                f"| {key.replace('_', ' ω/ω1 = ')} | {r['rows']} | **{r['m_fitted']:.4f}** | "
-                f"{b} → {r['rms_m'] * 1e3:.2f} | {r['loss_initial']:.4g} → {r['loss']:.4g} | "
-                f"{its} | {r['wall_s'] / 60:.0f} |"
-            )
-            if r.get("m_path"):
-                path = ", ".join(f"{m:.3f}" for m in r["m_path"])
-                lines.append(f"| | m by iteration: {path} | | | | | |")
+    keys = ("glycerine_1.0", "glycerine_1.0_averaged", "oil_0.9", "oil_0.9_averaged")
+    for key in (k for k in keys if k in entry):
+        r = entry[key]
+        before = r.get("rms_m_initial")
+        b = f"{before * 1e3:.2f}" if before is not None else "-"
+        its = f"{r['iterations']} ({r['stopped']})" if r.get("stopped") else r["iterations"]
+        lines.append(
+            f"| {label(key, r)} | {r['rows']} | **{r['m_fitted']:.4f}** | "
+            f"{b} → {r['rms_m'] * 1e3:.2f} | {r['loss_initial']:.4g} → {r['loss']:.4g} | "
+            f"{its} | {r['wall_s'] / 60:.0f} |"
+        )
+        if r.get("m_path") and not (r.get("averaged", 1) > 1 and key[:-9] in entry):
+            path = ", ".join(f"{m:.3f}" for m in r["m_path"])
+            lines.append(f"| | m by iteration: {path} | | | | | |")
     t = entry.get("glycerine_1.1_transfer")
     if t:
         lines.append(
             f"\nTransfer to ω/ω1 = 1.1 (not fitted): rms misfit {t['rms_m_at_1'] * 1e3:.2f} mm "
-            f"at m = 1, {t['rms_m_fitted'] * 1e3:.2f} mm at the fitted m."
+            f"at m = 1, {t['rms_m_fitted'] * 1e3:.2f} mm at the fitted m (the last iterate)"
         )
+        avg = entry.get("glycerine_1.1_transfer_averaged")
+        if avg:
+            k = entry["glycerine_1.0_averaged"]["averaged"]
+            lines[-1] += f", {avg['rms_m_fitted'] * 1e3:.2f} mm at the mean of the last {k}"
+        lines[-1] += "."
     return "\n".join(lines)
+
+
+def label(key, r) -> str:
+    """The table's name of an interFoam fit: 'glycerine ω/ω1 = 1.0', '… (mean of last 8)'."""
+    liquid, ratio = key.split("_")[:2]
+    tail = f" (mean of last {r['averaged']})" if r.get("averaged", 1) > 1 else ""
+    return f"{liquid} ω/ω1 = {ratio}{tail}"
 
 
 RENDER = {"twin_rows3": twin_markdown, "twin_rows6": twin_markdown, "interfoam": interfoam_markdown}
@@ -320,6 +356,14 @@ def main(argv=None):
     ap.add_argument("--iterations", type=int, default=20)
     ap.add_argument("--learning-rate", type=float, default=0.2)
     ap.add_argument("--tol", type=float, default=0.0)
+    ap.add_argument(
+        "--average-last",
+        type=int,
+        default=0,
+        metavar="K",
+        help="the fitted m is the geometric mean of the last K iterates (calibrate's "
+        "average_last; with --from-log, of the last K logged ones)",
+    )
     ap.add_argument(
         "--from-log",
         action="store_true",

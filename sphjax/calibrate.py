@@ -253,7 +253,9 @@ class FitResult:
     iteration (``iteration``, ``loss`` and each parameter, before the update); ``t`` [R] and
     ``fitted``/``first`` [R, P]: the simulated elevation [m] at the reference probes with the
     fitted and the starting values; ``rms`` [m]: root-mean-square misfit of the fitted run
-    (interpolated at the reference times, or of the soft per-period maxima)."""
+    (interpolated at the reference times, or of the soft per-period maxima). ``averaged``: how
+    many of the last iterates ``values`` averages (1: ``values`` is the last iterate);
+    ``last``: the last iterate itself."""
 
     names: tuple[str, ...]
     values: dict
@@ -272,6 +274,8 @@ class FitResult:
     n_steps: int
     estimator: str = "exact"
     members: int = 1
+    averaged: int = 1
+    last: dict | None = None
 
 
 def _loss_fn(ref: Reference, times, depth, fit_from, period, temperature):
@@ -333,6 +337,7 @@ def calibrate(
     scale: float = 1e-3,
     seed: int = 0,
     mesh="auto",
+    average_last: int = 0,
 ) -> FitResult:
     """Fit ``names`` (from α, μ, ω, A, c_s) of ``params`` to ``reference`` by Adam.
 
@@ -343,6 +348,11 @@ def calibrate(
     maximum). ``mode``: "reverse" (checkpointed by ``remat``), "forward" (one jvp per
     parameter) or "auto" (forward for up to 2 parameters, where it is cheaper).
     ``tol``: stop when an iteration changes every log-parameter by less than this.
+    ``average_last`` K ≥ 2: the fitted values are the geometric mean of the last K iterates
+    (Polyak-Ruppert tail averaging, for the ensemble estimators: their gradient is an
+    estimate, so the iterates wander about the minimum by its noise, and the mean of K
+    nearly independent ones has up to √K less spread than the last); the final loss and
+    ``rms`` are measured there. 0 or 1: the last iterate.
     ``iterations=0`` fits nothing: the result holds the loss and misfit at ``params``, from
     forward runs alone (no gradient is taken).
     ``log(entry)`` is called after every iteration. ``rezone_interval`` [s]: rezone onto the
@@ -382,6 +392,11 @@ def calibrate(
         raise ConfigError(f"iterations={iterations!r} must be an int ≥ 0 (0: evaluate only)")
     if not learning_rate > 0:
         raise ConfigError(f"learning_rate={learning_rate} must be > 0")
+    if not (isinstance(average_last, int) and 0 <= average_last <= max(iterations, 1)):
+        raise ConfigError(
+            f"average_last={average_last!r} must be an int from 0 to iterations = {iterations} "
+            f"(e.g. average_last={max(1, iterations // 3)})"
+        )
     if "alpha" in names and scene.viscosity.value != "artificial":
         raise ConfigError("fitting alpha needs scene.viscosity = Viscosity.ARTIFICIAL (--alpha)")
     if "mu" in names and scene.viscosity.value not in ("cleary", "morris"):
@@ -449,6 +464,7 @@ def calibrate(
     opt = optax.adam(schedule, b1=b1)
     state = opt.init(theta)
     history = []
+    iterates = []  # θ after each update
     if estimator == "exact":
         first = None
     for it in range(iterations):
@@ -482,9 +498,12 @@ def calibrate(
             log(entry)
         updates, state = opt.update(gth, state)
         theta = optax.apply_updates(theta, updates)
+        iterates.append(np.asarray(theta, np.float64))
         if tol > 0 and float(jnp.max(jnp.abs(updates))) < tol:
             break
-    values = p0 * np.exp(np.asarray(theta, np.float64))
+    last = p0 * np.exp(np.asarray(theta, np.float64))
+    averaged = min(max(average_last, 1), len(iterates)) if iterates else 1
+    values = p0 * np.exp(np.mean(iterates[-averaged:], axis=0)) if averaged > 1 else last
     if estimator == "exact":
         rec = obj.records(values)
         final_loss = float(loss(jax.tree.map(jnp.asarray, rec)))
@@ -499,6 +518,8 @@ def calibrate(
     if first is None:  # exact, no iteration: the start is the end
         first = eta
     entry = {"iteration": len(history), "loss": final_loss, **dict(zip(names, values.tolist()))}
+    if averaged > 1:
+        entry["averaged"] = averaged
     if log is not None:
         log(entry)
     history.append(entry)
@@ -520,6 +541,8 @@ def calibrate(
         n_steps=n_steps,
         estimator=estimator,
         members=1 if estimator == "exact" else members,
+        averaged=averaged,
+        last=dict(zip(names, last.tolist())),
     )
 
 
@@ -543,6 +566,8 @@ def write_fit(path, fit: FitResult, scene: Scene, params: Params) -> None:
             "n_steps": fit.n_steps,
             "estimator": fit.estimator,
             "members": fit.members,
+            "averaged": fit.averaged,
+            "last": fit.last,
             "wall_time_s": fit.wall_time,
         }
         f.attrs["meta"] = json.dumps(meta)

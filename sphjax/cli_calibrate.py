@@ -82,6 +82,14 @@ def register(subparsers) -> None:
         "averaged over perturbed starts (perturbation: for whole records; tangent: windowed "
         "tangents, biased); auto: exact up to 3000 steps, else perturbation",
     )
+    c.add_argument(
+        "--average-last",
+        type=int,
+        default=0,
+        metavar="K",
+        help="fit the geometric mean of the last K iterates (tail averaging: steadier under "
+        "the ensemble's noisy gradient; 0: the last iterate)",
+    )
     c.add_argument("--members", type=int, default=4, help="ensemble members (perturbed starts)")
     c.add_argument(
         "--sigma",
@@ -151,6 +159,7 @@ class CalibrateOptions:
     window_periods: float
     seed: int
     devices: int | None = None
+    average_last: int = 0
 
     @property
     def runs(self) -> int:
@@ -190,6 +199,11 @@ class CalibrateOptions:
                 f"--records-per-period {a.records_per_period} must be ≥ 1 (e.g. "
                 "--records-per-period 100)"
             )
+        if not 0 <= a.average_last <= a.iterations:
+            raise ConfigError(
+                f"--average-last {a.average_last} must be from 0 to --iterations "
+                f"{a.iterations} (e.g. --average-last {max(1, a.iterations // 3)})"
+            )
         if not a.members >= 1:
             raise ConfigError(f"--members {a.members}: give an int ≥ 1, e.g. --members 4")
         if not (math.isfinite(a.window_periods) and a.window_periods > 0):
@@ -213,7 +227,7 @@ class CalibrateOptions:
             CaseOptions.from_args(a), a.reference, _probe_map(a.reference_probes), names,
             a.iterations, a.learning_rate, a.t_end, a.fit_from, a.records_per_period, a.mode,
             int(a.remat) if a.remat.isdigit() else a.remat, a.statistic, a.estimator,
-            a.members, a.sigma, a.window_periods, a.seed, a.devices,
+            a.members, a.sigma, a.window_periods, a.seed, a.devices, a.average_last,
         )  # fmt: skip
 
 
@@ -295,6 +309,7 @@ def cmd_calibrate(a) -> int:
         window_periods=o.window_periods,
         seed=o.seed,
         mesh=mesh,
+        average_last=o.average_last,
     )
     write_fit(c.output, fit, scene, params)
     figure = None
@@ -308,6 +323,8 @@ def cmd_calibrate(a) -> int:
         "loss": fit.loss,
         "rms_m": fit.rms,
         "iterations": len(fit.history) - 1,
+        "averaged_over": fit.averaged,
+        "last_iterate": fit.last,
         "estimator": fit.estimator,
         "members": fit.members,
         "devices": 1 if mesh is None or fit.estimator == "exact" else mesh.size,
@@ -326,6 +343,8 @@ def cmd_calibrate(a) -> int:
         print(json.dumps(summary, indent=2))
     else:
         vals = ", ".join(f"{n} = {v:.6g}" for n, v in fit.values.items())
+        if fit.averaged > 1:
+            vals += f" (mean of the last {fit.averaged} iterates)"
         print(
             f"fitted {vals} (loss {summary['loss_initial']:.4g} → {fit.loss:.4g}, rms "
             f"{fit.rms * 1e3:.3g} mm) in {fit.wall_time:.0f} s → {c.output}"

@@ -220,6 +220,28 @@ def test_zero_iterations_evaluate_the_start_without_a_gradient(monkeypatch):
     assert zero.rms > 0 and np.all(np.isfinite(zero.fitted))
 
 
+def test_average_last_fits_the_geometric_mean_of_the_last_iterates():
+    """average_last=3 over 4 iterations: the fitted α is the geometric mean of the iterates
+    after updates 2, 3 and 4 (history holds each iteration's α before its update; ``last``
+    the one after the fourth), and the final loss is measured there, not at the last
+    iterate. average_last beyond the iterations is refused before any compute."""
+    scene, params = _tank(alpha=0.1)
+    ref = _twin_reference(scene, params)
+    kw = dict(names=("alpha",), iterations=4, records_per_period=200)
+    fit = calibrate(scene, params, ref, average_last=3, **kw)
+    path = [e["alpha"] for e in fit.history[:-1]] + [fit.last["alpha"]]  # θ_0 … θ_4
+    assert fit.averaged == 3 and len(path) == 5 and path[-1] != path[-2]
+    mean = math.exp(np.mean(np.log(path[2:])))
+    np.testing.assert_allclose(fit.values["alpha"], mean, rtol=1e-9)
+    assert fit.history[-1]["alpha"] == fit.values["alpha"] and fit.history[-1]["averaged"] == 3
+    assert abs(fit.values["alpha"] - fit.last["alpha"]) > 1e-3 * fit.last["alpha"]
+    plain = calibrate(scene, params, ref, **kw)  # the default: the last iterate
+    assert plain.averaged == 1 and plain.values == plain.last == fit.last
+    assert fit.loss != plain.loss
+    with pytest.raises(ConfigError, match="average_last=5 must be an int from 0 to iterations"):
+        calibrate(scene, params, ref, average_last=5, **kw)
+
+
 # ---- the CLI -----------------------------------------------------------------------------
 
 

@@ -310,6 +310,10 @@ REF_ARGS += ["--tank-height", "0.05", "--rows", "4", "--amplitude", "0.004", "--
             "--devices 3 does not divide the ensemble's 8 runs: use --devices 2 or --devices 4",
         ),
         (
+            ["calibrate", *REF_ARGS, "--iterations", "6", "--average-last", "7"],
+            "--average-last 7 must be from 0 to --iterations 6 (e.g. --average-last 2)",
+        ),
+        (
             ["calibrate", *REF_ARGS, "--devices", "0"],
             "--devices 0 must be ≥ 1 (e.g. --devices 1)",
         ),
