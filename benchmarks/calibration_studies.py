@@ -234,7 +234,8 @@ def interfoam(a):
                        m_last=res.last["mu"] / float(params.mu),
                        loss_initial=res.history[0]["loss"], loss=res.loss, rms_m=res.rms,
                        iterations=len(res.history) - 1, wall_s=wall,
-                       m_path=[h["mu"] / float(params.mu) for h in res.history])  # fmt: skip
+                       m_path=[h["mu"] / float(params.mu) for h in res.history],
+                       warnings=list(res.warnings))  # fmt: skip
         # an averaged fit is a row of its own beside the last iterate's; what both share
         # (the misfit at m = 1, here and at 1.1) is measured once
         tail = "_averaged" if row.get("averaged", 1) > 1 else ""

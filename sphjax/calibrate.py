@@ -255,7 +255,7 @@ class FitResult:
     fitted and the starting values; ``rms`` [m]: root-mean-square misfit of the fitted run
     (interpolated at the reference times, or of the soft per-period maxima). ``averaged``: how
     many of the last iterates ``values`` averages (1: ``values`` is the last iterate);
-    ``last``: the last iterate itself."""
+    ``last``: the last iterate itself. ``warnings``: what :func:`undetermined` found."""
 
     names: tuple[str, ...]
     values: dict
@@ -276,6 +276,41 @@ class FitResult:
     members: int = 1
     averaged: int = 1
     last: dict | None = None
+    warnings: tuple[str, ...] = ()
+
+
+# A parameter whose doubling would move the loss by less than this fraction of it, by every
+# gradient the fit saw, is one the record does not determine.
+UNDETERMINED = 0.01
+
+
+def undetermined(history: Sequence[dict], names: Sequence[str]) -> tuple[str, ...]:
+    """Warnings for the parameters the reference does not determine: those for which even the
+    largest gradient of the fit, |∂L/∂ln p|, times ln 2 (a doubling of p) is below
+    ``UNDETERMINED`` of the largest loss. Adam's steps are normalised, so such a fit still
+    moves p by the learning rate each iteration, in whatever direction the tiny gradient
+    points, and its "fitted" value is where the iterations ran out, not a minimum. The fix
+    is a record that depends on p: a finer resolution (a coarse one's own dissipation can
+    outweigh the liquid's viscosity), more periods, or probes where p matters."""
+    steps = [e for e in history if all(f"grad_{n}" in e for n in names)]
+    if not steps:
+        return ()
+    top = max(abs(float(e["loss"])) for e in steps)
+    out = []
+    for n in names:
+        g = max(abs(float(e[f"grad_{n}"]) * float(e[n])) for e in steps)  # |∂L/∂ln p|
+        if not g * math.log(2) < UNDETERMINED * top:
+            continue
+        first, last = float(steps[0][n]), float(history[-1][n])
+        out.append(
+            f"{n} is not determined by the reference: over {len(steps)} iterations the largest "
+            f"|dloss/dln {n}| was {g:.3g}, so doubling {n} would change the loss "
+            f"({top:.4g}) by at most {100 * g * math.log(2) / top:.2g} %; {n} went "
+            f"{first:.4g} → {last:.4g} at Adam's step size, not to a minimum. Fit against a "
+            "record that depends on it: a finer resolution (--rows), more periods, or "
+            "probes where it matters"
+        )
+    return tuple(out)
 
 
 def _loss_fn(ref: Reference, times, depth, fit_from, period, temperature):
@@ -543,6 +578,7 @@ def calibrate(
         members=1 if estimator == "exact" else members,
         averaged=averaged,
         last=dict(zip(names, last.tolist())),
+        warnings=undetermined(history, names),
     )
 
 

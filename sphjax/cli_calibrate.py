@@ -311,6 +311,8 @@ def cmd_calibrate(a) -> int:
         mesh=mesh,
         average_last=o.average_last,
     )
+    for w in fit.warnings:  # on stderr, with --json too
+        print(f"warning: {w}", file=sys.stderr)
     write_fit(c.output, fit, scene, params)
     figure = None
     if not c.no_figures:
@@ -323,6 +325,7 @@ def cmd_calibrate(a) -> int:
         "loss": fit.loss,
         "rms_m": fit.rms,
         "iterations": len(fit.history) - 1,
+        "warnings": list(fit.warnings),
         "averaged_over": fit.averaged,
         "last_iterate": fit.last,
         "estimator": fit.estimator,

@@ -242,6 +242,31 @@ def test_average_last_fits_the_geometric_mean_of_the_last_iterates():
         calibrate(scene, params, ref, average_last=5, **kw)
 
 
+def test_a_parameter_the_record_does_not_determine_is_reported():
+    """The first iterations of two fits of m = μ/μ_liquid to the interFoam maxima at H/dx = 3
+    (`benchmarks/calibration_studies.py interfoam`, logged: loss and ∂L/∂ln m). Oil, rezoned
+    every 0.1 s: ∂L/∂ln m ≈ 2·10⁻⁴ on a loss of 0.73, so doubling μ moves the loss by 0.02 %
+    and m only drifts at Adam's step (1 → 0.45 with the loss flat to 4 digits): reported.
+    Glycerine: |∂L/∂ln m| up to 0.40 on a loss ≤ 0.09: determined, not reported."""
+    from sphjax.calibrate import undetermined
+
+    def history(rows):
+        return [dict(iteration=i, loss=loss, mu=m, grad_mu=g / m) for i, (m, loss, g) in
+                enumerate(rows)]  # fmt: skip
+
+    oil = history([(1.0, 0.73049, 2.29e-4), (0.8187, 0.73045, 1.89e-4),
+                   (0.6783, 0.73042, 1.57e-4), (0.5752, 0.73039, 1.34e-4),
+                   (0.5022, 0.73037, 1.17e-4), (0.4522, 0.73036, 1.05e-4)])  # fmt: skip
+    glycerine = history([(1.0, 0.0476, 0.0630), (0.8187, 0.0894, -0.403),
+                         (0.9711, 0.0490, 0.0521), (1.0341, 0.0588, -0.0855),
+                         (1.1127, 0.0454, 0.108), (1.0957, 0.0591, 0.0945)])  # fmt: skip
+    (w,) = undetermined(oil + [dict(iteration=6, loss=0.73036, mu=0.41)], ("mu",))
+    assert "mu is not determined" in w and "0.022 %" in w and "1 → 0.41" in w, w
+    assert "finer resolution (--rows)" in w
+    assert undetermined(glycerine, ("mu",)) == ()
+    assert undetermined([dict(iteration=0, loss=0.5, mu=1.0)], ("mu",)) == ()  # no gradient
+
+
 # ---- the CLI -----------------------------------------------------------------------------
 
 
