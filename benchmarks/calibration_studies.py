@@ -23,7 +23,9 @@ then oil at ω/ω1 = 0.9 fitted the same way (``--oil-rows``).
 
 Each fit appends its iterations to ``OUT/<name>.jsonl`` as they come and its summary to the
 JSON (``--json``, default docs/calibration-studies.json), so an interrupted study keeps what
-it measured. ``python benchmarks/calibration_studies.py --report FILE`` writes the tables of
+it measured; it also keeps ``OUT/<name>-checkpoint.json`` (calibrate's ``checkpoint``), from
+which the same command, run again, resumes the fit (its wall time is then that of the
+resumed part). ``python benchmarks/calibration_studies.py --report FILE`` writes the tables of
 docs/gradients.md from that JSON. Costs: wall seconds of each fit and of one gradient against
 one forward run.
 """
@@ -103,12 +105,16 @@ def fit(name, scene, params, ref, m0, a, out, **extra):
         print(f"  {name} iter {entry['iteration']}: m = {entry['m']:.4f}, loss "
               f"{entry['loss']:.4g} ({entry['t_wall']:.0f} s)", flush=True)  # fmt: skip
 
+    # a fit interrupted before its end resumes from its checkpoint when run again
+    ck = os.path.join(out, name + "-checkpoint.json")
     t0 = time.perf_counter()
     res = calibrate(
         scene, params.replace(mu=mu_liquid * m0), ref, names=("mu",), iterations=a.iterations,
         learning_rate=a.learning_rate, estimator="perturbation", members=a.members,
-        sigma=a.sigma, log=log, tol=a.tol, average_last=a.average_last, **extra,
+        sigma=a.sigma, log=log, tol=a.tol, average_last=a.average_last, checkpoint=ck,
+        resume=os.path.exists(ck), **extra,
     )  # fmt: skip
+    os.remove(ck)
     return res, time.perf_counter() - t0
 
 

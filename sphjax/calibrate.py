@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import hashlib
 import json
 import math
 import os
@@ -41,7 +42,7 @@ from .config import ConfigError, Params, Scene
 from .ensemble import EnsembleObjective, ensemble_mesh
 from .figures import fit_figure
 from .grad import Objective, period_soft_maxima
-from .io import _write_params, atomic_h5, scene_to_dict
+from .io import _write_params, atomic_h5, atomic_path, scene_to_dict
 from .rezone import with_rezoning
 from .tank import (
     ProbeDepths,
@@ -344,6 +345,66 @@ def _loss_fn(ref: Reference, times, depth, fit_from, period, temperature):
     return loss, misfit, scale
 
 
+# ---- a fit's checkpoint: what resuming it needs, written after every iteration -----------
+
+CHECKPOINT_VERSION = 1
+
+
+def _fit_key(scene, params, reference, **settings) -> dict:
+    """What a resumed fit must share with the one that wrote the checkpoint: the settings
+    as given, and digests of the scene, the parameters and the reference's data."""
+
+    def digest(*parts) -> str:
+        h = hashlib.sha256()
+        for part in parts:
+            h.update(part if isinstance(part, bytes) else json.dumps(part).encode())
+        return h.hexdigest()[:16]
+
+    fields = {f.name: np.asarray(getattr(params, f.name)).tolist()
+              for f in dataclasses.fields(params)}  # fmt: skip
+    ref = (reference.kind, np.asarray(reference.t, np.float64).tobytes(),
+           np.asarray(reference.values, np.float64).tobytes(),
+           np.asarray(reference.probe_x, np.float64).tobytes())  # fmt: skip
+    return dict(settings, scene=digest(scene_to_dict(scene)), params=digest(fields),
+                reference=digest(*ref))  # fmt: skip
+
+
+def _save_fit_checkpoint(path, key, theta, opt_state, history, iterates) -> None:
+    leaves = [np.asarray(a).tolist() for a in jax.tree.leaves(opt_state)]
+    data = dict(version=CHECKPOINT_VERSION, key=key, theta=np.asarray(theta).tolist(),
+                opt_state=leaves, history=history,
+                iterates=[np.asarray(t).tolist() for t in iterates])  # fmt: skip
+    with atomic_path(path, ".json") as tmp, open(tmp, "w") as f:
+        json.dump(data, f)
+
+
+def _load_fit_checkpoint(path, key, theta, opt_state):
+    """(θ, optimiser state, history, iterates) from the checkpoint at ``path``, refused
+    (naming what differs) unless it was written by the same fit."""
+    try:
+        with open(path) as f:
+            data = json.load(f)
+    except (OSError, ValueError) as e:
+        raise ConfigError(f"resume: cannot read the fit checkpoint {path}: {e}") from None
+    if data.get("version") != CHECKPOINT_VERSION:
+        raise ConfigError(
+            f"resume: {path} is not a fit checkpoint of version {CHECKPOINT_VERSION}; "
+            "delete it to start the fit afresh"
+        )
+    differ = [k for k in sorted(set(key) | set(data["key"])) if data["key"].get(k) != key.get(k)]
+    if differ:
+        was = ", ".join(f"{k}: {data['key'].get(k)!r} there, {key.get(k)!r} here" for k in differ)
+        raise ConfigError(
+            f"resume: the checkpoint {path} is of another fit ({was}); give the options it "
+            "was started with, or delete it to start afresh"
+        )
+    template, treedef = jax.tree.flatten(opt_state)
+    leaves = [jnp.asarray(v, dtype=t.dtype) for v, t in zip(data["opt_state"], template)]
+    state = jax.tree.unflatten(treedef, leaves)
+    th = jnp.asarray(data["theta"], dtype=theta.dtype)
+    return th, state, data["history"], [np.asarray(t, np.float64) for t in data["iterates"]]
+
+
 def calibrate(
     scene: Scene,
     params: Params,
@@ -373,6 +434,8 @@ def calibrate(
     seed: int = 0,
     mesh="auto",
     average_last: int = 0,
+    checkpoint=None,
+    resume: bool = False,
 ) -> FitResult:
     """Fit ``names`` (from α, μ, ω, A, c_s) of ``params`` to ``reference`` by Adam.
 
@@ -392,6 +455,12 @@ def calibrate(
     forward runs alone (no gradient is taken).
     ``log(entry)`` is called after every iteration. ``rezone_interval`` [s]: rezone onto the
     lattice this often (:mod:`sphjax.rezone`).
+    ``checkpoint``: a path written (atomically) after every iteration with what resuming
+    needs: θ, the optimiser's state and the history. ``resume``: continue from it; the fit's
+    settings, scene, parameters and reference must be those it was written with (else
+    refused, naming what differs). A resumed fit ends as the uninterrupted one would (the
+    ensemble's starts and directions are fixed by ``seed``); it runs the start's forward
+    runs again for its ``first`` series.
 
     ``estimator``: "exact" differentiates one run (exact, and useful while the run is short:
     ≲ 10³-10⁴ steps, beyond which the particles' chaos makes the pointwise gradient grow
@@ -502,7 +571,24 @@ def calibrate(
     iterates = []  # θ after each update
     if estimator == "exact":
         first = None
-    for it in range(iterations):
+    key = _fit_key(scene, params, reference, names=list(names), p0=p0.tolist(),
+                   iterations=iterations, learning_rate=learning_rate, b1=b1,
+                   estimator=estimator, members=members, sigma=sigma, seed=seed, scale=scale,
+                   window_periods=window_periods, tangent_filter=tangent_filter,
+                   n_steps=n_steps, dt=float(dt), record_every=record_every, fit_from=fit_from,
+                   temperature=float(temperature), mode=mode, tol=tol)  # fmt: skip
+    start, stopped = 0, False
+    if resume:
+        if checkpoint is None or not os.path.exists(checkpoint):
+            raise ConfigError(f"resume: no fit checkpoint {checkpoint} (give checkpoint=PATH)")
+        theta, state, history, iterates = _load_fit_checkpoint(checkpoint, key, theta, state)
+        start = len(history)
+        stopped = bool(history) and bool(history[-1].get("stopped"))
+        if estimator == "exact":  # the start's series, as the first iteration gave it
+            first = obj.records(p0)["depth"] - depth
+    for it in range(start, iterations):
+        if stopped:
+            break
         values = p0 * np.exp(np.asarray(theta, np.float64))
         ratio = obj.check_stable(values)
         if ratio > 1.0 and not allow_unstable:
@@ -529,13 +615,16 @@ def calibrate(
         entry = {"iteration": it, "loss": val, **dict(zip(names, values.tolist()))}
         entry.update({f"grad_{n}": g[n] for n in names})
         history.append(entry)
-        if log is not None:
-            log(entry)
         updates, state = opt.update(gth, state)
         theta = optax.apply_updates(theta, updates)
         iterates.append(np.asarray(theta, np.float64))
-        if tol > 0 and float(jnp.max(jnp.abs(updates))) < tol:
-            break
+        stopped = tol > 0 and float(jnp.max(jnp.abs(updates))) < tol
+        if stopped:
+            entry["stopped"] = True  # by tol: a resumed fit ends here too
+        if checkpoint is not None:
+            _save_fit_checkpoint(checkpoint, key, theta, state, history, iterates)
+        if log is not None:
+            log(entry)
     last = p0 * np.exp(np.asarray(theta, np.float64))
     averaged = min(max(average_last, 1), len(iterates)) if iterates else 1
     values = p0 * np.exp(np.mean(iterates[-averaged:], axis=0)) if averaged > 1 else last

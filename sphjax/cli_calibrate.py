@@ -90,6 +90,17 @@ def register(subparsers) -> None:
         help="fit the geometric mean of the last K iterates (tail averaging: steadier under "
         "the ensemble's noisy gradient; 0: the last iterate)",
     )
+    c.add_argument(
+        "--checkpoint",
+        default=None,
+        help="fit checkpoint, written after every iteration (default: OUTPUT with "
+        "-checkpoint.json; removed once the fit is written)",
+    )
+    c.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue an interrupted fit from its checkpoint (same options)",
+    )
     c.add_argument("--members", type=int, default=4, help="ensemble members (perturbed starts)")
     c.add_argument(
         "--sigma",
@@ -160,6 +171,8 @@ class CalibrateOptions:
     seed: int
     devices: int | None = None
     average_last: int = 0
+    checkpoint: str | None = None
+    resume: bool = False
 
     @property
     def runs(self) -> int:
@@ -219,15 +232,20 @@ class CalibrateOptions:
                 f"--devices {a.devices} does not divide the ensemble's {runs} runs: use "
                 + " or ".join(f"--devices {d}" for d in fits[-2:])
             )
+        case = CaseOptions.from_args(a)
+        ck = a.checkpoint or os.path.splitext(case.output)[0] + "-checkpoint.json"
+        if a.resume and not os.path.exists(ck):
+            raise ConfigError(f"--resume: no fit checkpoint {ck} (give --checkpoint PATH)")
         names = tuple(s.strip() for s in a.fit.split(",") if s.strip())
         if not names:
             raise ConfigError(f"--fit {a.fit!r}: name a parameter to fit, e.g. --fit alpha")
         assert a.estimator in ESTIMATORS  # argparse's choices
         return cls(
-            CaseOptions.from_args(a), a.reference, _probe_map(a.reference_probes), names,
+            case, a.reference, _probe_map(a.reference_probes), names,
             a.iterations, a.learning_rate, a.t_end, a.fit_from, a.records_per_period, a.mode,
             int(a.remat) if a.remat.isdigit() else a.remat, a.statistic, a.estimator,
             a.members, a.sigma, a.window_periods, a.seed, a.devices, a.average_last,
+            ck, a.resume,
         )  # fmt: skip
 
 
@@ -310,10 +328,14 @@ def cmd_calibrate(a) -> int:
         seed=o.seed,
         mesh=mesh,
         average_last=o.average_last,
+        checkpoint=o.checkpoint,
+        resume=o.resume,
     )
     for w in fit.warnings:  # on stderr, with --json too
         print(f"warning: {w}", file=sys.stderr)
     write_fit(c.output, fit, scene, params)
+    if os.path.exists(o.checkpoint):  # the fit is written: nothing left to resume
+        os.remove(o.checkpoint)
     figure = None
     if not c.no_figures:
         figure = os.path.splitext(c.output)[0] + ".png"

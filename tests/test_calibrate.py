@@ -242,6 +242,42 @@ def test_average_last_fits_the_geometric_mean_of_the_last_iterates():
         calibrate(scene, params, ref, average_last=5, **kw)
 
 
+def test_an_interrupted_fit_resumes_from_its_checkpoint_to_the_same_end(tmp_path):
+    """A fit stopped after its second iteration (its log raises) and resumed from the
+    checkpoint ends where the uninterrupted fit ends: the same α and history, bit for bit
+    (θ and Adam's moments are kept exactly). A resume with another learning rate is refused
+    naming it."""
+    scene, params = _tank(alpha=0.1)
+    ref = _twin_reference(scene, params)
+    kw = dict(names=("alpha",), iterations=4, records_per_period=200)
+    whole = calibrate(scene, params, ref, **kw)
+    ck = tmp_path / "fit-checkpoint.json"
+
+    class Stop(Exception):
+        pass
+
+    def stop_at_1(entry):
+        if entry["iteration"] == 1:
+            raise Stop
+
+    with pytest.raises(Stop):
+        calibrate(scene, params, ref, checkpoint=ck, log=stop_at_1, **kw)
+    assert len(json.loads(ck.read_text())["history"]) == 2
+    seen = []
+    resumed = calibrate(scene, params, ref, checkpoint=ck, resume=True, log=seen.append, **kw)
+    assert [e["iteration"] for e in seen] == [2, 3, 4]  # only the iterations it ran, and the end
+    assert resumed.values == whole.values and resumed.loss == whole.loss
+    assert [(e["loss"], e["alpha"]) for e in resumed.history] == [
+        (e["loss"], e["alpha"]) for e in whole.history
+    ]
+    np.testing.assert_allclose(resumed.first, whole.first, rtol=1e-6, atol=1e-9)
+    with pytest.raises(ConfigError, match="learning_rate: 0.2 there, 0.1 here"):
+        calibrate(scene, params, ref, checkpoint=ck, resume=True,
+                  **dict(kw, learning_rate=0.1))  # fmt: skip
+    with pytest.raises(ConfigError, match="no fit checkpoint"):
+        calibrate(scene, params, ref, checkpoint=tmp_path / "none.json", resume=True, **kw)
+
+
 def test_a_parameter_the_record_does_not_determine_is_reported():
     """The first iterations of two fits of m = μ/μ_liquid to the interFoam maxima at H/dx = 3
     (`benchmarks/calibration_studies.py interfoam`, logged: loss and ∂L/∂ln m). Oil, rezoned
@@ -312,6 +348,7 @@ def test_cli_calibrate_end_to_end(tmp_path, capsys):
     assert summary["iterations"] == 2 and summary["output"] == str(out)
     assert math.isfinite(summary["loss"]) and summary["fitted"]["alpha"] > 0
     assert (tmp_path / "fit.png").stat().st_size > 1000
+    assert not (tmp_path / "fit-checkpoint.json").exists()  # written, then removed at the end
     with h5py.File(out) as f:
         assert f.attrs["kind"] == "calibration"
         assert f["history/loss"].shape == (3,)

@@ -314,6 +314,10 @@ REF_ARGS += ["--tank-height", "0.05", "--rows", "4", "--amplitude", "0.004", "--
             "--average-last 7 must be from 0 to --iterations 6 (e.g. --average-last 2)",
         ),
         (
+            ["calibrate", *REF_ARGS, "--resume"],
+            "--resume: no fit checkpoint",
+        ),
+        (
             ["calibrate", *REF_ARGS, "--devices", "0"],
             "--devices 0 must be ≥ 1 (e.g. --devices 1)",
         ),
