@@ -124,9 +124,7 @@ class RunOptions:
         case = CaseOptions.from_args(a)
         if not a.snapshots >= 1:
             raise ConfigError(f"--snapshots {a.snapshots} must be ≥ 1 (e.g. --snapshots 6)")
-        ck = a.checkpoint or os.path.splitext(case.output)[0] + "-checkpoint.h5"
-        if a.resume and not os.path.exists(ck):
-            raise ConfigError(f"--resume: no checkpoint {ck} (give --checkpoint PATH)")
+        ck = case.checkpoint(a.checkpoint, a.resume, "h5")
         return cls(case, a.snapshots, ck, a.resume, a.vtk)
 
 

@@ -233,9 +233,7 @@ class CalibrateOptions:
                 + " or ".join(f"--devices {d}" for d in fits[-2:])
             )
         case = CaseOptions.from_args(a)
-        ck = a.checkpoint or os.path.splitext(case.output)[0] + "-checkpoint.json"
-        if a.resume and not os.path.exists(ck):
-            raise ConfigError(f"--resume: no fit checkpoint {ck} (give --checkpoint PATH)")
+        ck = case.checkpoint(a.checkpoint, a.resume, "json", "fit checkpoint")
         names = tuple(s.strip() for s in a.fit.split(",") if s.strip())
         if not names:
             raise ConfigError(f"--fit {a.fit!r}: name a parameter to fit, e.g. --fit alpha")

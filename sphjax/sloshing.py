@@ -291,6 +291,14 @@ class CaseOptions:
         ``--json`` leaves it on, on stderr, its summary going to stdout."""
         return False if self.quiet else None
 
+    def checkpoint(self, given: str | None, resume: bool, ext: str, what="checkpoint") -> str:
+        """The command's ``what``: ``given`` (--checkpoint), else OUTPUT with
+        -checkpoint.``ext``; refused under --resume when it does not exist."""
+        ck = given or os.path.splitext(self.output)[0] + "-checkpoint." + ext
+        if resume and not os.path.exists(ck):
+            raise ConfigError(f"--resume: no {what} {ck} (give --checkpoint PATH)")
+        return ck
+
 
 @dataclasses.dataclass(frozen=True)
 class TankCase:
