@@ -257,6 +257,7 @@ def _response_row(out: dict, args: str, timing: dict | None) -> dict:
     ratios = [round(m["omega_ratio"], 4) for m in members]
     return dict(
         args=args, dx=out["dx"], particles=out["particles"], steps=out["steps"],
+        member_steps=sum(m.get("steps", out["steps"]) for m in members),
         devices=len(out["devices"]), wall_s=(timing or {}).get("wall_s", out["wall_time_s"]),
         cpu_s=(timing or {}).get("cpu_s"), omega_ratios=ratios, eta5_mean=at5,
         eta5_std=[m["probes"]["0.05"]["std"] for m in members], peak=ratios[at5.index(max(at5))],
@@ -291,9 +292,9 @@ def responses_markdown(entry: dict) -> str:
     rows = entry["rows"]
     ratios = rows[0]["omega_ratios"]
     lines = [
-        "| `sphjax sweep` | H/dx | N | steps | devices | wall [min] | CPU [min] | "
-        + " | ".join(f"{r:g}" for r in ratios) + " | peak |",
-        "|---|---|---|---|---|---|---|" + "---|" * len(ratios) + "---|",
+        "| `sphjax sweep` | H/dx | N | steps (longest) | member-steps | devices | wall [min] | "
+        "CPU [min] | " + " | ".join(f"{r:g}" for r in ratios) + " | peak |",
+        "|---|---|---|---|---|---|---|---|" + "---|" * len(ratios) + "---|",
     ]  # fmt: skip
     for r in rows:
         cells = []
@@ -303,7 +304,8 @@ def responses_markdown(entry: dict) -> str:
         cpu = f"{r['cpu_s'] / 60:.1f}" if r.get("cpu_s") else "-"
         lines.append(
             f"| {r['args'] or '(default)'} | {0.06 / r['dx']:.0f} | {r['particles']} | "
-            f"{r['steps']} | {r['devices']} | {r['wall_s'] / 60:.1f} | {cpu} | "
+            f"{r['steps']} | {r.get('member_steps', '-')} | {r['devices']} | "
+            f"{r['wall_s'] / 60:.1f} | {cpu} | "
             + " | ".join(cells) + f" | **{r['peak']:g}** |"
         )  # fmt: skip
     return "\n".join(lines)

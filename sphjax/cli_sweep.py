@@ -24,6 +24,7 @@ from .sloshing import CaseOptions, add_case_arguments, build_case, refuse
 from .sweep import (
     DEFAULT_RATIOS,
     DURATIONS,
+    MEMBER_STEPS,
     ProgressBar,
     device_mesh,
     is_sweep_file,
@@ -92,6 +93,14 @@ def register(sub) -> None:
         help="own: each member runs --periods of its own period (default); common: all run "
         "--periods periods of the slowest member and each member's statistic uses its last "
         "--periods own periods",
+    )
+    p.add_argument(
+        "--member-steps",
+        choices=MEMBER_STEPS,
+        default="own",
+        help="own: each member takes its own step count at its own stable Δt, a member done "
+        "early costing nothing more on a CPU (default); common: all take the longest "
+        "member's count, each with its Δt shrunk to fit its duration",
     )
     p.add_argument(
         "--records-per-period",
@@ -166,6 +175,7 @@ class SweepOptions:
     mus: tuple[float, ...] | None
     alphas: tuple[float, ...] | None
     duration: str
+    member_steps: str
     records_per_period: int
     devices: int | None
     member_block: int | str | None
@@ -207,8 +217,8 @@ class SweepOptions:
             given["alpha"] = alphas[0]  # artificial viscosity; each member's α is set later
         return cls(
             CaseOptions.from_args(a, **given), ratios, amps, mus, alphas, a.duration,
-            a.records_per_period, a.devices, _member_block(a.member_block), a.distributed,
-            a.coordinator, a.num_processes, a.process_id,
+            a.member_steps, a.records_per_period, a.devices, _member_block(a.member_block),
+            a.distributed, a.coordinator, a.num_processes, a.process_id,
         )  # fmt: skip
 
 
@@ -258,6 +268,7 @@ def cmd_sweep(a) -> int:
         c.probes,
         periods=c.periods,
         duration=o.duration,
+        member_steps=o.member_steps,
         records_per_period=o.records_per_period,
         dt_factor=c.dt_factor,
         mesh=mesh,

@@ -40,12 +40,16 @@ def blown_up(scene: Scene, params: Params, s: State) -> dict:
     return {"bad": jnp.any(jnp.stack(bad))}
 
 
-def locate(scene, params, state, nb, dt, k, done, b) -> str | None:
+def locate(scene, params, state, nb, dt, k, done, b, left=None) -> str | None:
     """Re-run a chunk that blew up from its start (deterministic) to find the first bad
-    step, and describe the state there."""
+    step, and describe the state there. ``left`` [B]: the steps each member of a batch had
+    left to take (a member is judged on those only; None: all ``k``)."""
     run_ = functools.partial(simulate_jit, scene, params, dt=dt, batched=b is not None)
     _, _, rec, _ = run_(state, nb, n_steps=k, observe=blown_up, record_every=1)
-    bad = np.asarray(rec["bad"]).reshape(-1, k).any(axis=0)
+    bad = np.asarray(rec["bad"]).reshape(-1, k)
+    if left is not None:
+        bad = bad & (np.arange(k)[None, :] < np.asarray(left)[:, None])
+    bad = bad.any(axis=0)
     if not bad.any():
         return None
     j = int(np.argmax(bad)) + 1  # steps into the chunk

@@ -98,7 +98,8 @@ class RunResult:
     longest_chunk: the most steps one chunk advanced; compile_time: seconds of wall_time spent
     tracing and compiling (JAX's compile events during the run); snapshots: what
     ``snapshot`` returned every ``snapshot_every`` steps, stacked on axis 0 (empty without
-    ``snapshot``).
+    ``snapshot``); member_steps: the steps each member took when ``run`` was given them
+    (else None: every member took ``n_steps``).
     """
 
     state: State
@@ -113,6 +114,7 @@ class RunResult:
     rerun_steps: int = 0
     longest_chunk: int = 0
     compile_time: float = 0.0
+    member_steps: np.ndarray | None = None
 
     @property
     def rerun_share(self) -> float:
@@ -193,6 +195,7 @@ def run(
     snapshot_every: int | None = None,
     mesh: jax.sharding.Mesh | None = None,
     member_block: int | None = None,
+    member_steps=None,
 ) -> RunResult:
     """Run ``scene`` with ``params`` (one set, or a batch from :func:`stack_params`).
 
@@ -219,6 +222,10 @@ def run(
     own with its own rebuild decision. ``member_block``: members vmapped together on a device,
     the blocks one after another in the same program (default: all of a device's members);
     smaller blocks keep a large system's working set in cache.
+    ``member_steps`` (a batch only): the steps each member takes, one per member (each a
+    multiple of ``record_every`` and at most the run's ``n_steps``); a member that has taken
+    its steps is held, and its later records are NaN. In blocks of one a held member costs
+    nothing, so members of different durations need not all take the longest one's steps.
     """
     t0, compiled0 = time.perf_counter(), _COMPILE_SECONDS[0]
     b = batch_size(params)
@@ -235,6 +242,7 @@ def run(
         chunk_steps=chunk_steps,
         snapshot_every=snapshot_every,
         checkpoint_every=checkpoint_every,
+        member_steps=member_steps,
     )
     advance = chunk_runner(b, mesh, member_block)
     driver = _Driver(scene, params, plan, observe, advance, t0=t0, compiled0=compiled0)
@@ -274,6 +282,7 @@ class RunPlan:
     snapshot_every: int | None
     checkpoint_every: int
     batch: int | None
+    member_steps: np.ndarray | None = None
 
     @classmethod
     def make(
@@ -290,6 +299,7 @@ class RunPlan:
         chunk_steps,
         snapshot_every,
         checkpoint_every,
+        member_steps=None,
     ) -> RunPlan:
         """The plan of :func:`run`'s arguments (refused as :func:`run` documents)."""
         n_steps, dt = choose_dt(scene, params, t_end, n_steps, dt, dt_factor, allow_unstable_dt)
@@ -305,6 +315,9 @@ class RunPlan:
                 f"snapshot_every={snapshot_every} must be a positive multiple of record_every="
                 f"{record_every}"
             )
+        b = batch_size(params)
+        if member_steps is not None:
+            member_steps = _checked_member_steps(member_steps, b, n_steps, record_every)
         return cls(
             n_steps=n_steps,
             dt=dt,
@@ -312,7 +325,8 @@ class RunPlan:
             chunk_steps=max(record_every, (chunk_steps // record_every) * record_every),
             snapshot_every=snapshot_every,
             checkpoint_every=checkpoint_every,
-            batch=batch_size(params),
+            batch=b,
+            member_steps=member_steps,
         )
 
     @property
@@ -341,6 +355,23 @@ class RunPlan:
     def checkpoint_due(self, n_chunks: int, done: int) -> bool:
         """Is a checkpoint written after the ``n_chunks``-th chunk, ``done`` steps in?"""
         return n_chunks % self.checkpoint_every == 0 or done == self.n_steps
+
+
+def _checked_member_steps(member_steps, b, n_steps, record_every) -> np.ndarray:
+    """``member_steps`` as int64 [b], refused (naming the fix) unless each is a whole number
+    of records within the run's ``n_steps``."""
+    if b is None:
+        raise ConfigError("member_steps applies to a batch (params from stack_params)")
+    m = np.asarray(member_steps)
+    if m.shape != (b,) or not np.issubdtype(m.dtype, np.integer):
+        raise ConfigError(f"member_steps={m!r} must be {b} integers, one per member")
+    bad = (m < 0) | (m > n_steps) | (m % record_every != 0)
+    if np.any(bad):
+        raise ConfigError(
+            f"member_steps={m.tolist()}: each must be a multiple of record_every={record_every} "
+            f"between 0 and n_steps={n_steps}"
+        )
+    return m.astype(np.int64)
 
 
 class _Driver:
@@ -412,11 +443,16 @@ class _Driver:
         # end), is advanced by the one program of a full chunk with its first k/record_every
         # records active; others (a tail shorter than a record) by a program of their own.
         plan = self.plan
-        masked = self.advance is simulate_jit and record_every == plan.record_every
+        own = plan.member_steps is not None
+        masked = record_every == plan.record_every and (own or self.advance is simulate_jit)
         full = min(plan.chunk_steps, plan.n_steps - plan.n_steps % record_every)
         extra = {}
         if masked:
-            extra = dict(active_records=np.int32(k // record_every))
+            active = np.int32(k // record_every)
+            if own:  # each member's records left, at most the chunk's
+                left = (plan.member_steps - self.done) // record_every
+                active = np.clip(left, 0, active).astype(np.int32)
+            extra = dict(active_records=active)
         while True:
             out = self.advance(
                 self.scene,
@@ -458,7 +494,10 @@ class _Driver:
         problem = _diagnose(self.scene, state, f"between steps {done} and {done + k}", b)
         if problem:
             self.rerun_steps += k
-            located = _locate(self.scene, self.params, self.state, self.nb, self.dt, k, done, b)
+            left = None if self.plan.member_steps is None else self.plan.member_steps - done
+            located = _locate(
+                self.scene, self.params, self.state, self.nb, self.dt, k, done, b, left
+            )
             raise SimulationError(
                 (located or problem) + f"; the result holds the run up to step {done}",
                 self.result(),
@@ -469,7 +508,10 @@ class _Driver:
         are of the run's interval)."""
         self.state, self.nb = state, nb
         if record_every == self.plan.record_every:
-            self.records.append(jax.device_get(rec))
+            rec = jax.device_get(rec)
+            if self.plan.member_steps is not None:  # a held member's records: NaN
+                rec = _held_as_nan(rec, self.plan.member_steps, self.done, record_every)
+            self.records.append(rec)
         self.rebuilds += int(count)
         self.done += k
         self.longest_chunk = max(self.longest_chunk, k)
@@ -488,6 +530,7 @@ class _Driver:
             rerun_steps=self.rerun_steps,
             longest_chunk=self.longest_chunk,
             compile_time=_COMPILE_SECONDS[0] - self.compiled0,
+            member_steps=self.plan.member_steps,
         )
 
     def checkpoint(self) -> Checkpoint:
@@ -505,6 +548,26 @@ class _Driver:
             rerun_steps=self.rerun_steps,
             longest_chunk=self.longest_chunk,
         )
+
+
+def _held_as_nan(rec, member_steps, done, record_every):
+    """Records [B, R, ...] of a chunk from step ``done``, with NaN in the floating records
+    each member took after its ``member_steps``."""
+    first = (done + record_every * (1 + np.arange(_leading(rec)[1]))) > member_steps[:, None]
+
+    def one(a):
+        a = np.asarray(a)
+        if not np.issubdtype(a.dtype, np.floating):
+            return a
+        a = a.copy()
+        a[first] = np.nan
+        return a
+
+    return jax.tree.map(one, rec)
+
+
+def _leading(tree):
+    return np.shape(jax.tree.leaves(tree)[0])
 
 
 def _gathered(tree):

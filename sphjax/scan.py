@@ -162,11 +162,26 @@ def simulate(
 def _masked_records(one_record, carry, n_records, active):
     """``lax.scan`` of ``one_record`` over ``n_records`` records, of which only the first
     ``active`` advance the carry (a ``lax.cond``: a skipped record costs nothing); the others
-    record zeros."""
+    record zeros. ``active`` may hold one count per member of a batched carry [B]: a member
+    past its count keeps its carry and records zeros, selected per member after the record
+    is computed for all (no saving: members of a vmapped batch advance together)."""
     shape = jax.eval_shape(lambda c: one_record(c, None)[1], carry)
+    zeros = lambda: jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shape)
+    if jnp.ndim(active) == 1:
+
+        def per_member(c, r):
+            (s, n, count), out = one_record(c, None)
+            on = r < active  # [B]
+            pick = lambda new, old: jnp.where(on.reshape(on.shape + (1,) * (new.ndim - 1)),
+                                              new, old)  # fmt: skip
+            s, n = jax.tree.map(pick, (s, n), (c[0], c[1]))
+            out = jax.tree.map(lambda o: pick(o, jnp.zeros_like(o)), out)
+            return (s, n, count), out
+
+        return jax.lax.scan(per_member, carry, jnp.arange(n_records, dtype=jnp.int32))
 
     def body(c, r):
-        skip = lambda c: (c, jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shape))
+        skip = lambda c: (c, zeros())
         return jax.lax.cond(r < active, lambda c: one_record(c, None), skip, c)
 
     return jax.lax.scan(body, carry, jnp.arange(n_records, dtype=jnp.int32))
@@ -185,7 +200,20 @@ simulate_jit = jax.jit(
                      "remat", "between_records"),
 )  # fmt: skip
 def simulate_members(
-    scene, params, state, nb, *, n_steps, dt, observe, record_every, batched, mesh, block, **extra
+    scene,
+    params,
+    state,
+    nb,
+    *,
+    n_steps,
+    dt,
+    observe,
+    record_every,
+    batched,
+    mesh,
+    block,
+    active_records=None,
+    **extra,
 ):
     """:func:`simulate` of a batch split over the devices of ``mesh`` (``shard_map`` over its
     one axis: each device advances its own members, with its own rebuild decision and no
@@ -193,34 +221,37 @@ def simulate_members(
     together, the blocks one after another (``lax.map``) in the same program. Returns what
     ``simulate(batched=True)`` returns, the rebuild count summed over devices and blocks.
     Blocks of one run the unbatched step (no vmap at all: its gathers are the single-system
-    ones, and each member rebuilds only when it needs to). ``extra`` goes to :func:`simulate`
-    (``remat``, ``between_records``)."""
+    ones, and each member rebuilds only when it needs to). ``active_records`` [B] (or None:
+    all): the records each member advances in this call, the rest held (a member in a block
+    of one skips them at no cost: members can run step counts of their own). ``extra`` goes
+    to :func:`simulate` (``remat``, ``between_records``)."""
     assert batched
 
-    def local(params, state, nb, dt):
+    def local(params, state, nb, dt, active):
         b = dt.shape[0]
         m = block or b
 
         def one(args):
-            p, s, n, d = args
+            p, s, n, d, a = args
             kw = dict(n_steps=n_steps, observe=observe, record_every=record_every, **extra)
-            return simulate(scene, p, s, n, dt=d, batched=m > 1, **kw)
+            return simulate(scene, p, s, n, dt=d, batched=m > 1, active_records=a, **kw)
 
+        args = (params, state, nb, dt, active)
         if m == 1:
-            s, n, rec, count = jax.lax.map(one, (params, state, nb, dt))
+            s, n, rec, count = jax.lax.map(one, args)
             return s, n, rec, jnp.sum(count)[None]
         if m == b:
-            s, n, rec, count = one((params, state, nb, dt))
+            s, n, rec, count = one(args)
             return s, n, rec, count[None]
         split = lambda t: jax.tree.map(lambda a: a.reshape((b // m, m) + a.shape[1:]), t)
         join = lambda t: jax.tree.map(lambda a: a.reshape((b,) + a.shape[2:]), t)
-        s, n, rec, count = jax.lax.map(one, split((params, state, nb, dt)))
+        s, n, rec, count = jax.lax.map(one, split(args))
         return join(s), join(n), join(rec), jnp.sum(count)[None]
 
     if mesh is not None:
         spec = jax.sharding.PartitionSpec(mesh.axis_names[0])
         local = jax.shard_map(local, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
-    s, n, rec, count = local(params, state, nb, dt)
+    s, n, rec, count = local(params, state, nb, dt, active_records)
     return s, n, rec, jnp.sum(count)
 
 

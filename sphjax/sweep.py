@@ -2,9 +2,13 @@
 one compiled program, the members vmapped together and sharded over the visible devices.
 
 - Every member runs its own ``periods`` excitation periods (``duration="own"``, the default)
-  in the same number of steps, each with its own Δt; or all run the same time, ``periods``
-  periods of the slowest member (``duration="common"``), and each member's statistic uses its
-  last ``periods`` own periods. New frequencies, amplitudes or viscosities never recompile.
+  or all run the same time, ``periods`` periods of the slowest member (``duration="common"``),
+  and each member's statistic uses its last ``periods`` own periods. Each member takes its
+  own step count at its own stable Δt (``member_steps="own"``, the default: a member that is
+  done is held, at no cost in blocks of one, and the members are dealt to the devices so
+  that their step totals balance), or all take the longest member's count, each with its
+  Δt shrunk to fit (``member_steps="common"``). New frequencies, amplitudes or viscosities
+  never recompile.
 - The neighbour capacity is shared by the batch; a chunk in which any member overflowed is
   re-run with larger lists (:func:`sphjax.run`), the chunks before it are kept.
 - Devices: the member axis is sharded over a one-axis :class:`jax.sharding.Mesh` of all
@@ -51,7 +55,14 @@ from .progress import Progress
 from .rezone import with_rezoning
 from .run import batch_size, run, stack_params
 from .scan import resolve_member_block
-from .tank import ProbeDepths, excitation_period, period_windows, plan_batch, still_depth
+from .tank import (
+    ProbeDepths,
+    excitation_period,
+    period_windows,
+    plan_batch,
+    plan_members,
+    still_depth,
+)
 from .theory import omega1 as first_mode
 
 __all__ = [
@@ -74,6 +85,7 @@ __all__ = [
 DEFAULT_RATIOS = (0.5, 0.75, 0.9, 1.0, 1.1, 1.25, 1.5, 2.0)
 SWEEP_KIND = "sweep"
 DURATIONS = ("own", "common")
+MEMBER_STEPS = ("own", "common")
 
 
 @dataclasses.dataclass
@@ -84,10 +96,11 @@ class SweepResult:
     period [B] excitation period [s]; probes [P] distances from the left wall [m];
     t [B, T] record times [s] (each member its own); eta [B, T, P] elevation above the still
     level [m]; maxima [B, k, P] per-period maxima over the last k = ``periods`` periods [m];
-    mean, std [B, P] their mean and standard deviation [m]; steps (common to all members);
-    dt [B] [s]; duration ("own" or "common"); n_devices; member_block; wall_time [s] (compile
-    included); run_time [s] (after the first chunk, i.e. without compile); n_rebuilds;
-    n_retries (chunks re-run after a neighbour overflow).
+    mean, std [B, P] their mean and standard deviation [m]; steps (the longest member's);
+    member_steps [B] (each member's; its records after them are NaN); dt [B] [s]; duration
+    ("own" or "common"); n_devices; member_block; wall_time [s] (compile included); run_time
+    [s] (after the first chunk, i.e. without compile); n_rebuilds; n_retries (chunks re-run
+    after a neighbour overflow).
     """
 
     params: Params
@@ -100,6 +113,7 @@ class SweepResult:
     mean: np.ndarray
     std: np.ndarray
     steps: int
+    member_steps: np.ndarray
     dt: np.ndarray
     periods: float
     duration: str
@@ -192,6 +206,22 @@ def pad_batch(params: Params, multiple: int) -> tuple[Params, int]:
     return params, b
 
 
+def balanced_order(counts, n_dev: int) -> np.ndarray:
+    """A permutation of the members [B] that deals them to ``n_dev`` devices of B/n_dev
+    members each (the mesh takes them in consecutive runs) so that the devices' step
+    totals balance: longest first, each to the device with the least so far that has
+    room."""
+    counts = np.asarray(counts)
+    per = len(counts) // n_dev
+    decks = [[] for _ in range(n_dev)]
+    totals = np.zeros(n_dev)
+    for i in np.argsort(-counts, kind="stable"):
+        d = min((d for d in range(n_dev) if len(decks[d]) < per), key=lambda d: totals[d])
+        decks[d].append(int(i))
+        totals[d] += counts[i]
+    return np.asarray([i for deck in decks for i in deck], dtype=np.int64)
+
+
 def _period_maxima(t, eta, period, k):
     """Maxima of eta [T, P] in each of the last k whole periods [k, P]
     (:func:`sphjax.tank.period_windows`); refuses a record of fewer than k periods."""
@@ -227,6 +257,7 @@ def run_sweep(
     allow_unstable: bool = False,
     omega1: float | None = None,
     rezone_interval: float | None = None,
+    member_steps: str = "own",
 ) -> SweepResult:
     """Run the batch ``params`` (from :func:`sweep_params` or :func:`sphjax.stack_params`) of
     the swaying tank ``scene``, recording the elevation at ``probes`` [m from the left wall]
@@ -238,13 +269,19 @@ def run_sweep(
     members), ``None`` (all of a device's members) or a number, see :func:`sphjax.run`.
     ``progress(done, total)``: called after each of the ``n_chunks`` chunks.
     ``rezone_interval`` [s]: rezone every member onto the lattice this often
-    (:mod:`sphjax.rezone`). Bad input is refused before any compute (:class:`ConfigError`)."""
+    (:mod:`sphjax.rezone`). ``member_steps``: ``"own"`` (each member takes its own step
+    count at its own stable Δt; a member done early is held at no cost in blocks of one,
+    and the members are dealt to the devices so that their step totals balance) or
+    ``"common"`` (all take the longest member's count, each with its Δt shrunk to fit its
+    duration). Bad input is refused before any compute (:class:`ConfigError`)."""
     t0 = time.perf_counter()
     b = batch_size(params)
     if b is None:
         raise ConfigError("run_sweep takes a batch of parameters (sweep_params, stack_params)")
     if duration not in DURATIONS:
         raise ConfigError(f"duration={duration!r}: choose one of {DURATIONS}")
+    if member_steps not in MEMBER_STEPS:
+        raise ConfigError(f"member_steps={member_steps!r}: choose one of {MEMBER_STEPS}")
     if not (periods >= 1 and math.isfinite(periods)):
         raise ConfigError(f"periods={periods} must be ≥ 1 (the statistic is per period)")
     if records_per_period < 4:
@@ -259,10 +296,20 @@ def run_sweep(
         mesh = device_mesh() if len(jax.devices()) > 1 else None
     n_dev = 1 if mesh is None else mesh.size
     padded, b = pad_batch(params, n_dev * (member_block or 1))
-    n_steps, dt, record_every, chunk = plan_batch(
-        scene, padded, periods, duration, records_per_period, dt_factor, n_chunks
-    )
+    counts = None
+    if member_steps == "own":
+        n_steps, dt, record_every, chunk, counts = plan_members(
+            scene, padded, periods, duration, records_per_period, dt_factor, n_chunks
+        )
+        counts[b:] = 0  # the padding is held from the start
+        order = balanced_order(counts, n_dev)
+    else:
+        n_steps, dt, record_every, chunk = plan_batch(
+            scene, padded, periods, duration, records_per_period, dt_factor, n_chunks
+        )
+        order = np.arange(len(dt))
     scene = with_rezoning(scene, rezone_interval, dt)
+    ordered = jax.tree.map(lambda a: a[order], padded)
     observe = ProbeDepths(probes)
     calls = []
 
@@ -273,9 +320,9 @@ def run_sweep(
 
     res = run(
         scene,
-        padded,
+        ordered,
         n_steps=n_steps,
-        dt=dt,
+        dt=dt[order],
         observe=observe,
         record_every=record_every,
         chunk_steps=chunk,
@@ -283,13 +330,22 @@ def run_sweep(
         allow_unstable=allow_unstable,
         mesh=mesh,
         member_block=member_block,
+        member_steps=None if counts is None else counts[order],
     )
+    back = np.argsort(order)[:b]  # the caller's order, padding dropped
     depth = still_depth(scene)
-    t = np.asarray(res.records["t"])[:b]
-    eta = np.asarray(res.records["depth"])[:b] - depth
+    t = np.asarray(res.records["t"])[back]
+    eta = np.asarray(res.records["depth"])[back] - depth
+    taken = np.full(b, n_steps) if counts is None else counts[:b]
     period = excitation_period(params)
     k = int(math.floor(periods + 1e-9))
-    maxima = np.stack([_period_maxima(t[i], eta[i], period[i], k) for i in range(b)])
+    maxima = np.stack(
+        [
+            _period_maxima(t[i, : taken[i] // record_every], eta[i, : taken[i] // record_every],
+                           period[i], k)
+            for i in range(b)
+        ]
+    )  # fmt: skip
     w1 = first_mode(scene.length, depth) if omega1 is None else float(omega1)
     run_time = calls[-1][0] - calls[0][0] if len(calls) > 1 else float("nan")
     run_steps = calls[-1][1] - calls[0][1] if len(calls) > 1 else 0
@@ -304,7 +360,8 @@ def run_sweep(
         mean=maxima.mean(axis=1),
         std=maxima.std(axis=1),
         steps=res.n_steps,
-        dt=np.asarray(res.dt)[:b],
+        member_steps=taken,
+        dt=np.asarray(dt)[:b],
         periods=float(periods),
         duration=duration,
         n_devices=n_dev,
@@ -330,6 +387,7 @@ def summary(sw: SweepResult) -> dict:
             "alpha": float(np.asarray(p.alpha)[i]),
             "period": float(sw.period[i]),
             "dt": float(sw.dt[i]),
+            "steps": int(sw.member_steps[i]),
             "probes": {
                 f"{xp:g}": {
                     "per_period_max": [float(v) for v in sw.maxima[i, :, j]],
@@ -356,7 +414,7 @@ def summary(sw: SweepResult) -> dict:
 
 def write_sweep(path, scene: Scene, sw: SweepResult, meta: dict | None = None) -> None:
     """Write a sweep (atomically, with the format and package versions): the scene (JSON),
-    every parameter per member (``params/*`` [B, ...]), ω/ω1, period, Δt, the probe series
+    every parameter per member (``params/*`` [B, ...]), ω/ω1, period, Δt, steps, the probe series
     (``records/t`` [B, T], ``records/elevation`` [B, T, P], ``records/probe_x`` [P]) and the
     statistic (``stats/maxima`` [B, k, P], ``stats/mean``, ``stats/std`` [B, P])."""
     s = summary(sw)
@@ -370,6 +428,7 @@ def write_sweep(path, scene: Scene, sw: SweepResult, meta: dict | None = None) -
         for field in dataclasses.fields(sw.params):
             g.create_dataset(field.name, data=np.asarray(getattr(sw.params, field.name)))
         m = f.create_group("members")
+        m.create_dataset("steps", data=np.asarray(sw.member_steps))
         for k in ("omega_ratio", "period", "dt"):
             m.create_dataset(k, data=np.asarray(getattr(sw, k)))
         r = f.create_group("records")

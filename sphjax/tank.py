@@ -104,6 +104,29 @@ def plan_batch(scene, params, periods, duration, records_per_period, dt_factor, 
     return n_steps, t_end / n_steps, record_every, chunk
 
 
+def plan_members(scene, params, periods, duration, records_per_period, dt_factor, n_chunks):
+    """(n_steps, dt [B], record_every, chunk_steps, member_steps [B]) of a sweep whose members
+    take step counts of their own (:func:`sphjax.run`'s ``member_steps``): each member's Δt
+    within ``dt_factor`` of its own stable step, a record every ``record_every`` steps (at
+    least ``records_per_period`` per period of every member), each member's count a whole
+    number of records, and n_steps, the longest count (the longest members take it), a
+    whole number of equal chunks as in :func:`plan_batch`."""
+    period = excitation_period(params)
+    t_end = periods * (period if duration == "own" else np.full_like(period, period.max()))
+    _, target = choose_dt(scene, params, n_steps=1, dt_factor=dt_factor)
+    own = np.ceil(t_end / np.asarray(target) - 1e-9).astype(np.int64)
+    per_period = own * period / t_end  # each member's steps in one of its periods
+    record_every = max(1, int(np.min(per_period) // records_per_period))
+    counts = np.array([_whole(int(n), record_every) for n in own], dtype=np.int64)
+    n_records = int(counts.max()) // record_every
+    per_chunk = math.ceil(n_records / max(1, min(n_chunks, n_records)))
+    bound = chunk_bound(scene.n_particles, record_every, period.shape[0])
+    chunk = min(per_chunk * record_every, bound)
+    n_steps = _whole(int(counts.max()), chunk)
+    counts = np.where(counts == counts.max(), n_steps, counts)
+    return n_steps, t_end / counts, record_every, chunk, counts
+
+
 def plan_fit(scene, params, t_end: float, records_per_period: int, dt_factor: float):
     """(n_steps, dt, record_every) of a calibration run lasting ``t_end`` [s]: a record every
     1/``records_per_period`` excitation period at the stable step (within ``dt_factor``)."""

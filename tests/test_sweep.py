@@ -54,7 +54,7 @@ def test_vmapped_sweep_equals_the_single_runs(tiny):
     the ≈ 10-20 mm wave heights."""
     scene, params, batch, sw = tiny
     assert sw.eta.shape[0] == 3 and sw.maxima.shape == (3, 1, 3)
-    assert np.all(np.isfinite(sw.eta))
+    assert np.all(np.isfinite(sw.maxima))  # the records within each member's steps: below
     n_rec = sw.t.shape[1]
     every = sw.steps // n_rec
     depth = TANK["depth"]
@@ -67,23 +67,84 @@ def test_vmapped_sweep_equals_the_single_runs(tiny):
     roomy = allocate(scene, x0, capacity_multiplier=2.0, band_capacity=caps)
     for i, r in enumerate(RATIOS):
         p = params.replace(omega=float(np.asarray(batch.omega)[i]))
+        n = int(sw.member_steps[i])
         one = sj.run(
             scene,
             p,
-            n_steps=sw.steps,
+            n_steps=n,
             dt=float(sw.dt[i]),
             observe=ProbeDepths(PROBES),
             record_every=every,
-            chunk_steps=sw.steps,
+            chunk_steps=n,
             neighbours=roomy,
         )
         assert one.n_retries == 0
-        np.testing.assert_allclose(one.records["t"], sw.t[i], rtol=1e-6)
-        np.testing.assert_allclose(one.records["depth"] - depth, sw.eta[i], atol=2e-5)
+        m = n // every
+        np.testing.assert_allclose(one.records["t"], sw.t[i, :m], rtol=1e-6)
+        np.testing.assert_allclose(one.records["depth"] - depth, sw.eta[i, :m], atol=2e-5)
+        assert np.all(np.isnan(sw.t[i, m:])) and np.all(np.isnan(sw.eta[i, m:]))  # held
         assert sw.omega_ratio[i] == pytest.approx(r, rel=1e-6)
-    # Each member ran its own period in the same number of steps: Δt ∝ period.
+    # Each member ran its own period at its own stable step: steps ∝ period (to a record of
+    # rounding, and the longest to a chunk), Δt within the stable step and within 10 % of it.
+    limit = np.asarray(sj.stable_dt(scene, batch))
+    assert np.all(sw.dt <= limit * (1 + 1e-6)) and np.all(sw.dt > 0.9 * limit)
+    np.testing.assert_allclose(sw.member_steps * sw.dt, sw.period, rtol=1e-6)
+    np.testing.assert_allclose(sw.t[np.arange(3), sw.member_steps // every - 1], sw.period,
+                               rtol=1e-5)  # fmt: skip
+    assert sw.member_steps[2] < 0.9 * sw.member_steps[0]  # the fastest member took fewer
+
+
+def test_common_member_steps_run_the_longest_count_for_all(tiny):
+    """``member_steps="common"``: every member takes the longest member's step count, its Δt
+    shrunk to fit its period (Δt ∝ period), with no record held; the same elevations as
+    the members' own counts to within what Δt changes (float32 rounding and the time
+    discretisation over one gentle period: 0.1 mm of the ≈ 0.3-0.7 mm maxima)."""
+    scene, params, batch, own = tiny
+    sw = run_sweep(scene, batch, PROBES, **dict(SWEEP, member_steps="common"))
+    assert np.all(sw.member_steps == sw.steps) and np.all(np.isfinite(sw.t))
     np.testing.assert_allclose(sw.dt * np.asarray(RATIOS), sw.dt[0] * RATIOS[0], rtol=1e-6)
     np.testing.assert_allclose(sw.t[:, -1], sw.period, rtol=1e-5)
+    np.testing.assert_allclose(sw.mean, own.mean, atol=1e-4)
+
+
+def test_members_are_dealt_to_devices_so_their_steps_balance():
+    from sphjax.sweep import balanced_order
+
+    counts = np.array([800, 400, 700, 300, 0, 0])
+    order = balanced_order(counts, 2)
+    assert sorted(order.tolist()) == list(range(6))
+    assert counts[order[:3]].sum() == counts[order[3:]].sum() == 1100
+    assert balanced_order(counts, 1).tolist() == [0, 2, 1, 3, 4, 5]
+
+
+@pytest.mark.parametrize("block", [1, None])
+def test_a_member_that_has_taken_its_steps_is_held(tiny, block):
+    """``run(member_steps=...)``: each member ends at its own step count (its clock reads
+    steps × Δt), its later records NaN, in blocks of one (skipped) and vmapped (selected);
+    chunks of 28 steps, so that one member stops inside a chunk."""
+    scene, _, batch, _ = tiny
+    steps = np.array([70, 35, 14])
+    dt = np.array([1e-4, 2e-4, 3e-4])
+    res = sj.run(scene, batch, n_steps=70, dt=dt, record_every=7, chunk_steps=28,
+                 member_steps=steps, member_block=block)  # fmt: skip
+    np.testing.assert_allclose(np.asarray(res.state.t), steps * dt, rtol=1e-5)
+    t = res.records["t"]
+    assert t.shape == (3, 10)
+    for i, n in enumerate(steps):
+        np.testing.assert_allclose(t[i, : n // 7], 7 * dt[i] * np.arange(1, n // 7 + 1), rtol=1e-5)
+        assert np.all(np.isnan(t[i, n // 7 :]))
+    np.testing.assert_array_equal(res.member_steps, steps)
+
+
+@pytest.mark.parametrize(
+    "steps, message",
+    [([1, 2], "3 integers"), ([0.5, 1, 1], "3 integers"), ([7, 7, 99999], "between 0 and")],
+)
+def test_bad_member_steps_are_refused_before_compute(steps, message):
+    scene, params = scenes.sloshing_tank(**TANK)
+    batch = sweep_params(scene, params, RATIOS)
+    with pytest.raises(sj.ConfigError, match=message):
+        sj.run(scene, batch, n_steps=70, dt=1e-5, record_every=7, member_steps=steps)
 
 
 def test_common_duration_runs_the_slowest_period_for_all(tiny):
@@ -340,6 +401,7 @@ def test_an_overflow_in_one_member_reruns_only_that_chunk(tiny):
         record_every=every,
         chunk_steps=4 * every,
         neighbours=nb,
+        member_steps=sw.member_steps,
         progress=lambda done, total: seen.append(done),
     )
     assert res.n_retries >= 1
