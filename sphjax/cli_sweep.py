@@ -1,8 +1,9 @@
 """``sphjax sweep`` (paper Fig. 4: a frequency sweep as one vmapped program, sharded over the
 devices) and ``sphjax plot`` (figures redrawn from any result file).
 
-``sphjax sweep`` with no options is the quick default: glycerine, no-slip walls, H/dx = 3,
-ω/ω1 ∈ {0.5, 0.75, 0.9, 1.0, 1.1, 1.25, 1.5, 2.0}, 10 periods each. It takes the options of
+``sphjax sweep`` with no options is the default: glycerine, no-slip walls, H/dx = 6,
+ω/ω1 ∈ {0.5, 0.75, 0.9, 1.0, 1.1, 1.25, 1.5, 2.0}, 10 periods each (about 9 minutes on 2
+cores; ``--rows 3`` about 2). It takes the options of
 ``sphjax run`` except ``--omega-ratio``.
 """
 
@@ -37,7 +38,9 @@ from .sweep import (
 from .tank import still_depth
 from .theory import omega1
 
-QUICK_ROWS = 3  # H/dx of the quick default (150 particles; glycerine is stable to H/dx ≈ 2.1)
+# H/dx of the default: 600 particles, the finest a 1 m tank accepts (H/dx a multiple of 3)
+# whose default sweep ends within 10 min on 2 cores (9.1 min measured, docs/sweeps.md).
+QUICK_ROWS = 6
 
 
 def parse_floats(text: str | None, option: str):
@@ -61,7 +64,7 @@ def register(sub) -> None:
         "optionally amplitudes, μ or α per member) in one compiled, vmapped program, sharded "
         "over all visible devices; write one HDF5 file and the Fig. 4 response curves.",
     )
-    # The quick default is H/dx = 3 unless --preset, --rows or --dx say otherwise.
+    # The default is H/dx = QUICK_ROWS unless --preset, --rows or --dx say otherwise.
     add_case_arguments(p, omega_ratio=False, output="sphjax-out/sweep.h5", preset=None)
     p.set_defaults(periods=10.0)
     p.add_argument(
@@ -166,7 +169,7 @@ def _member_block(text: str):
 @dataclasses.dataclass(frozen=True)
 class SweepOptions:
     """The options of ``sphjax sweep``: the case's (``case.omega_ratio`` the first member's,
-    H/dx = 3 unless --preset, --rows or --dx say otherwise), then the members' lists (None:
+    H/dx = QUICK_ROWS unless --preset, --rows or --dx say otherwise), then the members' lists (None:
     not given), the duration, the records and the devices."""
 
     case: CaseOptions

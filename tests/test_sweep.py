@@ -352,21 +352,23 @@ def test_plot_refuses_a_missing_or_foreign_file(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_glycerine_response_peaks_near_the_first_mode(tmp_path):
-    """The quick default (glycerine, no-slip, H/dx = 3, 10 periods per member, 8 frequencies
-    over 0.5-2.0): the mean per-period maximum at 5 cm from the wall peaks between
-    ω/ω1 = 0.9 and 1.3 (the paper: near 1.1), and the curve is smooth (no member blew up):
-    every value finite and below 10 cm, and no interior member more than twice, or less than
-    half, both of its neighbours (an isolated spike or dip). Measured (2026-12, 2 cores):
-    peak at 1.1 (24.8 mm; 24.0 mm at 1.25), 1246 s wall, 734 s CPU, on a loaded machine."""
+    """The default sweep (glycerine, no-slip, H/dx = 6, 10 periods per member, 8 frequencies
+    over 0.5-2.0, each member its own step count): the mean per-period maximum at 5 cm from
+    the wall peaks at ω/ω1 = 1.1 ± 0.05 (the paper: near 1.1; the grid's neighbours are 1.0
+    and 1.25), and the curve is smooth (no member blew up): every value finite and below
+    10 cm, and no interior member more than twice, or less than half, both of its
+    neighbours (an isolated spike or dip). Measured (2026-12, 2 cores, `sphjax sweep`):
+    24.2 mm at 1.1 against 22.0 at 1.25 and 18.7 at 1.0, 9.1 min wall."""
+    from sphjax.cli_sweep import QUICK_ROWS
     from sphjax.sweep import DEFAULT_RATIOS
 
-    scene, params = scenes.sloshing_tank(rows=3)
+    scene, params = scenes.sloshing_tank(rows=QUICK_ROWS)
     batch = sweep_params(scene, params, DEFAULT_RATIOS)
     sw = run_sweep(scene, batch, (0.01, 0.05, 0.5), periods=10)
     assert np.all(np.isfinite(sw.mean)) and np.all(np.isfinite(sw.std))
     at5 = sw.mean[:, 1]
     peak = sw.omega_ratio[int(np.argmax(at5))]
-    assert 0.9 <= peak <= 1.3, (sw.omega_ratio, at5)
+    assert abs(peak - 1.1) <= 0.05, (sw.omega_ratio, at5)
     for i in range(1, len(at5) - 1):
         lo, hi = min(at5[i - 1], at5[i + 1]), max(at5[i - 1], at5[i + 1])
         assert 0.5 * lo <= at5[i] <= 2.0 * hi, (i, at5)
