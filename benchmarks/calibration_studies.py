@@ -112,7 +112,7 @@ def fit(name, scene, params, ref, m0, a, out, **extra):
         scene, params.replace(mu=mu_liquid * m0), ref, names=("mu",), iterations=a.iterations,
         learning_rate=a.learning_rate, estimator="perturbation", members=a.members,
         sigma=a.sigma, log=log, tol=a.tol, average_last=a.average_last, checkpoint=ck,
-        resume=os.path.exists(ck), **extra,
+        resume=os.path.exists(ck), ensemble_loss=a.ensemble_loss, **extra,
     )  # fmt: skip
     os.remove(ck)
     return res, time.perf_counter() - t0
@@ -144,20 +144,28 @@ def save(path, key, value):
     os.replace(path + ".tmp", path)
 
 
+def twin_key(a) -> str:
+    """The twin study's entry: ``twin_rows{H/dx}``, ``_mean`` when it fits the loss of the
+    members' mean (``--ensemble-loss mean``)."""
+    return f"twin_rows{a.rows}" + ("_mean" if a.ensemble_loss == "mean" else "")
+
+
 def twin(a):
     scene, params = tank("glycerine", a.rows, 1.0)
     done = {}
     if os.path.exists(a.json):
         with open(a.json) as f:
-            done = json.load(f).get(f"twin_rows{a.rows}", {})
+            done = json.load(f).get(twin_key(a), {})
     rows = [r for r in done.get("rows", []) if r["seed"] < a.first_seed]  # earlier seeds kept
     for seed in range(a.first_seed, a.first_seed + a.seeds):
         ref = twin_reference(scene, params, a.periods, seed, a.out)
-        res, wall = fit(f"twin-rows{a.rows}-seed{seed}", scene, params, ref, 3.0, a, a.out)
+        name = twin_key(a).replace("_", "-") + f"-seed{seed}"
+        res, wall = fit(name, scene, params, ref, 3.0, a, a.out)
         m = res.values["mu"] / float(params.mu)
         rows.append(dict(seed=seed, m_fitted=m, error=m - 1.0, iterations=len(res.history) - 1,
                          loss_initial=res.history[0]["loss"], loss=res.loss, rms_m=res.rms,
-                         wall_s=wall, steps=res.n_steps, members=a.members))  # fmt: skip
+                         wall_s=wall, steps=res.n_steps, members=a.members,
+                         ensemble_loss=a.ensemble_loss))  # fmt: skip
         print(f"twin seed {seed}: m = {m:.4f} ({(m - 1) * 100:+.1f} %)", flush=True)
         save_twin(a, scene, rows)
 
@@ -165,7 +173,7 @@ def twin(a):
 def save_twin(a, scene, rows):
     """The twin study's entry: its rows, the mean fitted m and its spread."""
     ms = [r["m_fitted"] for r in rows]
-    save(a.json, f"twin_rows{a.rows}", dict(rows=rows, mean=float(np.mean(ms)),
+    save(a.json, twin_key(a), dict(rows=rows, mean=float(np.mean(ms)),
          spread=float(np.std(ms)), periods=a.periods, particles=scene.n_particles))  # fmt: skip
 
 
@@ -192,11 +200,12 @@ def stopped_row(path, a, average=0) -> dict:
 
 def collect(a):
     """The twin rows of fits that were stopped before their end, from their logs
-    (``OUT/twin-rows<R>-seed<S>.jsonl``): the last logged iterate, marked as stopped."""
+    (``OUT/twin-rows<R>[-mean]-seed<S>.jsonl``): the last logged iterate, marked as
+    stopped."""
     scene, _ = tank("glycerine", a.rows, 1.0)
     rows = []
     for seed in range(a.first_seed, a.first_seed + a.seeds):
-        path = os.path.join(a.out, f"twin-rows{a.rows}-seed{seed}.jsonl")
+        path = os.path.join(a.out, twin_key(a).replace("_", "-") + f"-seed{seed}.jsonl")
         if not os.path.exists(path):
             continue
         row = stopped_row(path, a)
@@ -337,7 +346,13 @@ def label(key, r) -> str:
     return f"{liquid} ω/ω1 = {ratio}{tail}"
 
 
-RENDER = {"twin_rows3": twin_markdown, "twin_rows6": twin_markdown, "interfoam": interfoam_markdown}
+RENDER = {
+    "twin_rows3": twin_markdown,
+    "twin_rows6": twin_markdown,
+    "twin_rows3_mean": twin_markdown,
+    "twin_rows6_mean": twin_markdown,
+    "interfoam": interfoam_markdown,
+}
 
 
 def main(argv=None):
@@ -363,6 +378,13 @@ def main(argv=None):
     ap.add_argument("--iterations", type=int, default=20)
     ap.add_argument("--learning-rate", type=float, default=0.2)
     ap.add_argument("--tol", type=float, default=0.0)
+    ap.add_argument(
+        "--ensemble-loss",
+        choices=["members", "mean"],
+        default="members",
+        help="calibrate's ensemble_loss: the mean of the members' losses, or the loss of "
+        "their mean maxima",
+    )
     ap.add_argument(
         "--average-last",
         type=int,

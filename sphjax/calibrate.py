@@ -39,7 +39,7 @@ import numpy as np
 import optax
 
 from .config import ConfigError, Params, Scene
-from .ensemble import EnsembleObjective, ensemble_mesh
+from .ensemble import ENSEMBLE_LOSSES, EnsembleObjective, ensemble_mesh
 from .figures import fit_figure
 from .grad import Objective, period_soft_maxima
 from .io import _write_params, atomic_h5, atomic_path, scene_to_dict
@@ -436,6 +436,7 @@ def calibrate(
     average_last: int = 0,
     checkpoint=None,
     resume: bool = False,
+    ensemble_loss: str = "members",
 ) -> FitResult:
     """Fit ``names`` (from α, μ, ω, A, c_s) of ``params`` to ``reference`` by Adam.
 
@@ -469,7 +470,12 @@ def calibrate(
     estimates without differentiating the trajectory (:class:`sphjax.ensemble.
     EnsembleObjective`); "tangent" the same ensemble with windowed forward-mode tangents
     (``window_periods`` excitation periods, filter ``tangent_filter``; biased, for study);
-    "auto" (default) is "exact" up to ``EXACT_STEPS`` steps and "perturbation" beyond. With an
+    "auto" (default) is "exact" up to ``EXACT_STEPS`` steps and "perturbation" beyond.
+    ``ensemble_loss`` (perturbation): "members" (default) fits ⟨L⟩, the mean of the members'
+    losses, which is (mean misfit)² plus the members' spread about their mean: a term that
+    favours parameters that damp the chaos (in the twin at H/dx = 3, larger μ); "mean" fits
+    the loss of the members' mean misfit (their mean per-period maxima or series against the
+    reference), whose spread term is M times smaller, with 2·M runs per parameter. With an
     ensemble the loss, the gradient and ``rms`` are ensemble means, and ``fitted``/``first``
     are the first member's series. ``mesh``: the devices the ensemble's runs are shared
     over (:func:`sphjax.ensemble.ensemble_mesh`; "auto": all visible devices that divide
@@ -533,9 +539,14 @@ def calibrate(
     depth = still_depth(scene)
     observe = ProbeDepths(tuple(float(x) for x in reference.probe_x))
     times = (np.arange(1, n_steps // record_every + 1) * record_every) * dt
-    loss, misfit, _ = _loss_fn(reference, times, depth, fit_from, period, temperature)
+    loss, misfit, loss_scale = _loss_fn(reference, times, depth, fit_from, period, temperature)
     if estimator == "auto":
         estimator = "exact" if n_steps <= EXACT_STEPS else "perturbation"
+    if ensemble_loss not in ENSEMBLE_LOSSES or (ensemble_loss == "mean" and estimator == "exact"):
+        raise ConfigError(
+            f"ensemble_loss={ensemble_loss!r}: one of {ENSEMBLE_LOSSES}, and 'mean' with an "
+            "ensemble (estimator='perturbation'; this run would use 'exact')"
+        )
     common = dict(
         names=names,
         n_steps=n_steps,
@@ -550,15 +561,19 @@ def calibrate(
         member0 = lambda r: r
     else:
         window = max(1, round(window_periods * period / (record_every * dt))) * record_every
+        runs = members * (2 * (len(names) if ensemble_loss == "mean" else 1)
+                          if estimator == "perturbation" else 1)  # fmt: skip
         obj = EnsembleObjective(
             scene, params, loss, members=members, estimator=estimator, sigma=sigma,
             window=window, filter=tangent_filter, scale=scale, seed=seed,
-            mesh=ensemble_mesh(2 * members if estimator == "perturbation" else members, mesh),
+            mesh=ensemble_mesh(runs, mesh), ensemble_loss=ensemble_loss,
+            misfit=lambda rec: misfit(rec["depth"] - depth), misfit_scale=loss_scale,
             **common,
         )  # fmt: skip
         grad_fn = obj.value_and_grad
         member0 = lambda r: jax.tree.map(lambda a: a[0], r)
-        start_losses = obj.values([float(getattr(params, n)) for n in names])
+        obj.values([float(getattr(params, n)) for n in names])
+        start_value = obj.last_value
         first = member0(obj.last_records)["depth"] - depth  # the first member at the start
     p0 = np.array([float(getattr(params, n)) for n in names])
     theta = jnp.zeros(len(names))
@@ -576,7 +591,9 @@ def calibrate(
                    estimator=estimator, members=members, sigma=sigma, seed=seed, scale=scale,
                    window_periods=window_periods, tangent_filter=tangent_filter,
                    n_steps=n_steps, dt=float(dt), record_every=record_every, fit_from=fit_from,
-                   temperature=float(temperature), mode=mode, tol=tol)  # fmt: skip
+                   temperature=float(temperature), mode=mode, tol=tol,
+                   **({"ensemble_loss": ensemble_loss} if ensemble_loss != "members" else {})
+                   )  # fmt: skip
     start, stopped = 0, False
     if resume:
         if checkpoint is None or not os.path.exists(checkpoint):
@@ -633,7 +650,7 @@ def calibrate(
         final_loss = float(loss(jax.tree.map(jnp.asarray, rec)))
         rms = float(np.sqrt(np.mean(np.asarray(misfit(jnp.asarray(rec["depth"] - depth))) ** 2)))
     else:  # with no iteration, the runs at the start are the final ones
-        final_loss = float(np.mean(start_losses)) if not history else obj.value(values)
+        final_loss = start_value if not history else obj.value(values)
         etas = obj.last_records["depth"] - depth
         rms = float(np.sqrt(np.mean([np.mean(np.asarray(misfit(jnp.asarray(e))) ** 2)
                                      for e in etas])))  # fmt: skip

@@ -83,6 +83,15 @@ def register(subparsers) -> None:
         "tangents, biased); auto: exact up to 3000 steps, else perturbation",
     )
     c.add_argument(
+        "--ensemble-loss",
+        choices=["members", "mean"],
+        default="members",
+        help="perturbation estimator: fit the mean of the members' losses (members; it "
+        "includes their spread, which favours a viscosity that damps the chaos) or the loss of "
+        "the members' mean maxima or series (mean: that spread term M times smaller; 2 runs "
+        "per member and fitted parameter)",
+    )
+    c.add_argument(
         "--average-last",
         type=int,
         default=0,
@@ -173,12 +182,14 @@ class CalibrateOptions:
     average_last: int = 0
     checkpoint: str | None = None
     resume: bool = False
+    ensemble_loss: str = "members"
 
     @property
     def runs(self) -> int:
         """Systems one gradient estimate advances: 2 per member (perturbation, and auto, which
-        is perturbation over a whole record), 1 per member (tangent) or 1 (exact)."""
-        return _runs(self.estimator, self.members)
+        is perturbation over a whole record; 2 per member and parameter with --ensemble-loss
+        mean), 1 per member (tangent) or 1 (exact)."""
+        return _runs(self.estimator, self.members, self.ensemble_loss, len(self.names))
 
     @classmethod
     def from_args(cls, a) -> CalibrateOptions:
@@ -225,7 +236,15 @@ class CalibrateOptions:
             raise ConfigError(f"--sigma {a.sigma}: give a value in (0, 1], e.g. 0.1")
         if a.devices is not None and a.devices < 1:
             raise ConfigError(f"--devices {a.devices} must be ≥ 1 (e.g. --devices 1)")
-        runs = _runs(a.estimator, a.members)
+        names = tuple(s.strip() for s in a.fit.split(",") if s.strip())
+        if not names:
+            raise ConfigError(f"--fit {a.fit!r}: name a parameter to fit, e.g. --fit alpha")
+        if a.ensemble_loss == "mean" and a.estimator not in ("perturbation", "auto"):
+            raise ConfigError(
+                f"--ensemble-loss mean needs the perturbation estimator, not --estimator "
+                f"{a.estimator}: give --estimator perturbation"
+            )
+        runs = _runs(a.estimator, a.members, a.ensemble_loss, len(names))
         if a.devices is not None and runs % a.devices:
             fits = [d for d in range(1, runs + 1) if runs % d == 0 and d <= 2 * a.devices]
             raise ConfigError(
@@ -234,16 +253,13 @@ class CalibrateOptions:
             )
         case = CaseOptions.from_args(a)
         ck = case.checkpoint(a.checkpoint, a.resume, "json", "fit checkpoint")
-        names = tuple(s.strip() for s in a.fit.split(",") if s.strip())
-        if not names:
-            raise ConfigError(f"--fit {a.fit!r}: name a parameter to fit, e.g. --fit alpha")
         assert a.estimator in ESTIMATORS  # argparse's choices
         return cls(
             case, a.reference, _probe_map(a.reference_probes), names,
             a.iterations, a.learning_rate, a.t_end, a.fit_from, a.records_per_period, a.mode,
             int(a.remat) if a.remat.isdigit() else a.remat, a.statistic, a.estimator,
             a.members, a.sigma, a.window_periods, a.seed, a.devices, a.average_last,
-            ck, a.resume,
+            ck, a.resume, a.ensemble_loss,
         )  # fmt: skip
 
 
@@ -270,8 +286,9 @@ def iteration_log(names, iterations: int, enabled: bool, stream=None):
     return log
 
 
-def _runs(estimator: str, members: int) -> int:
-    return {"exact": 1, "tangent": members}.get(estimator, 2 * members)
+def _runs(estimator: str, members: int, ensemble_loss: str = "members", names: int = 1) -> int:
+    per = names if ensemble_loss == "mean" else 1
+    return {"exact": 1, "tangent": members}.get(estimator, 2 * members * per)
 
 
 def _mesh(runs: int, devices: int | None):
@@ -328,6 +345,7 @@ def cmd_calibrate(a) -> int:
         average_last=o.average_last,
         checkpoint=o.checkpoint,
         resume=o.resume,
+        ensemble_loss=o.ensemble_loss,
     )
     for w in fit.warnings:  # on stderr, with --json too
         print(f"warning: {w}", file=sys.stderr)
@@ -349,6 +367,7 @@ def cmd_calibrate(a) -> int:
         "averaged_over": fit.averaged,
         "last_iterate": fit.last,
         "estimator": fit.estimator,
+        "ensemble_loss": o.ensemble_loss,
         "members": fit.members,
         "devices": 1 if mesh is None or fit.estimator == "exact" else mesh.size,
         "reference": ref.path,

@@ -53,6 +53,7 @@ from .scan import resolve_member_block, simulate_members
 from .state import State, initial_state
 
 __all__ = [
+    "ENSEMBLE_LOSSES",
     "ESTIMATORS",
     "FILTERS",
     "perturbed_states",
@@ -165,6 +166,7 @@ def tangent_filter(scene: Scene, every: int, mode: str = "smooth", passes: int =
 
 
 ESTIMATORS = ("perturbation", "tangent")
+ENSEMBLE_LOSSES = ("members", "mean")
 
 
 @dataclasses.dataclass
@@ -228,6 +230,9 @@ class EnsembleObjective:
     neighbours: Neighbours | None = None
     mesh: jax.sharding.Mesh | None = None
     member_block: int | str | None = "auto"
+    ensemble_loss: str = "members"
+    misfit: Callable | None = None
+    misfit_scale: float = 1.0
 
     def __post_init__(self):
         self.names = _check_names(self.params, self.names)
@@ -240,6 +245,17 @@ class EnsembleObjective:
         if self.estimator not in ESTIMATORS:
             raise ConfigError(
                 f"estimator={self.estimator!r} must be one of {', '.join(map(repr, ESTIMATORS))}"
+            )
+        if self.ensemble_loss not in ENSEMBLE_LOSSES:
+            raise ConfigError(
+                f"ensemble_loss={self.ensemble_loss!r} must be one of {ENSEMBLE_LOSSES}"
+            )
+        if self.ensemble_loss == "mean" and (
+            self.misfit is None or self.estimator != "perturbation"
+        ):
+            raise ConfigError(
+                "ensemble_loss='mean' needs misfit= (records → the misfit array whose mean "
+                "square is the loss) and estimator='perturbation'"
             )
         if not (math.isfinite(self.sigma) and 0 < self.sigma <= 1):
             raise ConfigError(f"sigma={self.sigma!r} must be in (0, 1] (a log-parameter step)")
@@ -267,9 +283,17 @@ class EnsembleObjective:
         self._compile()
 
     @property
+    def pooled(self) -> bool:
+        """Is the objective the loss of the members' mean misfit (``ensemble_loss="mean"``)?"""
+        return self.ensemble_loss == "mean"
+
+    @property
     def runs(self) -> int:
-        """Systems advanced for one gradient estimate: 2M (perturbation) or M (tangent)."""
-        return 2 * self.members if self.estimator == "perturbation" else self.members
+        """Systems advanced for one gradient estimate: 2M (perturbation; 2dM for the loss of
+        the members' mean, d the parameters) or M (tangent)."""
+        if self.estimator != "perturbation":
+            return self.members
+        return 2 * self.members * (len(self.names) if self.pooled else 1)
 
     def _compile(self):
         scene, base, names, nb1 = self.scene, self.params, self.names, self._nb1
@@ -277,8 +301,9 @@ class EnsembleObjective:
         dt = jnp.asarray(self.dt, base.dtype)
         starts = self.starts
 
-        def losses_at(pvals, states):
-            """Losses [B] of the runs with parameter rows ``pvals`` [B, d] from ``states``."""
+        def runs_at(pvals, states):
+            """(records, lists) of the runs with parameter rows ``pvals`` [B, d] from
+            ``states``."""
             b = pvals.shape[0]
             pb = jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + jnp.shape(a)), base)
             pb = pb.replace(**{n: pvals[:, i] for i, n in enumerate(names)})
@@ -295,20 +320,35 @@ class EnsembleObjective:
             else:  # each device its share of the runs, in blocks
                 _, nb_out, records, _ = simulate_members(scene, pb, s, nb0, mesh=shard, block=blk,
                                                          **kw)  # fmt: skip
-            return jax.vmap(self.loss)(records), (records, nb_out)
+            return records, nb_out
+
+        pooled, misfit, mscale = self.pooled, self.misfit, float(self.misfit_scale)
+
+        def mean_square(mis, axis):  # the loss of a misfit [..., stat...] (stat axes from axis)
+            return jnp.mean(mis**2, axis=tuple(range(axis, mis.ndim))) / mscale
+
+        def scored(records):
+            """(the members' own losses [B], the objective over them)."""
+            if not pooled:
+                losses = jax.vmap(self.loss)(records)
+                return losses, jnp.mean(losses)
+            mis = jax.vmap(misfit)(records)
+            return mean_square(mis, 1), mean_square(jnp.mean(mis, axis=0), 0)
 
         m = self.members
 
         def at(values):
-            return losses_at(jnp.broadcast_to(values, (m, len(names))), starts)
+            records, nb_out = runs_at(jnp.broadcast_to(values, (m, len(names))), starts)
+            losses, value = scored(records)
+            return losses, value, records, nb_out
 
         def tangent(values):
             basis = jnp.eye(len(names), dtype=values.dtype)
-            primal, (grads, _) = jax.vmap(
+            primal, (grads, *_) = jax.vmap(
                 lambda e: jax.jvp(at, (values,), (e,)), out_axes=(None, 0)
             )(basis)
-            losses, (records, nb_out) = primal
-            return losses, grads.T, records, nb_out  # grads [M, d]
+            losses, value, records, nb_out = primal
+            return losses, grads.T, value, records, nb_out  # grads [M, d]
 
         xi = jnp.asarray(self.directions, base.dtype)
         sigma = self.sigma
@@ -317,13 +357,39 @@ class EnsembleObjective:
         def perturbation(values):
             up = values[None] * jnp.exp(sigma * xi)
             down = values[None] * jnp.exp(-sigma * xi)
-            losses, (records, nb_out) = losses_at(jnp.concatenate([up, down]), both)
+            records, nb_out = runs_at(jnp.concatenate([up, down]), both)
+            losses, value = scored(records)
             lp, lm = losses[:m], losses[m:]
             glog = ((lp - lm) / (2 * sigma))[:, None] * xi  # [M, d]: d⟨L⟩/dlog θ, per pair
-            return losses, glog / values[None], records, nb_out
+            return losses, glog / values[None], value, records, nb_out
 
+        def perturbation_of_mean(values):
+            # Each parameter in turn at θ e^(±σ), all M members there from their own starts:
+            # central differences of the loss of the members' mean misfit.
+            d = len(names)
+            rows = values[None] * jnp.exp(sigma * jnp.concatenate([jnp.eye(d), -jnp.eye(d)]))
+            rows = jnp.repeat(rows, m, axis=0)  # [2dM, d]: each row's M members together
+            states = jax.tree.map(lambda a: jnp.concatenate([a] * (2 * d)), starts)
+            records, nb_out = runs_at(rows, states)
+            mis = jax.vmap(misfit)(records)
+            mis = mis.reshape((2, d, m) + mis.shape[1:])
+            value = jnp.mean(mean_square(jnp.mean(mis, axis=2), 2))
+            glog = (lambda q: (q[0] - q[1]) / (2 * sigma))(mean_square(jnp.mean(mis, axis=2), 2))
+            # the members' jackknife pseudo-values, shifted to mean glog: their spread gives
+            # the estimate's standard error (standard_error)
+            loo = (jnp.sum(mis, axis=2, keepdims=True) - mis) / (m - 1)
+            gj = (lambda q: (q[0] - q[1]) / (2 * sigma))(mean_square(loo, 3))  # [d, M]
+            pseudo = m * glog[:, None] - (m - 1) * gj
+            per = (pseudo - jnp.mean(pseudo, axis=1, keepdims=True) + glog[:, None]).T
+            losses = mean_square(mis, 3).reshape(-1)  # the runs' own losses [2dM]
+            return losses, per / values[None], value, records, nb_out
+
+        if self.estimator == "tangent":
+            grad = tangent
+        else:
+            grad = perturbation_of_mean if pooled else perturbation
         self._value = jax.jit(at)
-        self._grad = jax.jit(tangent if self.estimator == "tangent" else perturbation)
+        self._grad = jax.jit(grad)
 
     def _retry(self, call, values):
         v = parameter_vector(self.params, self.names, values)
@@ -350,34 +416,36 @@ class EnsembleObjective:
         v = np.asarray(self.vector(values), np.float64)
         rows = [v]
         if self.estimator == "perturbation":
-            rows = [v * np.exp(s * self.sigma * x) for x in self.directions for s in (1, -1)]
+            steps = np.eye(len(v)) if self.pooled else self.directions
+            rows = [v * np.exp(s * self.sigma * x) for x in steps for s in (1, -1)]
         ratio = lambda r: stable_ratio(self.scene, self.params, self.names, r, self.dt)
         return max(ratio(jnp.asarray(r, self.params.dtype)) for r in rows)
 
     def values(self, values=None) -> np.ndarray:
-        """The members' losses [M] at ``values`` (forward only)."""
-
-        def call(v):
-            losses, (rec, nb_out) = self._value(v)
-            return losses, rec, nb_out
-
-        losses, rec, _ = self._retry(call, values)
+        """The members' own losses [M] at ``values`` (forward only); the objective over
+        them (their mean, or the loss of their mean misfit) in ``last_value``."""
+        losses, value, rec, _ = self._retry(lambda v: self._value(v), values)  # recompiled
         self.last_records = jax.tree.map(np.asarray, rec)
+        self.last_value = float(value)
         return np.asarray(losses, np.float64)
 
     def value(self, values=None) -> float:
-        """⟨L⟩ at ``values``: the mean of the members' losses."""
-        return float(np.mean(self.values(values)))
+        """The objective at ``values``: ⟨L⟩, the mean of the members' losses, or with
+        ``ensemble_loss="mean"`` the loss of the members' mean misfit."""
+        self.values(values)
+        return self.last_value
 
     def value_and_grad(self, values=None):
-        """(⟨L⟩, {name: estimate of d⟨L⟩/dname}); the records of the runs (2M with
-        "perturbation": the θ·e^(σξ) runs first) in ``last_records``."""
-        losses, g, rec, _ = self._retry(lambda v: self._grad(v), values)  # the current one
+        """(the objective, {name: estimate of its derivative by name}); the records of the
+        runs (2M with "perturbation": the θ·e^(σξ) runs first; with ``ensemble_loss="mean"``
+        2dM, parameter by parameter, up then down) in ``last_records``."""
+        losses, g, value, rec, _ = self._retry(lambda v: self._grad(v), values)
         self.last_records = jax.tree.map(np.asarray, rec)
         self.last_losses = np.asarray(losses, np.float64)
         self.last_grads = np.asarray(g, np.float64)
+        self.last_value = float(value)
         mean = self.last_grads.mean(axis=0)
-        return float(self.last_losses.mean()), {n: float(mean[i]) for i, n in enumerate(self.names)}
+        return self.last_value, {n: float(mean[i]) for i, n in enumerate(self.names)}
 
     def standard_error(self) -> dict:
         """Standard errors over the members of the last ⟨L⟩ and gradient estimates."""

@@ -314,6 +314,16 @@ REF_ARGS += ["--tank-height", "0.05", "--rows", "4", "--amplitude", "0.004", "--
             "--average-last 7 must be from 0 to --iterations 6 (e.g. --average-last 2)",
         ),
         (
+            ["calibrate", *REF_ARGS, "--ensemble-loss", "mean", "--estimator", "tangent"],
+            "--ensemble-loss mean needs the perturbation estimator, not --estimator tangent: "
+            "give --estimator perturbation",
+        ),
+        (
+            ["calibrate", *REF_ARGS, "--ensemble-loss", "mean", "--fit", "mu,alpha",
+             "--estimator", "perturbation", "--devices", "3"],
+            "--devices 3 does not divide the ensemble's 16 runs",
+        ),  # fmt: skip
+        (
             ["calibrate", *REF_ARGS, "--resume"],
             "--resume: no fit checkpoint",
         ),

@@ -143,6 +143,38 @@ def test_the_perturbation_estimate_follows_central_differences_of_the_ensemble_l
     assert ens.runs == 12 and ens.last_grads.shape == (6, 1)
 
 
+def test_the_loss_of_the_members_mean_and_its_central_differences(tank):
+    """``ensemble_loss="mean"``: the objective is the mean square of the members' mean
+    misfit, which is ⟨L⟩ less the members' spread about their mean (checked on the records
+    themselves); its gradient estimate is the central difference of that objective over
+    θ·e^(±σ), all members there from their own starts (checked against the objective
+    evaluated at both ends: the same runs, so equal to rounding over 600 steps)."""
+    scene, params = tank
+    mis = lambda r: (r["depth"] - DEPTH) * 100.0  # _loss is the mean square of this
+    kw = dict(names=("mu",), n_steps=600, dt=2e-4, observe=_observe, record_every=20)
+    kw.update(members=3, scale=0.2)  # starts 0.2 dx apart: members that differ in 600 steps
+    pooled = EnsembleObjective(scene, params, _loss, ensemble_loss="mean", misfit=mis, **kw)
+    mu, sigma = float(params.mu), pooled.sigma
+    own = pooled.values([mu])  # the members' own losses; the objective in last_value
+    m = np.asarray(pooled.last_records["depth"]) * 100.0 - DEPTH * 100.0
+    np.testing.assert_allclose(own, np.mean(m**2, axis=(1, 2)), rtol=1e-5)
+    spread = float(np.mean(np.var(m, axis=0)))
+    assert spread > 1e-3 * float(np.mean(own))  # the members differ (rounding: 1e-6)
+    assert pooled.last_value == pytest.approx(float(np.mean(own)) - spread, rel=1e-4)
+    assert pooled.last_value == pytest.approx(float(np.mean(np.mean(m, 0) ** 2)), rel=1e-5)
+    up, down = pooled.value([mu * math.exp(sigma)]), pooled.value([mu * math.exp(-sigma)])
+    val, g = pooled.value_and_grad([mu])
+    fd = (up - down) / (2 * sigma * mu)
+    assert g["mu"] == pytest.approx(fd, rel=1e-3, abs=1e-3 * abs(up) / (sigma * mu))
+    assert val == pytest.approx((up + down) / 2, rel=1e-4)
+    assert pooled.runs == 6 and pooled.last_grads.shape == (3, 1)
+    assert math.isfinite(pooled.standard_error()["mu"])
+    with pytest.raises(ConfigError, match="needs misfit="):
+        EnsembleObjective(scene, params, _loss, ensemble_loss="mean", **kw)
+    with pytest.raises(ConfigError, match="ensemble_loss='pool'"):
+        EnsembleObjective(scene, params, _loss, ensemble_loss="pool", misfit=mis, **kw)
+
+
 SHARDED = textwrap.dedent(
     """
     import os, sys
