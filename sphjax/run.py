@@ -365,6 +365,11 @@ def _checked_member_steps(member_steps, b, n_steps, record_every) -> np.ndarray:
     m = np.asarray(member_steps)
     if m.shape != (b,) or not np.issubdtype(m.dtype, np.integer):
         raise ConfigError(f"member_steps={m!r} must be {b} integers, one per member")
+    if n_steps % record_every:
+        raise ConfigError(
+            f"member_steps needs n_steps={n_steps} to be a multiple of record_every="
+            f"{record_every}: give n_steps={n_steps + record_every - n_steps % record_every}"
+        )
     bad = (m < 0) | (m > n_steps) | (m % record_every != 0)
     if np.any(bad):
         raise ConfigError(

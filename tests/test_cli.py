@@ -319,8 +319,18 @@ REF_ARGS += ["--tank-height", "0.05", "--rows", "4", "--amplitude", "0.004", "--
             "give --estimator perturbation",
         ),
         (
-            ["calibrate", *REF_ARGS, "--ensemble-loss", "mean", "--fit", "mu,alpha",
-             "--estimator", "perturbation", "--devices", "3"],
+            [
+                "calibrate",
+                *REF_ARGS,
+                "--ensemble-loss",
+                "mean",
+                "--fit",
+                "mu,alpha",
+                "--estimator",
+                "perturbation",
+                "--devices",
+                "3",
+            ],
             "--devices 3 does not divide the ensemble's 16 runs",
         ),  # fmt: skip
         (

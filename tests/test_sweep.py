@@ -137,14 +137,19 @@ def test_a_member_that_has_taken_its_steps_is_held(tiny, block):
 
 
 @pytest.mark.parametrize(
-    "steps, message",
-    [([1, 2], "3 integers"), ([0.5, 1, 1], "3 integers"), ([7, 7, 99999], "between 0 and")],
+    "steps, n, message",
+    [
+        ([1, 2], 70, "3 integers"),
+        ([0.5, 1, 1], 70, "3 integers"),
+        ([7, 7, 99999], 70, "between 0 and"),
+        ([7, 7, 7], 72, "give n_steps=77"),
+    ],
 )
-def test_bad_member_steps_are_refused_before_compute(steps, message):
+def test_bad_member_steps_are_refused_before_compute(steps, n, message):
     scene, params = scenes.sloshing_tank(**TANK)
     batch = sweep_params(scene, params, RATIOS)
     with pytest.raises(sj.ConfigError, match=message):
-        sj.run(scene, batch, n_steps=70, dt=1e-5, record_every=7, member_steps=steps)
+        sj.run(scene, batch, n_steps=n, dt=1e-5, record_every=7, member_steps=steps)
 
 
 def test_common_duration_runs_the_slowest_period_for_all(tiny):
