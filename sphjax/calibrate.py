@@ -39,7 +39,7 @@ import numpy as np
 import optax
 
 from .config import ConfigError, Params, Scene
-from .ensemble import ENSEMBLE_LOSSES, EnsembleObjective, ensemble_mesh
+from .ensemble import ENSEMBLE_LOSSES, EnsembleObjective, ensemble_mesh, ensemble_runs
 from .figures import fit_figure
 from .grad import Objective, period_soft_maxima
 from .io import _write_params, atomic_h5, atomic_path, scene_to_dict
@@ -561,8 +561,7 @@ def calibrate(
         member0 = lambda r: r
     else:
         window = max(1, round(window_periods * period / (record_every * dt))) * record_every
-        runs = members * (2 * (len(names) if ensemble_loss == "mean" else 1)
-                          if estimator == "perturbation" else 1)  # fmt: skip
+        runs = ensemble_runs(estimator, members, ensemble_loss, len(names))
         obj = EnsembleObjective(
             scene, params, loss, members=members, estimator=estimator, sigma=sigma,
             window=window, filter=tangent_filter, scale=scale, seed=seed,

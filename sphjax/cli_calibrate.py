@@ -23,7 +23,7 @@ import jax
 from .calibrate import ESTIMATORS, calibrate, load_reference, plot_fit, write_fit
 from .config import ConfigError
 from .devices import cpu_devices, device_mesh, split_cpu
-from .ensemble import ensemble_mesh
+from .ensemble import ensemble_mesh, ensemble_runs
 from .progress import Progress, format_seconds
 from .sloshing import CaseOptions, add_case_arguments, build_case, refuse
 from .tank import excitation_period
@@ -287,8 +287,12 @@ def iteration_log(names, iterations: int, enabled: bool, stream=None):
 
 
 def _runs(estimator: str, members: int, ensemble_loss: str = "members", names: int = 1) -> int:
-    per = names if ensemble_loss == "mean" else 1
-    return {"exact": 1, "tangent": members}.get(estimator, 2 * members * per)
+    """The runs of an estimate: 1 for "exact", else the ensemble's ("auto" over a whole
+    record is "perturbation")."""
+    if estimator == "exact":
+        return 1
+    est = "perturbation" if estimator == "auto" else estimator
+    return ensemble_runs(est, members, ensemble_loss, names)
 
 
 def _mesh(runs: int, devices: int | None):

@@ -54,6 +54,7 @@ from .state import State, initial_state
 
 __all__ = [
     "ENSEMBLE_LOSSES",
+    "ensemble_runs",
     "ESTIMATORS",
     "FILTERS",
     "perturbed_states",
@@ -167,6 +168,14 @@ def tangent_filter(scene: Scene, every: int, mode: str = "smooth", passes: int =
 
 ESTIMATORS = ("perturbation", "tangent")
 ENSEMBLE_LOSSES = ("members", "mean")
+
+
+def ensemble_runs(estimator: str, members: int, ensemble_loss: str = "members", names: int = 1):
+    """Systems one gradient estimate advances: 2M (perturbation; 2dM for the loss of the
+    members' mean, d the parameters) or M (tangent)."""
+    if estimator != "perturbation":
+        return members
+    return 2 * members * (names if ensemble_loss == "mean" else 1)
 
 
 @dataclasses.dataclass
@@ -291,9 +300,7 @@ class EnsembleObjective:
     def runs(self) -> int:
         """Systems advanced for one gradient estimate: 2M (perturbation; 2dM for the loss of
         the members' mean, d the parameters) or M (tangent)."""
-        if self.estimator != "perturbation":
-            return self.members
-        return 2 * self.members * (len(self.names) if self.pooled else 1)
+        return ensemble_runs(self.estimator, self.members, self.ensemble_loss, len(self.names))
 
     def _compile(self):
         scene, base, names, nb1 = self.scene, self.params, self.names, self._nb1
@@ -373,8 +380,9 @@ class EnsembleObjective:
             records, nb_out = runs_at(rows, states)
             mis = jax.vmap(misfit)(records)
             mis = mis.reshape((2, d, m) + mis.shape[1:])
-            value = jnp.mean(mean_square(jnp.mean(mis, axis=2), 2))
-            glog = (lambda q: (q[0] - q[1]) / (2 * sigma))(mean_square(jnp.mean(mis, axis=2), 2))
+            ends = mean_square(jnp.mean(mis, axis=2), 2)  # [2, d]: up, down
+            value = jnp.mean(ends)
+            glog = (ends[0] - ends[1]) / (2 * sigma)
             # the members' jackknife pseudo-values, shifted to mean glog: their spread gives
             # the estimate's standard error (standard_error)
             loo = (jnp.sum(mis, axis=2, keepdims=True) - mis) / (m - 1)
