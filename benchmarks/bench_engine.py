@@ -7,6 +7,7 @@
     python benchmarks/bench_engine.py --report FILE   # docs/benchmarks.md's tables from FILE
     python benchmarks/bench_engine.py --layouts --json FILE  # blocked pair loop against whole
     python benchmarks/bench_engine.py --profile --json FILE  # where the oil tank's step goes
+    python benchmarks/bench_engine.py --targets --json FILE  # the targets, side by side
 
 Prints, for a dam-break column (walls on all four sides) of N ≈ 2k, 8k, 16k particles:
 particle-evaluations/s and pair-interactions/s of one force evaluation (fluid pairs + ghost
@@ -291,6 +292,145 @@ def layouts_markdown(rows) -> str:
     return "\n".join(lines)
 
 
+TARGETS = {"gaussian": 3.5, "wendland-c2": 2.5}  # full step against the whole layout
+F64_TARGET = 2.0  # float64 at most this many times float32's cost
+OIL_TARGET_H = 1.0  # the paper's oil case, 10 periods on one core
+
+
+def _dam_break_sims(kernel, t_window):
+    """(config name, jitted full step, state, list, n_steps, dtype, ROWS) of the 16.5k dam
+    break over T ∈ [0, t_window] for the targets: the pair loop in blocks (the default) and
+    whole (the comparison layout), float32, and in blocks in float64; each compiled with its
+    own settings (and re-run with a longer list while the collapse overflows it)."""
+    from sphjax import blocks
+
+    out = []
+    for name, dtype, layout in (("blocks", "float32", blocks.ROWS), ("whole", "float32", 0),
+                                ("blocks, float64", "float64", blocks.ROWS)):  # fmt: skip
+        with jax.enable_x64(dtype == "float64"), _rows(layout):
+            scene, params = _column(16500, kernel, dtype)
+            dt = stable_dt(scene, params)
+            n_steps = int(np.ceil(t_window / np.sqrt(2 * 9.81 / 0.05715) / float(dt)))
+            s = initial_state(scene, params)
+            nb = allocate(scene, s.x)
+            s = prime(scene, params, s, nb)
+            sim = jax.jit(lambda s, nb, sc=scene, p=params, k=n_steps, d=dt: simulate(
+                sc, p, s, nb, n_steps=k, dt=d))  # fmt: skip
+            width0 = nb.width
+            while bool((r := jax.block_until_ready(sim(s, nb)))[1].overflowed):
+                nb = enlarged(scene, s.x, r[1])
+            pairs = _interacting_pairs(scene, s.x, nb.idx)
+        out.append(dict(config=name, sim=sim, state=s, nbrs=nb, steps=n_steps, dtype=dtype,
+                        layout=layout, n=scene.n_particles, width_start=width0,
+                        width=nb.width, neighbours=pairs / scene.n_particles))  # fmt: skip
+    return out
+
+
+def _median_ratio(a, b):
+    """Median over rounds of a[i] / b[i]."""
+    return statistics.median([x / y for x, y in zip(a, b, strict=True)])
+
+
+def targets_table(rounds=2, t_window=1.0, oil_periods=0.2, state_path=None, quick=False):
+    """Issue-level targets of the engine in one run, one XLA thread assumed: the 16.5k dam
+    break's full step (T ∈ [0, t_window]) per kernel in blocks, whole and in float64, timed
+    in ``rounds`` interleaved rounds (ratios are medians of the rounds' ratios); and the
+    paper's oil case (dx = 2 mm, Gaussian, no-slip, ω/ω1 = 1.2, the defaults of ``sphjax
+    run``) timed over ``oil_periods`` from rest (or from the state of a checkpoint of that
+    run, ``state_path``) and extrapolated to 10 periods. ``quick``: the dam break over
+    T ∈ [0, 0.2], and glycerine's tank at H/dx = 9 in place of oil's."""
+    from sphjax import blocks
+
+    rows = []
+    for kernel in (Kernel.GAUSSIAN, Kernel.WENDLAND_C2):
+        sims = _dam_break_sims(kernel, 0.2 if quick else t_window)
+        cpu = {c["config"]: [] for c in sims}
+        for _ in range(rounds):
+            for c in sims:
+                with jax.enable_x64(c["dtype"] == "float64"), _rows(c["layout"]):
+                    out, _, t = _timed(c["sim"], c["state"], c["nbrs"])
+                cpu[c["config"]].append(t)
+                c["rebuilds"] = int(out[3])
+        for c in sims:
+            own, f32 = cpu[c["config"]], c["dtype"] == "float32"
+            rows.append(
+                dict(
+                    part="dam break", kernel=kernel.value, config=c["config"],
+                    dtype=c["dtype"], rows=c["layout"], n=c["n"], steps=c["steps"],
+                    rebuilds=c["rebuilds"], width_start=c["width_start"], width=c["width"],
+                    neighbours=c["neighbours"], cpu_s=own,
+                    particle_steps_per_cpu_s=c["n"] * c["steps"] / statistics.median(own),
+                    speedup_vs_whole=_median_ratio(cpu["whole"], own) if f32 else None,
+                    target_speedup=TARGETS[kernel.value] if c["config"] == "blocks" else None,
+                    cost_vs_float32=None if f32 else _median_ratio(own, cpu["blocks"]),
+                )
+            )  # fmt: skip
+            print(f"targets: {rows[-1]}", file=sys.stderr, flush=True)
+    # the last tank: oil at dx = 2 mm (glycerine at H/dx = 9 with quick)
+    case, scene, params, s, nb, dt, _ = [c for c in _layout_cases(quick) if "tank" in c[0]][-1]
+    if state_path is not None:
+        from sphjax.checkpoint import load
+        from sphjax.io import read_checkpoint
+
+        stored = read_checkpoint(state_path)
+        scene = scene.replace(rezone_every=stored["scene"]["rezone_every"])
+        meta = stored["meta"]
+        ck = load(state_path, scene, params, meta["n_steps"], meta["record_every"], None)
+        s, nb = prime(scene, params, ck.state, ck.nbrs), ck.nbrs
+    period = 2 * np.pi / float(params.omega)
+    n_steps = int(np.ceil(oil_periods * period / dt))
+    sim = jax.jit(lambda s, nb: simulate(scene, params, s, nb, n_steps=n_steps, dt=dt))
+    while bool((r := jax.block_until_ready(sim(s, nb)))[1].overflowed):
+        nb = enlarged(scene, s.x, r[1])
+    out, wall, c = _timed(sim, s, nb)
+    steps_10 = int(np.ceil(10 * period / dt))
+    rows.append(dict(part="oil tank", case=case, kernel=scene.kernel.value, config="blocks",
+                     dtype="float32", rows=blocks.ROWS, n=scene.n_particles, steps=n_steps,
+                     periods=oil_periods, rebuilds=int(out[3]), width=nb.width,
+                     state="checkpoint" if state_path else "from rest", t_start=float(s.t),
+                     cpu_s=[c], wall_s=wall, particle_steps_per_cpu_s=scene.n_particles *
+                     n_steps / c, steps_10_periods=steps_10,
+                     hours_10_periods=c / n_steps * steps_10 / 3600,
+                     target_hours=OIL_TARGET_H))  # fmt: skip
+    print(f"targets: {rows[-1]}", file=sys.stderr, flush=True)
+    print(f"{case}, 10 periods ({steps_10} steps) on one core, extrapolated "
+          f"from {oil_periods:g} periods: {rows[-1]['hours_10_periods']:.2f} h "
+          f"(aimed at <= {OIL_TARGET_H:g} h)", flush=True)  # fmt: skip
+    return rows
+
+
+def targets_markdown(rows) -> str:
+    """The table of :func:`targets_table`'s rows."""
+    lines = [
+        "| case | kernel | layout | N | neighbours/particle | K at start → run | steps "
+        "| rebuilds | particle-steps per CPU-second | against whole (aim) "
+        f"| float64 against float32 (aim ≤ {F64_TARGET:g}×) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        if r["part"] == "oil tank":
+            continue
+        sp = "" if r["speedup_vs_whole"] is None else f"{r['speedup_vs_whole']:.2f}×"
+        if r["target_speedup"]:
+            sp = f"**{sp}** (≥ {r['target_speedup']:g}×)"
+        f64 = "" if r["cost_vs_float32"] is None else f"**{r['cost_vs_float32']:.2f}×**"
+        lines.append(
+            f"| {r['part']} | {r['kernel']} | {r['config']} | {r['n']} | {r['neighbours']:.1f} "
+            f"| {r['width_start']} → {r['width']} | {r['steps']} | {r['rebuilds']} "
+            f"| {r['particle_steps_per_cpu_s']:.3g} | {sp} | {f64} |"
+        )
+    for r in rows:
+        if r["part"] == "oil tank":
+            lines.append(
+                f"\n{r['case']} (N = {r['n']}, {r['kernel']}, K = {r['width']}), "
+                f"{r['periods']:g} periods {r['state']} ({r['steps']} steps, {r['rebuilds']} "
+                f"rebuilds): {r['particle_steps_per_cpu_s']:.3g} particle-steps per "
+                f"CPU-second, so 10 periods ({r['steps_10_periods']} steps) take "
+                f"**{r['hours_10_periods']:.2f} h** of one core (aim ≤ {r['target_hours']:g} h)."
+            )
+    return "\n".join(lines)
+
+
 def _cpu_per_call(fn, *args, repeat=10):
     """CPU seconds of one call after compilation (the least of three batches of ``repeat``)."""
     jax.block_until_ready(fn(*args))
@@ -509,6 +649,7 @@ RENDER = {
     "terms": terms_markdown,
     "layouts": layouts_markdown,
     "profile": profile_markdown,
+    "targets": targets_markdown,
 }
 
 
@@ -526,7 +667,14 @@ def main():
     ap.add_argument("--first-step", action="store_true", help="only the time to first step")
     ap.add_argument("--layouts", action="store_true", help="only blocked against whole pairs")
     ap.add_argument("--profile", action="store_true", help="only where the oil step's time goes")
-    ap.add_argument("--state", default=None, help="--profile at this oil-run checkpoint's state")
+    ap.add_argument(
+        "--targets",
+        action="store_true",
+        help="only the targets: layouts and dtypes side by side, the oil case's hours",
+    )
+    ap.add_argument(
+        "--state", default=None, help="--profile/--targets at this oil-run checkpoint's state"
+    )
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
     ap.add_argument("--report", default=None, help="rewrite the docs' tables from this JSON")
     ap.add_argument("--page", default=os.path.join(docs_tables.DOCS, "benchmarks.md"))
@@ -544,6 +692,10 @@ def main():
     studies = {  # one study alone: (its table, its heading)
         "profile": (lambda: profile_table(state_path=args.state), "Where the oil tank's step goes"),
         "layouts": (lambda: layouts_table(quick=args.quick), "Full step: blocks against whole"),
+        "targets": (
+            lambda: targets_table(state_path=args.state, quick=args.quick),
+            "Targets: full step by layout and dtype, and the oil case's 10 periods",
+        ),
     }
     for name, (table, heading) in studies.items():
         if getattr(args, name):
