@@ -25,9 +25,10 @@ Each fit appends its iterations to ``OUT/<name>.jsonl`` as they come and its sum
 JSON (``--json``, default docs/calibration-studies.json), so an interrupted study keeps what
 it measured; it also keeps ``OUT/<name>-checkpoint.json`` (calibrate's ``checkpoint``), from
 which the same command, run again, resumes the fit (its wall time is then that of the
-resumed part). ``python benchmarks/calibration_studies.py --report FILE`` writes the tables of
-docs/gradients.md from that JSON. Costs: wall seconds of each fit and of one gradient against
-one forward run.
+resumed part). Both are also kept in the JSON under "in_progress" until the fit ends, so a
+fit resumes from a fresh clone of the repository too. ``python
+benchmarks/calibration_studies.py --report FILE`` writes the tables of docs/gradients.md from
+that JSON. Costs: wall seconds of each fit and of one gradient against one forward run.
 """
 
 from __future__ import annotations
@@ -104,9 +105,13 @@ def fit(name, scene, params, ref, m0, a, out, **extra):
             f.write(json.dumps(entry) + "\n")
         print(f"  {name} iter {entry['iteration']}: m = {entry['m']:.4f}, loss "
               f"{entry['loss']:.4g} ({entry['t_wall']:.0f} s)", flush=True)  # fmt: skip
+        if os.path.exists(ck):  # an iteration's log (the last one, the result's, has none)
+            keep_progress(a.json, name, log_path, ck)
 
-    # a fit interrupted before its end resumes from its checkpoint when run again
+    # a fit interrupted before its end resumes from its checkpoint when run again, or from
+    # the copy of it kept in the JSON when OUT is gone (a fresh clone)
     ck = os.path.join(out, name + "-checkpoint.json")
+    restore_progress(a.json, name, log_path, ck)
     t0 = time.perf_counter()
     res = calibrate(
         scene, params.replace(mu=mu_liquid * m0), ref, names=("mu",), iterations=a.iterations,
@@ -115,7 +120,41 @@ def fit(name, scene, params, ref, m0, a, out, **extra):
         resume=os.path.exists(ck), ensemble_loss=a.ensemble_loss, **extra,
     )  # fmt: skip
     os.remove(ck)
+    keep_progress(a.json, name, None, None)  # done: its result is the record now
     return res, time.perf_counter() - t0
+
+
+def keep_progress(path, name, log_path, ck):
+    """Fit ``name`` so far, its logged iterations and its checkpoint, into the JSON ``path``
+    under "in_progress" (a few kB), so that a fit whose OUT is lost resumes from the
+    repository; ``log_path`` None: drop it (the fit is done)."""
+    kept = {}
+    if os.path.exists(path):
+        with open(path) as f:
+            kept = json.load(f).get("in_progress", {})
+    kept.pop(name, None)
+    if log_path is not None:
+        with open(log_path) as f, open(ck) as g:
+            kept[name] = dict(log=[json.loads(line) for line in f if line.strip()],
+                              checkpoint=json.load(g))  # fmt: skip
+    save(path, "in_progress", kept)
+
+
+def restore_progress(path, name, log_path, ck):
+    """The log and checkpoint of fit ``name`` from the JSON ``path`` (:func:`keep_progress`)
+    back into OUT, unless OUT has a checkpoint of its own."""
+    if os.path.exists(ck) or not os.path.exists(path):
+        return
+    with open(path) as f:
+        kept = json.load(f).get("in_progress", {}).get(name)
+    if kept is None:
+        return
+    lines = "".join(json.dumps(e) + "\n" for e in kept["log"])
+    for target, text in ((ck, json.dumps(kept["checkpoint"])), (log_path, lines)):
+        with open(target + ".tmp", "w") as f:
+            f.write(text)
+        os.replace(target + ".tmp", target)
+    print(f"  {name}: resumed from the {len(kept['log'])} iterations kept in {path}", flush=True)
 
 
 def misfit(scene, params, ref, members, **extra):
@@ -236,7 +275,9 @@ def interfoam(a):
         extra = method(liquid)
         name = f"interfoam-{key}-rows{rows}"
         if a.from_log:  # a fit stopped before its end: its last iterate, from its log
-            row = stopped_row(os.path.join(a.out, name + ".jsonl"), a, a.average_last)
+            log_path = os.path.join(a.out, name + ".jsonl")
+            restore_progress(a.json, name, log_path, os.path.join(a.out, name + "-checkpoint.json"))
+            row = stopped_row(log_path, a, a.average_last)
             fitted = params.replace(mu=row.pop("mu"))
             rms_loss = misfit(scene, fitted, ref, a.members, **extra)
             row["rms_m"] = rms_loss[0]
