@@ -125,13 +125,15 @@ do not edit -->
 Glycerine, no-slip, ω/ω1 = 1.0, H/dx = {rows} ({particles} particles), {periods:g} periods
 ({steps} steps), tank-rest start; the loss of a member is the calibration loss against the
 interFoam per-period maxima at 1, 5 and 50 cm. d⟨L⟩/dlog m: the reference is the paired
-central difference of ⟨L⟩ (step {h:g} in log m, {fd_members} members on starts of their own);
-each estimate pools the members of its seeds ({seeds}). ± one standard error over the members.
-"agrees": the sign matches and the two differ by at most 2 combined standard errors. Cost:
+central difference of ⟨L⟩ (its step h in log m in brackets, {fd_members} members on starts of
+their own); an estimate is compared with the reference of its own step (σ = h) where one was
+measured. Each estimate pools the members of its seeds ({seeds}). ± one standard error over
+the members. "agrees": the sign matches and the two differ by at most 2 combined standard
+errors; a reference with no estimate beside it shows "—". Cost:
 seconds of one estimate per member over seconds of one forward run of one member, in the same
 process. XLA flags: `{xla}`.
 
-| m = μ/μ0 | FD reference | estimator | estimate | members | cost per member | agrees |
+| m = μ/μ0 | FD reference (h) | estimator | estimate | members | cost per member | agrees |
 |---|---|---|---|---|---|---|
 """
 
@@ -144,20 +146,49 @@ def report(data, path):
     a = data["args"]
     seeds = sorted({s for r in res for e in r["estimates"] for s in e.get("seeds", [0])})
     head = HEADER.format(rows=a["rows"], particles=res[0]["particles"], periods=a["periods"],
-                         steps=res[0]["steps"], h=a["h"], fd_members=a["fd_members"],
+                         steps=res[0]["steps"], fd_members=a["fd_members"],
                          seeds=", ".join(map(str, seeds)),
                          xla=data["xla_flags"] or "default")  # fmt: skip
     lines = []
     for r in sorted(res, key=lambda r: r["m"]):
+        used = set()
         for e in r["estimates"]:
+            ref = reference_for(r, e["estimator"])
+            used.add(ref["fd_h"])
             lines.append(
-                f"| {r['m']:g} | {r['fd']:.4f} ± {r['fd_se']:.4f} | {e['estimator']} "
-                f"| {e['grad']:.4f} ± {e['grad_se']:.4f} | {e['members']} "
+                f"| {r['m']:g} | {ref['fd']:.4f} ± {ref['fd_se']:.4f} ({ref['fd_h']:g}) "
+                f"| {e['estimator']} | {e['grad']:.4f} ± {e['grad_se']:.4f} | {e['members']} "
                 f"| {e['cost_per_member_run']:.2f} | {'yes' if e['agrees'] else 'no'} |"
             )
+        for ref in references(r):
+            if ref["fd_h"] not in used:
+                lines.append(f"| {r['m']:g} | {ref['fd']:.4f} ± {ref['fd_se']:.4f} "
+                             f"({ref['fd_h']:g}) | — | | | | |")  # fmt: skip
     with open(path + ".tmp", "w") as f:
         f.write(head + "\n".join(lines) + "\n")
     os.replace(path + ".tmp", path)
+
+
+REFERENCE_KEYS = ("fd", "fd_se", "fd_h", "fd_members", "loss_at_plus_h", "loss_at_minus_h",
+                  "forward_s_per_run", "fd_samples")  # fmt: skip
+
+
+def references(row) -> list[dict]:
+    """The row's central differences: its own, then those of other steps (``references``)."""
+    return [{k: row[k] for k in REFERENCE_KEYS if k in row}] + row.get("references", [])
+
+
+def reference_for(row, estimator) -> dict:
+    """The reference an estimate is compared with: the one whose step h equals the
+    perturbation estimator's σ (for one parameter the estimator is a central difference of
+    step σ on starts of its own, so that is what it estimates), else the row's own."""
+    kind, _, arg = estimator.partition(":")
+    refs = references(row)
+    if kind == "perturbation":
+        same = [r for r in refs if math.isclose(r["fd_h"], float(arg or 0.1))]
+        if same:
+            return same[0]
+    return refs[0]
 
 
 def agrees(grad, se, fd, fd_se):
@@ -176,7 +207,8 @@ def pooled(parts):
 
 def merge(files):
     """The results of several JSON files, pooled: per m, the estimates of one estimator over
-    their seeds (a seed counted once); the reference of the first file that computed it."""
+    their seeds (a seed counted once); the reference of the first file that computed it, and
+    those of other steps h beside it (``references``)."""
     datas = [json.load(open(f)) for f in files]
     rows = {}
     for d in datas:
@@ -184,6 +216,9 @@ def merge(files):
             row = rows.setdefault(r["m"], {k: v for k, v in r.items() if k != "estimates"})
             if "fd_from" in row and "fd_from" not in r:
                 row.update({k: v for k, v in r.items() if k != "estimates"})
+            for ref in references(r) if "fd_from" not in r else []:
+                if all(not math.isclose(ref["fd_h"], o["fd_h"]) for o in references(row)):
+                    row.setdefault("references", []).append(ref)
             for e in r["estimates"]:
                 row.setdefault("parts", {}).setdefault(e["estimator"], {})
                 for s in e.get("seeds", [0]):
@@ -195,10 +230,11 @@ def merge(files):
             es = list({id(e): e for e in by_seed.values()}.values())
             n, g, se = pooled([(e["members"], e["grad"], e["grad_se"]) for e in es])
             cost = sum(e["cost_per_member_run"] * e["members"] for e in es) / n
+            ref = reference_for(row, name)
             row["estimates"].append(dict(
                 estimator=name, members=n, grad=g, grad_se=se, cost_per_member_run=cost,
-                seeds=sorted(by_seed), runs=sum(e["runs"] for e in es),
-                agrees=agrees(g, se, row["fd"], row["fd_se"]), parts=es,
+                seeds=sorted(by_seed), runs=sum(e["runs"] for e in es), fd_h=ref["fd_h"],
+                agrees=agrees(g, se, ref["fd"], ref["fd_se"]), parts=es,
             ))  # fmt: skip
         out["results"].append(row)
     out["merged_from"] = [os.path.basename(f) for f in files]
