@@ -127,9 +127,10 @@ Glycerine, no-slip, ω/ω1 = 1.0, H/dx = {rows} ({particles} particles), {period
 interFoam per-period maxima at 1, 5 and 50 cm. d⟨L⟩/dlog m: the reference is the paired
 central difference of ⟨L⟩ (its step h in log m in brackets, {fd_members} members on starts of
 their own); an estimate is compared with the reference of its own step (σ = h) where one was
-measured. Each estimate pools the members of its seeds ({seeds}). ± one standard error over
-the members. "agrees": the sign matches and the two differ by at most 2 combined standard
-errors; a reference with no estimate beside it shows "—". Cost:
+measured (JSON: the estimate's ``agrees`` and ``fd_h``); the table sets each estimate beside
+every reference of its m. Each estimate pools the members of its seeds ({seeds}). ± one
+standard error over the members. "agrees": the sign matches and the two differ by at most 2
+combined standard errors. Cost:
 seconds of one estimate per member over seconds of one forward run of one member, in the same
 process. XLA flags: `{xla}`.
 
@@ -151,19 +152,17 @@ def report(data, path):
                          xla=data["xla_flags"] or "default")  # fmt: skip
     lines = []
     for r in sorted(res, key=lambda r: r["m"]):
-        used = set()
-        for e in r["estimates"]:
-            ref = reference_for(r, e["estimator"])
-            used.add(ref["fd_h"])
-            lines.append(
-                f"| {r['m']:g} | {ref['fd']:.4f} ± {ref['fd_se']:.4f} ({ref['fd_h']:g}) "
-                f"| {e['estimator']} | {e['grad']:.4f} ± {e['grad_se']:.4f} | {e['members']} "
-                f"| {e['cost_per_member_run']:.2f} | {'yes' if e['agrees'] else 'no'} |"
-            )
-        for ref in references(r):
-            if ref["fd_h"] not in used:
-                lines.append(f"| {r['m']:g} | {ref['fd']:.4f} ± {ref['fd_se']:.4f} "
-                             f"({ref['fd_h']:g}) | — | | | | |")  # fmt: skip
+        refs = references(r)
+        for ref in refs:
+            fd = f"| {r['m']:g} | {ref['fd']:.4f} ± {ref['fd_se']:.4f} ({ref['fd_h']:g}) "
+            if not r["estimates"]:
+                lines.append(fd + "| — | | | | |")
+            for e in r["estimates"]:
+                ok = agrees(e["grad"], e["grad_se"], ref["fd"], ref["fd_se"])
+                lines.append(
+                    fd + f"| {e['estimator']} | {e['grad']:.4f} ± {e['grad_se']:.4f} "
+                    f"| {e['members']} | {e['cost_per_member_run']:.2f} | {'yes' if ok else 'no'} |"
+                )
     with open(path + ".tmp", "w") as f:
         f.write(head + "\n".join(lines) + "\n")
     os.replace(path + ".tmp", path)
