@@ -326,13 +326,26 @@ def _dam_break_sims(kernel, t_window):
     return out
 
 
+def _checkpoint_state(scene, params, path):
+    """(scene, primed state, list) of a checkpoint of the oil run at ``path``: the scene with
+    the run's own rezoning interval in steps (its Δt)."""
+    from sphjax.checkpoint import load
+    from sphjax.io import read_checkpoint
+
+    stored = read_checkpoint(path)
+    meta = stored["meta"]
+    scene = scene.replace(rezone_every=stored["scene"]["rezone_every"])
+    ck = load(path, scene, params, meta["n_steps"], meta["record_every"], None)
+    return scene, prime(scene, params, ck.state, ck.nbrs), ck.nbrs
+
+
 def _median_ratio(a, b):
     """Median over rounds of a[i] / b[i]."""
     return statistics.median([x / y for x, y in zip(a, b, strict=True)])
 
 
 def targets_table(rounds=2, t_window=1.0, oil_periods=0.2, state_path=None, quick=False):
-    """Issue-level targets of the engine in one run, one XLA thread assumed: the 16.5k dam
+    """The engine's targets measured in one run, one XLA thread assumed: the 16.5k dam
     break's full step (T ∈ [0, t_window]) per kernel in blocks, whole and in float64, timed
     in ``rounds`` interleaved rounds (ratios are medians of the rounds' ratios); and the
     paper's oil case (dx = 2 mm, Gaussian, no-slip, ω/ω1 = 1.2, the defaults of ``sphjax
@@ -369,14 +382,7 @@ def targets_table(rounds=2, t_window=1.0, oil_periods=0.2, state_path=None, quic
     # the last tank: oil at dx = 2 mm (glycerine at H/dx = 9 with quick)
     case, scene, params, s, nb, dt, _ = [c for c in _layout_cases(quick) if "tank" in c[0]][-1]
     if state_path is not None:
-        from sphjax.checkpoint import load
-        from sphjax.io import read_checkpoint
-
-        stored = read_checkpoint(state_path)
-        scene = scene.replace(rezone_every=stored["scene"]["rezone_every"])
-        meta = stored["meta"]
-        ck = load(state_path, scene, params, meta["n_steps"], meta["record_every"], None)
-        s, nb = prime(scene, params, ck.state, ck.nbrs), ck.nbrs
+        scene, s, nb = _checkpoint_state(scene, params, state_path)
     period = 2 * np.pi / float(params.omega)
     n_steps = int(np.ceil(oil_periods * period / dt))
     sim = jax.jit(lambda s, nb: simulate(scene, params, s, nb, n_steps=n_steps, dt=dt))
@@ -461,14 +467,7 @@ def profile_table(advance_steps=300, n_steps=200, state_path=None):
     if state_path is None:
         s, nb, _, _ = sim(s, nb, advance_steps)
     else:
-        from sphjax.checkpoint import load
-        from sphjax.io import read_checkpoint
-
-        stored = read_checkpoint(state_path)
-        meta = stored["meta"]  # the run's own rezoning interval in steps (its Δt)
-        scene = scene.replace(rezone_every=stored["scene"]["rezone_every"])
-        ck = load(state_path, scene, params, meta["n_steps"], meta["record_every"], None)
-        s, nb = prime(scene, params, ck.state, ck.nbrs), ck.nbrs
+        scene, s, nb = _checkpoint_state(scene, params, state_path)
     x, v, d, t = s.x, s.v, s.delta, s.t
     n = x.shape[0]
     fp = jax.jit(lambda x, v, d: _padded(x, v, d, *(lambda p, i: (p * i * i, i))(
