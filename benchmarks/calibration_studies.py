@@ -96,7 +96,7 @@ def method(liquid) -> dict:
 def fit(name, scene, params, ref, m0, a, out, **extra):
     from sphjax.calibrate import calibrate
 
-    log_path = os.path.join(out, name + ".jsonl")
+    log_path, ck = fit_files(out, name)
     mu_liquid = float(params.mu)
 
     def log(entry):
@@ -105,12 +105,10 @@ def fit(name, scene, params, ref, m0, a, out, **extra):
             f.write(json.dumps(entry) + "\n")
         print(f"  {name} iter {entry['iteration']}: m = {entry['m']:.4f}, loss "
               f"{entry['loss']:.4g} ({entry['t_wall']:.0f} s)", flush=True)  # fmt: skip
-        if os.path.exists(ck):  # an iteration's log (the last one, the result's, has none)
-            keep_progress(a.json, name, log_path, ck)
+        keep_progress(a.json, name, log_path, ck)  # calibrate writes ck before it logs
 
     # a fit interrupted before its end resumes from its checkpoint when run again, or from
     # the copy of it kept in the JSON when OUT is gone (a fresh clone)
-    ck = os.path.join(out, name + "-checkpoint.json")
     restore_progress(a.json, name, log_path, ck)
     t0 = time.perf_counter()
     res = calibrate(
@@ -122,6 +120,11 @@ def fit(name, scene, params, ref, m0, a, out, **extra):
     os.remove(ck)
     keep_progress(a.json, name, None, None)  # done: its result is the record now
     return res, time.perf_counter() - t0
+
+
+def fit_files(out, name):
+    """(per-iteration log, checkpoint) of fit ``name`` in the folder ``out``."""
+    return os.path.join(out, name + ".jsonl"), os.path.join(out, name + "-checkpoint.json")
 
 
 def keep_progress(path, name, log_path, ck):
@@ -275,8 +278,8 @@ def interfoam(a):
         extra = method(liquid)
         name = f"interfoam-{key}-rows{rows}"
         if a.from_log:  # a fit stopped before its end: its last iterate, from its log
-            log_path = os.path.join(a.out, name + ".jsonl")
-            restore_progress(a.json, name, log_path, os.path.join(a.out, name + "-checkpoint.json"))
+            log_path, ck = fit_files(a.out, name)
+            restore_progress(a.json, name, log_path, ck)
             row = stopped_row(log_path, a, a.average_last)
             fitted = params.replace(mu=row.pop("mu"))
             rms_loss = misfit(scene, fitted, ref, a.members, **extra)
