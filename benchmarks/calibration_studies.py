@@ -152,11 +152,12 @@ def restore_progress(path, name, log_path, ck):
         kept = json.load(f).get("in_progress", {}).get(name)
     if kept is None:
         return
+    from sphjax.io import atomic_path
+
     lines = "".join(json.dumps(e) + "\n" for e in kept["log"])
     for target, text in ((ck, json.dumps(kept["checkpoint"])), (log_path, lines)):
-        with open(target + ".tmp", "w") as f:
+        with atomic_path(target) as tmp, open(tmp, "w") as f:
             f.write(text)
-        os.replace(target + ".tmp", target)
     print(f"  {name}: resumed from the {len(kept['log'])} iterations kept in {path}", flush=True)
 
 
