@@ -296,27 +296,30 @@ def interfoam(a):
                        iterations=len(res.history) - 1, wall_s=wall,
                        m_path=[h["mu"] / float(params.mu) for h in res.history],
                        warnings=list(res.warnings))  # fmt: skip
-        # an averaged fit is a row of its own beside the last iterate's; what both share
-        # (the misfit at m = 1, here and at 1.1) is measured once
+        # an averaged fit is a row of its own beside the last iterate's, and each resolution
+        # has rows of its own; what they share (the misfit at m = 1, here and at 1.1) is
+        # measured once per resolution
         tail = "_averaged" if row.get("averaged", 1) > 1 else ""
-        before = out.get(key, {})
-        same = before.get("rows") == rows and before.get("members") == a.members
+        before = out.get(entry_key(key, rows), out.get(entry_key(key, rows, True), {}))
+        same = before.get("members") == a.members
         initial = before["rms_m_initial"] if same else None
         if initial is None:
             initial = misfit(scene, params, ref, a.members, **extra)[0]
-        out[key + tail] = dict(rows=rows, rms_m_initial=initial, members=a.members,
-                               rezone_interval=extra.get("rezone_interval"),
-                               particles=scene.n_particles, **row)  # fmt: skip
+        out[entry_key(key, rows, tail)] = dict(
+            rows=rows, rms_m_initial=initial, members=a.members,
+            rezone_interval=extra.get("rezone_interval"), particles=scene.n_particles, **row,
+        )  # fmt: skip
         if key == "glycerine_1.0":
             s11, p11 = tank("glycerine", rows, 1.1)
             r11 = load_reference(g11, probes=PROBES, scene=s11).maxima(
                 2 * math.pi / float(p11.omega)
             )
-            t11 = out.get("glycerine_1.1_transfer", {}) if same else {}
+            both = (entry_key(TRANSFER, rows), entry_key(TRANSFER, rows, True))
+            t11 = next((out[k] for k in both if k in out), {}) if same else {}
             at_1 = (
                 (t11["rms_m_at_1"], t11["loss_at_1"]) if t11 else misfit(s11, p11, r11, a.members)
             )
-            out["glycerine_1.1_transfer" + tail] = dict(
+            out[entry_key(TRANSFER, rows, tail)] = dict(
                 zip(("rms_m_at_1", "loss_at_1"), at_1),
                 **dict(zip(("rms_m_fitted", "loss_fitted"),
                            misfit(s11, p11.replace(mu=fitted.mu), r11, a.members))),
@@ -350,14 +353,25 @@ def twin_markdown(entry) -> str:
     return "\n".join(lines)
 
 
+TRANSFER = "glycerine_1.1_transfer"
+
+
+def entry_key(case, rows, averaged=False) -> str:
+    """The "interfoam" entry's key of a fit (``case`` "glycerine_1.0", "oil_0.9") or of the
+    glycerine transfer run (:data:`TRANSFER`) at H/dx = ``rows``: "glycerine_1.0_rows6",
+    "…_rows6_averaged" for the fit of the mean of the last K iterates."""
+    return f"{case}_rows{rows}" + ("_averaged" if averaged else "")
+
+
 def interfoam_markdown(entry) -> str:
     lines = [
         "| fit | H/dx | fitted m | rms misfit before → after [mm] | loss before → after "
         "| iterations | wall [min] |",
         "|---|---|---|---|---|---|---|",
     ]
-    keys = ("glycerine_1.0", "glycerine_1.0_averaged", "oil_0.9", "oil_0.9_averaged")
-    for key in (k for k in keys if k in entry):
+    fits = sorted((k for k in entry if not k.startswith(TRANSFER)),
+                  key=lambda k: (k.split("_")[0], entry[k]["rows"], k))  # fmt: skip
+    for key in fits:
         r = entry[key]
         before = r.get("rms_m_initial")
         b = f"{before * 1e3:.2f}" if before is not None else "-"
@@ -370,17 +384,20 @@ def interfoam_markdown(entry) -> str:
         if r.get("m_path") and not (r.get("averaged", 1) > 1 and key[:-9] in entry):
             path = ", ".join(f"{m:.3f}" for m in r["m_path"])
             lines.append(f"| | m by iteration: {path} | | | | | |")
-    t = entry.get("glycerine_1.1_transfer")
-    if t:
-        lines.append(
-            f"\nTransfer to ω/ω1 = 1.1 (not fitted): rms misfit {t['rms_m_at_1'] * 1e3:.2f} mm "
-            f"at m = 1, {t['rms_m_fitted'] * 1e3:.2f} mm at the fitted m (the last iterate)"
-        )
-        avg = entry.get("glycerine_1.1_transfer_averaged")
+    rows = sorted({entry[k]["rows"] for k in fits if k.startswith("glycerine_1.0")})
+    for n in rows:
+        last, avg = entry.get(entry_key(TRANSFER, n)), entry.get(entry_key(TRANSFER, n, True))
+        if not (last or avg):
+            continue
+        at_1 = (last or avg)["rms_m_at_1"]
+        parts = [f"{at_1 * 1e3:.2f} mm at m = 1"]
+        if last:
+            parts.append(f"{last['rms_m_fitted'] * 1e3:.2f} mm at the fitted m (the last iterate)")
         if avg:
-            k = entry["glycerine_1.0_averaged"]["averaged"]
-            lines[-1] += f", {avg['rms_m_fitted'] * 1e3:.2f} mm at the mean of the last {k}"
-        lines[-1] += "."
+            k = entry[entry_key("glycerine_1.0", n, True)]["averaged"]
+            parts.append(f"{avg['rms_m_fitted'] * 1e3:.2f} mm at the mean of the last {k}")
+        lines.append(f"\nTransfer to ω/ω1 = 1.1 at H/dx = {n} (not fitted): rms misfit "
+                     + ", ".join(parts) + ".")  # fmt: skip
     return "\n".join(lines)
 
 
