@@ -11,6 +11,7 @@ with ``sphjax.calibrate`` and its ensemble perturbation estimator (``estimator=
     python benchmarks/calibration_studies.py interfoam --rows 3 --liquids glycerine
     python benchmarks/calibration_studies.py collect --rows 3   # twin fits stopped early, from
                                                                 # their logs
+    python benchmarks/calibration_studies.py scan --liquids oil --oil-rows 12 --m 1,2 --seed 0
 
 ``twin``: the reference is the same scene at m = 1 from a start of its own (perturbed by
 10⁻³ dx, seeds 101, 102, 103: a statistical twin, not a bit-identical one); the fit starts
@@ -20,6 +21,10 @@ at m = 3. Reported: the fitted m per reference, its spread, iterations, cost.
 (tests/data/interfoam_glycerine_noslip_w1.0.csv), the misfit before and after; then a run
 at ω/ω1 = 1.1 with the fitted m and its misfit against the 1.1 data (not fitted to it);
 then oil at ω/ω1 = 0.9 fitted the same way (``--oil-rows``).
+
+``scan``: no fit; one run per value of ``--m`` from the start of ``--seed``, its loss, misfit
+and mean per-period maxima against the interFoam record: whether the record moves with m
+more than with the start, before a fit is spent on it (processes with other seeds add rows).
 
 Each fit appends its iterations to ``OUT/<name>.jsonl`` as they come and its summary to the
 JSON (``--json``, default docs/calibration-studies.json), so an interrupted study keeps what
@@ -328,6 +333,64 @@ def interfoam(a):
         print(json.dumps(out, indent=1), flush=True)
 
 
+def scan(a):
+    """Whether a record can determine m at all, before a fit is spent on it: the loss, the
+    rms misfit and the per-period maxima of one run (start perturbed by ``--seed``) at each
+    ``--m`` value, without fitting. Rows are kept per case, resolution, m and seed, so
+    processes with other seeds (or other m) add to the same entry; the spread over seeds is
+    the runs' chaos, which a change of m must exceed to be seen."""
+    from sphjax.calibrate import calibrate, load_reference
+    from sphjax.tank import period_maxima
+
+    cases = {
+        "glycerine": ("glycerine_1.0", DATA / "interfoam_glycerine_noslip_w1.0.csv", 1.0, a.rows),
+        "oil": ("oil_0.9", DATA / "interfoam_oil_noslip_w0.9.csv", 0.9, a.oil_rows),
+    }
+    for liquid in a.liquids.split(","):
+        key, path, ratio, rows = cases[liquid]
+        scene, params = tank(liquid, rows, ratio)
+        period = 2 * math.pi / float(params.omega)
+        ref = load_reference(path, probes=PROBES, scene=scene).maxima(period)
+        for m in (float(v) for v in a.m.split(",")):
+            t0 = time.perf_counter()
+            r = calibrate(scene, params.replace(mu=float(params.mu) * m), ref, names=("mu",),
+                          iterations=0, estimator="perturbation", members=1, seed=a.seed,
+                          **method(liquid))  # fmt: skip
+            maxima = period_maxima(r.t, r.fitted, period)[0]  # every whole period, as ref
+            row = dict(m=m, seed=a.seed, loss=r.loss, rms_m=r.rms, steps=r.n_steps,
+                       maxima_mm=(maxima.mean(axis=0) * 1e3).tolist(),
+                       reference_mm=(np.asarray(ref.values).mean(axis=0) * 1e3).tolist(),
+                       wall_s=time.perf_counter() - t0)  # fmt: skip
+            with_rows = {}
+            if os.path.exists(a.json):
+                with open(a.json) as f:
+                    with_rows = json.load(f).get("scan", {})
+            entry = with_rows.setdefault(entry_key(key, rows), dict(rows=rows, runs=[]))
+            entry["particles"] = scene.n_particles
+            entry["runs"] = [x for x in entry["runs"] if (x["m"], x["seed"]) != (m, a.seed)]
+            entry["runs"].append(row)
+            save(a.json, "scan", with_rows)
+            print(f"scan {key} H/dx = {rows} m = {m:g} seed {a.seed}: loss {r.loss:.4g}, rms "
+                  f"{r.rms * 1e3:.2f} mm ({row['wall_s']:.0f} s)", flush=True)  # fmt: skip
+
+
+def scan_markdown(entry) -> str:
+    lines = [
+        "| case | H/dx | m | seed | loss | rms misfit [mm] | mean maxima 1 / 5 / 50 cm [mm] "
+        "| interFoam [mm] | wall [min] |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for key, e in sorted(entry.items(), key=lambda kv: (kv[0].split("_")[0], kv[1]["rows"])):
+        for r in sorted(e["runs"], key=lambda x: (x["m"], x["seed"])):
+            mx = " / ".join(f"{v:.1f}" for v in r["maxima_mm"])
+            rf = " / ".join(f"{v:.1f}" for v in r["reference_mm"])
+            lines.append(
+                f"| {label(key, r)} | {e['rows']} | {r['m']:g} | {r['seed']} | {r['loss']:.4g} "
+                f"| {r['rms_m'] * 1e3:.2f} | {mx} | {rf} | {r['wall_s'] / 60:.0f} |"
+            )
+    return "\n".join(lines)
+
+
 def twin_markdown(entry) -> str:
     lines = [
         "| reference seed | fitted m (true 1, start 3) | error | iterations | loss start → end "
@@ -414,6 +477,7 @@ RENDER = {
     "twin_rows3_mean": twin_markdown,
     "twin_rows6_mean": twin_markdown,
     "interfoam": interfoam_markdown,
+    "scan": scan_markdown,
 }
 
 
@@ -428,7 +492,7 @@ def main(argv=None):
         docs_tables.report(src, str(ROOT / "docs" / "gradients.md"), "calibration_studies", RENDER)
         return
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("what", choices=["twin", "interfoam", "collect"])
+    ap.add_argument("what", choices=["twin", "interfoam", "collect", "scan"])
     ap.add_argument("--rows", type=int, default=6)
     ap.add_argument("--oil-rows", type=int, default=6)
     ap.add_argument("--liquids", default="glycerine,oil", help="interfoam: which fits to run")
@@ -461,11 +525,13 @@ def main(argv=None):
         help="interfoam: fit nothing; take each fit's last iterate from its log (a fit stopped "
         "before its end) and measure the misfits there",
     )
+    ap.add_argument("--m", default="1,2", help="scan: the values of m, comma-separated")
+    ap.add_argument("--seed", type=int, default=0, help="scan: the start's perturbation")
     ap.add_argument("--out", default="sphjax-out/calibration")
     ap.add_argument("--json", default=str(ROOT / "docs" / "calibration-studies.json"))
     a = ap.parse_args(argv)
     os.makedirs(a.out, exist_ok=True)
-    {"twin": twin, "interfoam": interfoam, "collect": collect}[a.what](a)
+    {"twin": twin, "interfoam": interfoam, "collect": collect, "scan": scan}[a.what](a)
 
 
 if __name__ == "__main__":
