@@ -90,6 +90,33 @@ def twin_reference(scene, params, periods, seed, out):
     )
 
 
+RECORDS = {  # liquid: (entry name, the interFoam record fitted, its ω/ω1)
+    "glycerine": ("glycerine_1.0", DATA / "interfoam_glycerine_noslip_w1.0.csv", 1.0),
+    "oil": ("oil_0.9", DATA / "interfoam_oil_noslip_w0.9.csv", 0.9),
+}
+
+
+def fitted_liquids(a) -> list[str]:
+    """The liquids of ``--liquids``, in the order of :data:`RECORDS`."""
+    return [liquid for liquid in RECORDS if liquid in a.liquids.split(",")]
+
+
+def against(path, liquid, rows, ratio):
+    """(scene, params, period, reference): the tank of ``liquid`` at H/dx = ``rows`` and
+    ω/ω1 = ``ratio``, and the interFoam record at ``path`` as its per-period maxima."""
+    from sphjax.calibrate import load_reference
+
+    scene, params = tank(liquid, rows, ratio)
+    period = 2 * math.pi / float(params.omega)
+    return scene, params, period, load_reference(path, probes=PROBES, scene=scene).maxima(period)
+
+
+def record(a, liquid):
+    """(entry name, record path, ω/ω1, H/dx) of ``liquid``'s interFoam case: H/dx from
+    ``--rows`` for glycerine and ``--oil-rows`` for oil."""
+    return (*RECORDS[liquid], a.oil_rows if liquid == "oil" else a.rows)
+
+
 def method(liquid) -> dict:
     """What ``calibrate`` needs for a liquid beyond the scene: oil is rezoned every 0.1 s, the
     paper's method (and the default of ``sphjax run --liquid oil``). At H/dx = 3 and 6 eq. 7
@@ -264,23 +291,14 @@ def collect(a):
 
 
 def interfoam(a):
-    from sphjax.calibrate import load_reference
-
     out = {}  # what earlier invocations measured is kept (one liquid at a time)
     if os.path.exists(a.json):
         with open(a.json) as f:
             out = json.load(f).get("interfoam", {})
-    g10 = DATA / "interfoam_glycerine_noslip_w1.0.csv"
     g11 = DATA / "interfoam_glycerine_noslip_w1.1.csv"
-    oil = DATA / "interfoam_oil_noslip_w0.9.csv"
-    cases = (
-        ("glycerine_1.0", g10, "glycerine", 1.0, a.rows),
-        ("oil_0.9", oil, "oil", 0.9, a.oil_rows),
-    )
-    for key, path, liquid, ratio, rows in (c for c in cases if c[2] in a.liquids.split(",")):
-        scene, params = tank(liquid, rows, ratio)
-        period = 2 * math.pi / float(params.omega)
-        ref = load_reference(path, probes=PROBES, scene=scene).maxima(period)
+    for liquid in fitted_liquids(a):
+        key, path, ratio, rows = record(a, liquid)
+        scene, params, period, ref = against(path, liquid, rows, ratio)
         extra = method(liquid)
         name = f"interfoam-{key}-rows{rows}"
         if a.from_log:  # a fit stopped before its end: its last iterate, from its log
@@ -315,10 +333,7 @@ def interfoam(a):
             rezone_interval=extra.get("rezone_interval"), particles=scene.n_particles, **row,
         )  # fmt: skip
         if key == "glycerine_1.0":
-            s11, p11 = tank("glycerine", rows, 1.1)
-            r11 = load_reference(g11, probes=PROBES, scene=s11).maxima(
-                2 * math.pi / float(p11.omega)
-            )
+            s11, p11, _, r11 = against(g11, "glycerine", rows, 1.1)
             both = (entry_key(TRANSFER, rows), entry_key(TRANSFER, rows, True))
             t11 = next((out[k] for k in both if k in out), {}) if same else {}
             at_1 = (
@@ -339,18 +354,12 @@ def scan(a):
     ``--m`` value, without fitting. Rows are kept per case, resolution, m and seed, so
     processes with other seeds (or other m) add to the same entry; the spread over seeds is
     the runs' chaos, which a change of m must exceed to be seen."""
-    from sphjax.calibrate import calibrate, load_reference
+    from sphjax.calibrate import calibrate
     from sphjax.tank import period_maxima
 
-    cases = {
-        "glycerine": ("glycerine_1.0", DATA / "interfoam_glycerine_noslip_w1.0.csv", 1.0, a.rows),
-        "oil": ("oil_0.9", DATA / "interfoam_oil_noslip_w0.9.csv", 0.9, a.oil_rows),
-    }
-    for liquid in a.liquids.split(","):
-        key, path, ratio, rows = cases[liquid]
-        scene, params = tank(liquid, rows, ratio)
-        period = 2 * math.pi / float(params.omega)
-        ref = load_reference(path, probes=PROBES, scene=scene).maxima(period)
+    for liquid in fitted_liquids(a):
+        key, path, ratio, rows = record(a, liquid)
+        scene, params, period, ref = against(path, liquid, rows, ratio)
         for m in (float(v) for v in a.m.split(",")):
             t0 = time.perf_counter()
             r = calibrate(scene, params.replace(mu=float(params.mu) * m), ref, names=("mu",),
