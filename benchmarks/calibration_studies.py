@@ -163,10 +163,7 @@ def keep_progress(path, name, log_path, ck):
     """Fit ``name`` so far, its logged iterations and its checkpoint, into the JSON ``path``
     under "in_progress" (a few kB), so that a fit whose OUT is lost resumes from the
     repository; ``log_path`` None: drop it (the fit is done)."""
-    kept = {}
-    if os.path.exists(path):
-        with open(path) as f:
-            kept = json.load(f).get("in_progress", {})
+    kept = entry(path, "in_progress")
     kept.pop(name, None)
     if log_path is not None:
         with open(log_path) as f, open(ck) as g:
@@ -178,10 +175,9 @@ def keep_progress(path, name, log_path, ck):
 def restore_progress(path, name, log_path, ck):
     """The log and checkpoint of fit ``name`` from the JSON ``path`` (:func:`keep_progress`)
     back into OUT, unless OUT has a checkpoint of its own."""
-    if os.path.exists(ck) or not os.path.exists(path):
+    if os.path.exists(ck):
         return
-    with open(path) as f:
-        kept = json.load(f).get("in_progress", {}).get(name)
+    kept = entry(path, "in_progress").get(name)
     if kept is None:
         return
     from sphjax.io import atomic_path
@@ -203,20 +199,31 @@ def misfit(scene, params, ref, members, **extra):
     return r.rms, r.loss
 
 
+def entry(path, key) -> dict:
+    """The entry ``key`` of the studies JSON ``path`` ({} when either is missing)."""
+    if not os.path.exists(path):
+        return {}
+    with open(path) as f:
+        return json.load(f).get(key, {})
+
+
 def save(path, key, value):
+    """Entry ``key`` of the studies JSON ``path`` set to ``value``, with the command, XLA
+    flags and jax version; written atomically (:func:`sphjax.io.atomic_path`)."""
+    import jax
+
+    from sphjax.io import atomic_path
+
     data = {}
     if os.path.exists(path):
         with open(path) as f:
             data = json.load(f)
     data.setdefault("command", "python benchmarks/calibration_studies.py")
     data["xla_flags"] = os.environ.get("XLA_FLAGS", "")
-    import jax
-
     data["jax_version"] = jax.__version__
     data[key] = value
-    with open(path + ".tmp", "w") as f:
+    with atomic_path(path, ".json") as tmp, open(tmp, "w") as f:
         json.dump(data, f, indent=1)
-    os.replace(path + ".tmp", path)
 
 
 def twin_key(a) -> str:
@@ -227,10 +234,7 @@ def twin_key(a) -> str:
 
 def twin(a):
     scene, params = tank("glycerine", a.rows, 1.0)
-    done = {}
-    if os.path.exists(a.json):
-        with open(a.json) as f:
-            done = json.load(f).get(twin_key(a), {})
+    done = entry(a.json, twin_key(a))
     rows = [r for r in done.get("rows", []) if r["seed"] < a.first_seed]  # earlier seeds kept
     for seed in range(a.first_seed, a.first_seed + a.seeds):
         ref = twin_reference(scene, params, a.periods, seed, a.out)
@@ -291,10 +295,7 @@ def collect(a):
 
 
 def interfoam(a):
-    out = {}  # what earlier invocations measured is kept (one liquid at a time)
-    if os.path.exists(a.json):
-        with open(a.json) as f:
-            out = json.load(f).get("interfoam", {})
+    out = entry(a.json, "interfoam")  # what earlier invocations measured (a liquid at a time)
     g11 = DATA / "interfoam_glycerine_noslip_w1.1.csv"
     for liquid in fitted_liquids(a):
         key, path, ratio, rows = record(a, liquid)
@@ -370,14 +371,11 @@ def scan(a):
                        maxima_mm=(maxima.mean(axis=0) * 1e3).tolist(),
                        reference_mm=(np.asarray(ref.values).mean(axis=0) * 1e3).tolist(),
                        wall_s=time.perf_counter() - t0)  # fmt: skip
-            with_rows = {}
-            if os.path.exists(a.json):
-                with open(a.json) as f:
-                    with_rows = json.load(f).get("scan", {})
-            entry = with_rows.setdefault(entry_key(key, rows), dict(rows=rows, runs=[]))
-            entry["particles"] = scene.n_particles
-            entry["runs"] = [x for x in entry["runs"] if (x["m"], x["seed"]) != (m, a.seed)]
-            entry["runs"].append(row)
+            with_rows = entry(a.json, "scan")
+            case = with_rows.setdefault(entry_key(key, rows), dict(rows=rows, runs=[]))
+            case["particles"] = scene.n_particles
+            case["runs"] = [x for x in case["runs"] if (x["m"], x["seed"]) != (m, a.seed)]
+            case["runs"].append(row)
             save(a.json, "scan", with_rows)
             print(f"scan {key} H/dx = {rows} m = {m:g} seed {a.seed}: loss {r.loss:.4g}, rms "
                   f"{r.rms * 1e3:.2f} mm ({row['wall_s']:.0f} s)", flush=True)  # fmt: skip
