@@ -244,7 +244,8 @@ def twin(a):
         rows.append(dict(seed=seed, m_fitted=m, error=m - 1.0, iterations=len(res.history) - 1,
                          loss_initial=res.history[0]["loss"], loss=res.loss, rms_m=res.rms,
                          wall_s=wall, steps=res.n_steps, members=a.members,
-                         ensemble_loss=a.ensemble_loss))  # fmt: skip
+                         ensemble_loss=a.ensemble_loss, averaged=a.average_last,
+                         m_path=[e["mu"] / float(params.mu) for e in res.history]))  # fmt: skip
         print(f"twin seed {seed}: m = {m:.4f} ({(m - 1) * 100:+.1f} %)", flush=True)
         save_twin(a, scene, rows)
 
