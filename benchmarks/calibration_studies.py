@@ -30,8 +30,9 @@ Each fit appends its iterations to ``OUT/<name>.jsonl`` as they come and its sum
 JSON (``--json``, default docs/calibration-studies.json), so an interrupted study keeps what
 it measured; it also keeps ``OUT/<name>-checkpoint.json`` (calibrate's ``checkpoint``), from
 which the same command, run again, resumes the fit (its wall time is then that of the
-resumed part). Both are also kept in the JSON under "in_progress" until the fit ends, so a
-fit resumes from a fresh clone of the repository too. ``python
+resumed part). Both are also kept in the JSON under "in_progress" until the fit ends, with
+the record fitted, so a fit resumes from a fresh clone of the repository too, against the
+same record (a twin's reference run is not bit-identical on another CPU). ``python
 benchmarks/calibration_studies.py --report FILE`` writes the tables of docs/gradients.md from
 that JSON. Costs: wall seconds of each fit and of one gradient against one forward run.
 """
@@ -61,8 +62,12 @@ def tank(liquid, rows, ratio):
     return scenes.sloshing_tank(rows=rows, omega_ratio=ratio, rho0=lq.rho, mu=lq.mu)
 
 
-def twin_reference(scene, params, periods, seed, out):
-    """Per-period maxima of one run of ``scene`` from a start perturbed by 10⁻³ dx."""
+def twin_reference(scene, params, periods, seed, kept=None):
+    """Per-period maxima of one run of ``scene`` from a start perturbed by 10⁻³ dx, or
+    ``kept``, those a fit in progress was started with (:func:`kept_reference`): a chaotic
+    run is not bit-identical on another CPU, and a resumed fit keeps its reference."""
+    if kept is not None:
+        return kept
     import jax
     import jax.numpy as jnp
 
@@ -137,7 +142,7 @@ def fit(name, scene, params, ref, m0, a, out, **extra):
             f.write(json.dumps(entry) + "\n")
         print(f"  {name} iter {entry['iteration']}: m = {entry['m']:.4f}, loss "
               f"{entry['loss']:.4g} ({entry['t_wall']:.0f} s)", flush=True)  # fmt: skip
-        keep_progress(a.json, name, log_path, ck)  # calibrate writes ck before it logs
+        keep_progress(a.json, name, log_path, ck, ref)  # calibrate writes ck before it logs
 
     # a fit interrupted before its end resumes from its checkpoint when run again, or from
     # the copy of it kept in the JSON when OUT is gone (a fresh clone)
@@ -159,17 +164,38 @@ def fit_files(out, name):
     return os.path.join(out, name + ".jsonl"), os.path.join(out, name + "-checkpoint.json")
 
 
-def keep_progress(path, name, log_path, ck):
-    """Fit ``name`` so far, its logged iterations and its checkpoint, into the JSON ``path``
-    under "in_progress" (a few kB), so that a fit whose OUT is lost resumes from the
-    repository; ``log_path`` None: drop it (the fit is done)."""
+def keep_progress(path, name, log_path, ck, ref=None):
+    """Fit ``name`` so far, its logged iterations, its checkpoint and the record ``ref`` it
+    fits, into the JSON ``path`` under "in_progress" (a few kB), so that a fit whose OUT is
+    lost resumes from the repository; ``log_path`` None: drop it (the fit is done)."""
     kept = entry(path, "in_progress")
     kept.pop(name, None)
     if log_path is not None:
         with open(log_path) as f, open(ck) as g:
             kept[name] = dict(log=[json.loads(line) for line in f if line.strip()],
                               checkpoint=json.load(g))  # fmt: skip
+        if ref is not None:
+            kept[name]["reference"] = reference_json(ref)
     save(path, "in_progress", kept)
+
+
+def reference_json(ref) -> dict:
+    """A record of per-period maxima as JSON (:func:`kept_reference` reads it back)."""
+    return dict(path=Path(ref.path).name, values=np.asarray(ref.values).tolist(),
+                probe_x=np.asarray(ref.probe_x).tolist(), columns=list(ref.columns))  # fmt: skip
+
+
+def kept_reference(path, name):
+    """The record that fit ``name``, in progress in the JSON ``path``, was started with
+    (:func:`keep_progress`), or None."""
+    from sphjax.calibrate import Reference
+
+    r = entry(path, "in_progress").get(name, {}).get("reference")
+    if r is None:
+        return None
+    values = np.asarray(r["values"], float)
+    k = np.arange(len(values), dtype=float)
+    return Reference(r["path"], "maxima", k, values, np.asarray(r["probe_x"]), tuple(r["columns"]))
 
 
 def restore_progress(path, name, log_path, ck):
@@ -237,15 +263,16 @@ def twin(a):
     done = entry(a.json, twin_key(a))
     rows = [r for r in done.get("rows", []) if r["seed"] < a.first_seed]  # earlier seeds kept
     for seed in range(a.first_seed, a.first_seed + a.seeds):
-        ref = twin_reference(scene, params, a.periods, seed, a.out)
         name = twin_key(a).replace("_", "-") + f"-seed{seed}"
+        ref = twin_reference(scene, params, a.periods, seed, kept_reference(a.json, name))
         res, wall = fit(name, scene, params, ref, 3.0, a, a.out)
         m = res.values["mu"] / float(params.mu)
         rows.append(dict(seed=seed, m_fitted=m, error=m - 1.0, iterations=len(res.history) - 1,
                          loss_initial=res.history[0]["loss"], loss=res.loss, rms_m=res.rms,
                          wall_s=wall, steps=res.n_steps, members=a.members,
                          ensemble_loss=a.ensemble_loss, averaged=a.average_last,
-                         m_path=[e["mu"] / float(params.mu) for e in res.history]))  # fmt: skip
+                         m_path=[e["mu"] / float(params.mu) for e in res.history],
+                         reference_maxima=np.asarray(ref.values).tolist()))  # fmt: skip
         print(f"twin seed {seed}: m = {m:.4f} ({(m - 1) * 100:+.1f} %)", flush=True)
         save_twin(a, scene, rows)
 

@@ -41,7 +41,7 @@ def measure(rows: int, members: int, m_values, seeds, periods: float) -> dict:
 
     scene, params = cs.tank("glycerine", rows, 1.0)
     period = 2 * math.pi / float(params.omega)
-    refs = {s: cs.twin_reference(scene, params, periods, s, None) for s in seeds}
+    refs = {s: cs.twin_reference(scene, params, periods, s) for s in seeds}
     n_steps, dt, every = plan_fit(scene, params, periods * period, 100, 0.9)
     times = np.arange(1, n_steps // every + 1) * every * dt
     depth = still_depth(scene)
