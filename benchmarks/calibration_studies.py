@@ -235,7 +235,9 @@ def entry(path, key) -> dict:
 
 def save(path, key, value):
     """Entry ``key`` of the studies JSON ``path`` set to ``value``, with the command, XLA
-    flags and jax version; written atomically (:func:`sphjax.io.atomic_path`)."""
+    flags and jax version; written atomically (:func:`sphjax.io.atomic_path`). The file's
+    ``xla_flags`` are those it was first written with; an entry that ran with others carries
+    its own (the twin's, :func:`save_twin`), which its table's header then names."""
     import jax
 
     from sphjax.io import atomic_path
@@ -245,7 +247,7 @@ def save(path, key, value):
         with open(path) as f:
             data = json.load(f)
     data.setdefault("command", "python benchmarks/calibration_studies.py")
-    data["xla_flags"] = os.environ.get("XLA_FLAGS", "")
+    data.setdefault("xla_flags", os.environ.get("XLA_FLAGS", ""))
     data["jax_version"] = jax.__version__
     data[key] = value
     with atomic_path(path, ".json") as tmp, open(tmp, "w") as f:
@@ -280,8 +282,9 @@ def twin(a):
 def save_twin(a, scene, rows):
     """The twin study's entry: its rows, the mean fitted m and its spread."""
     ms = [r["m_fitted"] for r in rows]
-    save(a.json, twin_key(a), dict(rows=rows, mean=float(np.mean(ms)),
-         spread=float(np.std(ms)), periods=a.periods, particles=scene.n_particles))  # fmt: skip
+    save(a.json, twin_key(a), dict(rows=rows, mean=float(np.mean(ms)), spread=float(np.std(ms)),
+         periods=a.periods, particles=scene.n_particles,
+         xla_flags=os.environ.get("XLA_FLAGS", "")))  # fmt: skip
 
 
 def stopped_row(path, a, average=0) -> dict:
