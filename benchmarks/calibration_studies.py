@@ -62,12 +62,8 @@ def tank(liquid, rows, ratio):
     return scenes.sloshing_tank(rows=rows, omega_ratio=ratio, rho0=lq.rho, mu=lq.mu)
 
 
-def twin_reference(scene, params, periods, seed, kept=None):
-    """Per-period maxima of one run of ``scene`` from a start perturbed by 10⁻³ dx, or
-    ``kept``, those a fit in progress was started with (:func:`kept_reference`): a chaotic
-    run is not bit-identical on another CPU, and a resumed fit keeps its reference."""
-    if kept is not None:
-        return kept
+def twin_reference(scene, params, periods, seed):
+    """Per-period maxima of one run of ``scene`` from a start perturbed by 10⁻³ dx."""
     import jax
     import jax.numpy as jnp
 
@@ -266,7 +262,11 @@ def twin(a):
     rows = [r for r in done.get("rows", []) if r["seed"] < a.first_seed]  # earlier seeds kept
     for seed in range(a.first_seed, a.first_seed + a.seeds):
         name = twin_key(a).replace("_", "-") + f"-seed{seed}"
-        ref = twin_reference(scene, params, a.periods, seed, kept_reference(a.json, name))
+        # a fit in progress keeps the reference it started with: a chaotic run is not
+        # bit-identical on another CPU, and calibrate's checkpoint refuses another record
+        ref = kept_reference(a.json, name)
+        if ref is None:
+            ref = twin_reference(scene, params, a.periods, seed)
         res, wall = fit(name, scene, params, ref, 3.0, a, a.out)
         m = res.values["mu"] / float(params.mu)
         rows.append(dict(seed=seed, m_fitted=m, error=m - 1.0, iterations=len(res.history) - 1,
