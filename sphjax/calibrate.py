@@ -454,7 +454,9 @@ def calibrate(
     ``rms`` are measured there. 0 or 1: the last iterate.
     ``iterations=0`` fits nothing: the result holds the loss and misfit at ``params``, from
     forward runs alone (no gradient is taken).
-    ``log(entry)`` is called after every iteration. ``rezone_interval`` [s]: rezone onto the
+    ``log(entry)`` is called after every iteration; an entry whose runs overflowed their
+    neighbour list, and were run again with a larger one, says how often in ``reruns``.
+    ``rezone_interval`` [s]: rezone onto the
     lattice this often (:mod:`sphjax.rezone`).
     ``checkpoint``: a path written (atomically) after every iteration with what resuming
     needs: θ, the optimiser's state and the history. ``resume``: continue from it; the fit's
@@ -612,7 +614,9 @@ def calibrate(
                 f"iteration {it}: {dict(zip(names, values))} makes the fixed dt {obj.dt:.3g} s "
                 f"{ratio:.2f} × the stable step; lower dt_factor (now {dt_factor})"
             )
+        reruns = obj.reruns
         val, g = grad_fn(values)
+        reruns = obj.reruns - reruns  # calls re-run with an enlarged list (overflow)
         if not math.isfinite(val) or not all(math.isfinite(v) for v in g.values()):
             hint = (
                 f"the exact gradient of a run of {n_steps} steps is chaotic: use the ensemble "
@@ -630,6 +634,8 @@ def calibrate(
         gth = jnp.asarray([g[n] * v for n, v in zip(names, values)])
         entry = {"iteration": it, "loss": val, **dict(zip(names, values.tolist()))}
         entry.update({f"grad_{n}": g[n] for n in names})
+        if reruns:
+            entry["reruns"] = reruns
         history.append(entry)
         updates, state = opt.update(gth, state)
         theta = optax.apply_updates(theta, updates)

@@ -276,9 +276,10 @@ def iteration_log(names, iterations: int, enabled: bool, stream=None):
             vals = " ".join(f"{n}={entry[n]:.6g}" for n in names)
             rate = bar.rate(done)
             eta = format_seconds((iterations - done) / rate) if rate else "?"
+            rerun = f", {entry['reruns']} re-run after a list overflow" if "reruns" in entry else ""
             print(
                 f"  iter {entry['iteration']:3d}  loss {entry['loss']:.6g}  {vals}  "
-                f"({format_seconds(time.perf_counter() - bar.t0)}, ETA {eta})",
+                f"({format_seconds(time.perf_counter() - bar.t0)}, ETA {eta}{rerun})",
                 file=stream or sys.stderr,
                 flush=True,
             )

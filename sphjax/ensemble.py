@@ -206,6 +206,7 @@ class EnsembleObjective:
     ``value_and_grad(v)`` returns (⟨L⟩, {name: d⟨L⟩/dname estimate}) and keeps the runs'
     losses in ``last_losses`` and the members' gradient estimates in ``last_grads``
     [M, len(names)]; ``values(v)`` the members' losses at ``v`` itself (forward only, M runs).
+    ``reruns`` counts the calls re-run (all their runs) with an enlarged list after an overflow.
     ``neighbours``: one member's list to start from (e.g. ``first_list()`` of an objective
     whose runs enlarged it), else one allocated for the start; an overflow re-runs with a
     larger list. ``mesh``: a one-axis :class:`jax.sharding.Mesh` whose devices share the
@@ -289,6 +290,7 @@ class EnsembleObjective:
         self.directions = xi / np.linalg.norm(xi, axis=1, keepdims=True) * math.sqrt(d)
         nb = self.neighbours  # one member's list to start from (a run's enlarged one), or new
         self._nb1 = allocate(self.scene, self.starts.x[0]) if nb is None else nb
+        self.reruns = 0
         self._compile()
 
     @property
@@ -407,6 +409,7 @@ class EnsembleObjective:
             if not bool(jnp.any(nb_out.overflowed)):
                 return out
             self._nb1 = enlarged(self.scene, self.starts.x[0], nb_out)
+            self.reruns += 1
             self._compile()
         raise RuntimeError("neighbour list still overflows after 4 enlargements")
 

@@ -126,7 +126,8 @@ class Objective:
     parameters and no stored trajectory) take ``v``: a dict name → value, or a sequence in the
     order of ``names``; missing names keep their value in ``params``. ``fn`` is the pure
     function of a vector of ``len(names)`` values returning (loss, (records, overflowed)), for
-    users who compose their own transforms (``jax.vmap``, ``jax.hessian``).
+    users who compose their own transforms (``jax.vmap``, ``jax.hessian``). ``reruns``
+    counts the calls re-run with an enlarged list after an overflow.
     """
 
     scene: Scene
@@ -158,6 +159,7 @@ class Objective:
         self.times = (np.arange(1, n_rec + 1) * self.record_every) * self.dt  # record t [s]
 
         self.neighbours = allocate(self.scene, initial_state(self.scene, self.params).x)
+        self.reruns = 0
         self._compile()
 
     # -- the pure function ------------------------------------------------------------------
@@ -209,6 +211,7 @@ class Objective:
                 return out
             x0 = initial_state(self.scene, self.params).x
             self.neighbours = enlarged(self.scene, x0, self.neighbours)
+            self.reruns += 1
             self._compile()
         raise RuntimeError("neighbour list still overflows after 4 enlargements")
 

@@ -220,6 +220,29 @@ def test_zero_iterations_evaluate_the_start_without_a_gradient(monkeypatch):
     assert zero.rms > 0 and np.all(np.isfinite(zero.fitted))
 
 
+def test_an_iteration_whose_runs_were_rerun_after_an_overflow_says_so(monkeypatch):
+    """The history entry of an iteration whose gradient call re-ran after a neighbour-list
+    overflow counts the re-runs (what made that iteration cost more); the others say
+    nothing."""
+    from sphjax.ensemble import EnsembleObjective
+
+    plain = EnsembleObjective.value_and_grad
+
+    def overflowing_once(self, values=None):
+        out = plain(self, values)
+        if not getattr(self, "_overflowed_once", False):
+            self._overflowed_once, self.reruns = True, self.reruns + 1
+        return out
+
+    monkeypatch.setattr(EnsembleObjective, "value_and_grad", overflowing_once)
+    scene, params = _tank(alpha=0.1)
+    ref = _twin_reference(scene, params)
+    fit = calibrate(scene, params, ref, names=("alpha",), iterations=2, records_per_period=200,
+                    estimator="perturbation", members=1)  # fmt: skip
+    assert fit.history[0]["reruns"] == 1
+    assert "reruns" not in fit.history[1] and "reruns" not in fit.history[2]
+
+
 def test_average_last_fits_the_geometric_mean_of_the_last_iterates():
     """average_last=3 over 4 iterations: the fitted α is the geometric mean of the iterates
     after updates 2, 3 and 4 (history holds each iteration's α before its update; ``last``

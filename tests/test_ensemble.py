@@ -106,6 +106,25 @@ def test_without_a_filter_one_member_is_the_exact_gradient(tank):
     assert g["mu"] == pytest.approx(exact[1]["mu"], rel=1e-4)
 
 
+def test_an_overflowed_list_is_enlarged_counted_and_changes_nothing(tank):
+    """Ghost bands of capacity 1 overflow at once: the call is re-run with a larger list,
+    counted in ``reruns``, and gives the losses and estimates of an objective that had room
+    from the start (the enlarged list, so that it needs no re-run)."""
+    scene, params = tank
+    x0 = initial_state(scene, params).x
+    small = allocate(scene, x0, band_capacity=(1,) * len(allocate(scene, x0).band_capacity))
+    kw = dict(names=("mu",), n_steps=300, dt=2e-4, observe=_observe, record_every=20, members=2)
+    ens = EnsembleObjective(scene, params, _loss, neighbours=small, **kw)
+    assert ens.reruns == 0
+    val, g = ens.value_and_grad()
+    assert ens.reruns == 1 and all(c > 1 for c in ens.first_list().band_capacity)
+    ens.values()
+    assert ens.reruns == 1  # the enlarged list has room
+    roomy = EnsembleObjective(scene, params, _loss, neighbours=ens.first_list(), **kw)
+    assert roomy.value_and_grad() == (pytest.approx(val, rel=1e-6), pytest.approx(g, rel=1e-5))
+    assert roomy.reruns == 0
+
+
 def test_estimator_options_are_checked(tank):
     scene, params = tank
     kw = dict(names=("mu",), n_steps=40, dt=2e-4, observe=_observe, record_every=20)
