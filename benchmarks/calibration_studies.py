@@ -29,10 +29,11 @@ more than with the start, before a fit is spent on it (processes with other seed
 Each fit appends its iterations to ``OUT/<name>.jsonl`` as they come and its summary to the
 JSON (``--json``, default docs/calibration-studies.json), so an interrupted study keeps what
 it measured; it also keeps ``OUT/<name>-checkpoint.json`` (calibrate's ``checkpoint``), from
-which the same command, run again, resumes the fit (its wall time is then that of the
-resumed part). Both are also kept in the JSON under "in_progress" until the fit ends, with
-the record fitted, so a fit resumes from a fresh clone of the repository too, against the
-same record (a twin's reference run is not bit-identical on another CPU). ``python
+which the same command, run again, resumes the fit (its wall time then adds the resumed
+part to the logged one; the time between the parts does not count). Both are also kept in
+the JSON under "in_progress" until the fit ends, with the record fitted, so a fit resumes
+from a fresh clone of the repository too, against the same record (a twin's reference run
+is not bit-identical on another CPU). ``python
 benchmarks/calibration_studies.py --report FILE`` writes the tables of docs/gradients.md from
 that JSON. Costs: wall seconds of each fit and of one gradient against one forward run.
 """
@@ -142,18 +143,36 @@ def fit(name, scene, params, ref, m0, a, out, **extra):
         keep_progress(a.json, name, log_path, ck, ref)  # calibrate writes ck before it logs
 
     # a fit interrupted before its end resumes from its checkpoint when run again, or from
-    # the copy of it kept in the JSON when OUT is gone (a fresh clone)
+    # the copy of it kept in the JSON when OUT is gone (a fresh clone); its wall time goes
+    # on from the logged one
     restore_progress(a.json, name, log_path, ck)
-    t0 = time.perf_counter()
+    resume = os.path.exists(ck)
+    t0 = time.perf_counter() - (logged_wall(log_path) if resume else 0.0)
+    if not resume and os.path.exists(log_path):
+        os.remove(log_path)  # the log of an earlier fit that ended: this one starts its own
     res = calibrate(
         scene, params.replace(mu=mu_liquid * m0), ref, names=("mu",), iterations=a.iterations,
         learning_rate=a.learning_rate, estimator="perturbation", members=a.members,
         sigma=a.sigma, log=log, tol=a.tol, average_last=a.average_last, checkpoint=ck,
-        resume=os.path.exists(ck), ensemble_loss=a.ensemble_loss, **extra,
+        resume=resume, ensemble_loss=a.ensemble_loss, **extra,
     )  # fmt: skip
     os.remove(ck)
     keep_progress(a.json, name, None, None)  # done: its result is the record now
     return res, time.perf_counter() - t0
+
+
+def read_log(log_path) -> list[dict]:
+    """The entries of the per-iteration log ``log_path`` ([] without one)."""
+    if not os.path.exists(log_path):
+        return []
+    with open(log_path) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def logged_wall(log_path) -> float:
+    """The wall seconds the per-iteration log ``log_path`` reached (0 without one)."""
+    log = read_log(log_path)
+    return float(log[-1]["t_wall"]) if log else 0.0
 
 
 def fit_files(out, name):
@@ -168,9 +187,8 @@ def keep_progress(path, name, log_path, ck, ref=None):
     kept = entry(path, "in_progress")
     kept.pop(name, None)
     if log_path is not None:
-        with open(log_path) as f, open(ck) as g:
-            kept[name] = dict(log=[json.loads(line) for line in f if line.strip()],
-                              checkpoint=json.load(g))  # fmt: skip
+        with open(ck) as g:
+            kept[name] = dict(log=read_log(log_path), checkpoint=json.load(g))
         if ref is not None:
             kept[name]["reference"] = reference_json(ref)
     save(path, "in_progress", kept)
@@ -294,8 +312,7 @@ def stopped_row(path, a, average=0) -> dict:
     iteration, marked as stopped. ``average`` K ≥ 2: m and μ are the geometric mean of the
     last K iterates instead (``averaged``: K, ``m_last``: the last one; ``loss`` stays the
     last logged one, for the caller to measure anew)."""
-    with open(path) as f:
-        log = [json.loads(line) for line in f if line.strip()]
+    log = read_log(path)
     last = log[-1]
     row = dict(m_fitted=last["m"], mu=last["mu"], loss_initial=log[0]["loss"],
                loss=last["loss"], iterations=last["iteration"], wall_s=last["t_wall"],
