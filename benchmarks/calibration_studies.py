@@ -128,7 +128,7 @@ def method(liquid) -> dict:
 
 
 def fit(name, scene, params, ref, m0, a, out, **extra):
-    from sphjax.calibrate import calibrate
+    from sphjax.calibrate import calibrate, rerun_note
 
     log_path, ck = fit_files(out, name)
     mu_liquid = float(params.mu)
@@ -137,9 +137,9 @@ def fit(name, scene, params, ref, m0, a, out, **extra):
         entry = dict(entry, m=entry["mu"] / mu_liquid, t_wall=time.perf_counter() - t0)
         with open(log_path, "a") as f:
             f.write(json.dumps(entry) + "\n")
-        rerun = f", {entry['reruns']} re-run after a list overflow" if "reruns" in entry else ""
         print(f"  {name} iter {entry['iteration']}: m = {entry['m']:.4f}, loss "
-              f"{entry['loss']:.4g} ({entry['t_wall']:.0f} s{rerun})", flush=True)  # fmt: skip
+              f"{entry['loss']:.4g} ({entry['t_wall']:.0f} s{rerun_note(entry)})",
+              flush=True)  # fmt: skip
         keep_progress(a.json, name, log_path, ck, ref)  # calibrate writes ck before it logs
 
     # a fit interrupted before its end resumes from its checkpoint when run again, or from

@@ -405,6 +405,11 @@ def _load_fit_checkpoint(path, key, theta, opt_state):
     return th, state, data["history"], [np.asarray(t, np.float64) for t in data["iterates"]]
 
 
+def rerun_note(entry: dict) -> str:
+    """ ", N re-run after a list overflow" for a history entry that re-ran, else ""."""
+    return f", {entry['reruns']} re-run after a list overflow" if "reruns" in entry else ""
+
+
 def calibrate(
     scene: Scene,
     params: Params,
@@ -455,9 +460,9 @@ def calibrate(
     ``iterations=0`` fits nothing: the result holds the loss and misfit at ``params``, from
     forward runs alone (no gradient is taken).
     ``log(entry)`` is called after every iteration; an entry whose runs overflowed their
-    neighbour list, and were run again with a larger one, says how often in ``reruns``.
-    ``rezone_interval`` [s]: rezone onto the
-    lattice this often (:mod:`sphjax.rezone`).
+    neighbour list, and were run again with a larger one, says how often in ``reruns``
+    (:func:`rerun_note`). ``rezone_interval`` [s]: rezone onto the lattice this often
+    (:mod:`sphjax.rezone`).
     ``checkpoint``: a path written (atomically) after every iteration with what resuming
     needs: θ, the optimiser's state and the history. ``resume``: continue from it; the fit's
     settings, scene, parameters and reference must be those it was written with (else

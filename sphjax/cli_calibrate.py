@@ -20,7 +20,7 @@ import time
 
 import jax
 
-from .calibrate import ESTIMATORS, calibrate, load_reference, plot_fit, write_fit
+from .calibrate import ESTIMATORS, calibrate, load_reference, plot_fit, rerun_note, write_fit
 from .config import ConfigError
 from .devices import cpu_devices, device_mesh, split_cpu
 from .ensemble import ensemble_mesh, ensemble_runs
@@ -276,10 +276,10 @@ def iteration_log(names, iterations: int, enabled: bool, stream=None):
             vals = " ".join(f"{n}={entry[n]:.6g}" for n in names)
             rate = bar.rate(done)
             eta = format_seconds((iterations - done) / rate) if rate else "?"
-            rerun = f", {entry['reruns']} re-run after a list overflow" if "reruns" in entry else ""
+            took = format_seconds(time.perf_counter() - bar.t0)
             print(
                 f"  iter {entry['iteration']:3d}  loss {entry['loss']:.6g}  {vals}  "
-                f"({format_seconds(time.perf_counter() - bar.t0)}, ETA {eta}{rerun})",
+                f"({took}, ETA {eta}{rerun_note(entry)})",
                 file=stream or sys.stderr,
                 flush=True,
             )

@@ -18,7 +18,7 @@ import pytest
 
 import sphjax as sj
 from sphjax import scenes, tank
-from sphjax.calibrate import Reference, calibrate, load_reference
+from sphjax.calibrate import Reference, calibrate, load_reference, rerun_note
 from sphjax.config import ConfigError, Start, Viscosity
 from sphjax.probes import depth_at
 
@@ -241,6 +241,8 @@ def test_an_iteration_whose_runs_were_rerun_after_an_overflow_says_so(monkeypatc
                     estimator="perturbation", members=1)  # fmt: skip
     assert fit.history[0]["reruns"] == 1
     assert "reruns" not in fit.history[1] and "reruns" not in fit.history[2]
+    assert rerun_note(fit.history[0]) == ", 1 re-run after a list overflow"
+    assert rerun_note(fit.history[1]) == ""
 
 
 def test_average_last_fits_the_geometric_mean_of_the_last_iterates():
