@@ -147,7 +147,8 @@ def fit(name, scene, params, ref, m0, a, out, **extra):
     # on from the logged one
     restore_progress(a.json, name, log_path, ck)
     resume = os.path.exists(ck)
-    t0 = time.perf_counter() - (logged_wall(log_path) if resume else 0.0)
+    logged = read_log(log_path) if resume else []
+    t0 = time.perf_counter() - (logged[-1]["t_wall"] if logged else 0.0)
     if not resume and os.path.exists(log_path):
         os.remove(log_path)  # the log of an earlier fit that ended: this one starts its own
     res = calibrate(
@@ -167,12 +168,6 @@ def read_log(log_path) -> list[dict]:
         return []
     with open(log_path) as f:
         return [json.loads(line) for line in f if line.strip()]
-
-
-def logged_wall(log_path) -> float:
-    """The wall seconds the per-iteration log ``log_path`` reached (0 without one)."""
-    log = read_log(log_path)
-    return float(log[-1]["t_wall"]) if log else 0.0
 
 
 def fit_files(out, name):

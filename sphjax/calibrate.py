@@ -619,9 +619,9 @@ def calibrate(
                 f"iteration {it}: {dict(zip(names, values))} makes the fixed dt {obj.dt:.3g} s "
                 f"{ratio:.2f} × the stable step; lower dt_factor (now {dt_factor})"
             )
-        reruns = obj.reruns
+        before = obj.reruns
         val, g = grad_fn(values)
-        reruns = obj.reruns - reruns  # calls re-run with an enlarged list (overflow)
+        reruns = obj.reruns - before  # calls re-run with an enlarged list (overflow)
         if not math.isfinite(val) or not all(math.isfinite(v) for v in g.values()):
             hint = (
                 f"the exact gradient of a run of {n_steps} steps is chaotic: use the ensemble "
