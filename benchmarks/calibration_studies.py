@@ -177,8 +177,9 @@ def fit_files(out, name):
 
 def keep_progress(path, name, log_path, ck, ref=None):
     """Fit ``name`` so far, its logged iterations, its checkpoint and the record ``ref`` it
-    fits, into the JSON ``path`` under "in_progress" (a few kB), so that a fit whose OUT is
-    lost resumes from the repository; ``log_path`` None: drop it (the fit is done)."""
+    fits, into the JSON ``path`` under "in_progress" (tens of kB, most of it the start's
+    series in the checkpoint), so that a fit whose OUT is lost resumes from the repository;
+    ``log_path`` None: drop it (the fit is done)."""
     kept = entry(path, "in_progress")
     kept.pop(name, None)
     if log_path is not None:

@@ -39,10 +39,17 @@ import numpy as np
 import optax
 
 from .config import ConfigError, Params, Scene
-from .ensemble import ENSEMBLE_LOSSES, EnsembleObjective, ensemble_mesh, ensemble_runs
+from .ensemble import (
+    ENSEMBLE_LOSSES,
+    EnsembleObjective,
+    ensemble_mesh,
+    ensemble_runs,
+    perturbed_states,
+)
 from .figures import fit_figure
 from .grad import Objective, period_soft_maxima
 from .io import _write_params, atomic_h5, atomic_path, scene_to_dict
+from .neighbours import allocate
 from .rezone import with_rezoning
 from .tank import (
     ProbeDepths,
@@ -369,18 +376,42 @@ def _fit_key(scene, params, reference, **settings) -> dict:
                 reference=digest(*ref))  # fmt: skip
 
 
-def _save_fit_checkpoint(path, key, theta, opt_state, history, iterates) -> None:
+@dataclasses.dataclass
+class _Kept:
+    """What a fit's checkpoint holds: θ, the optimiser's state, the history and iterates so
+    far, and what spares a resumed fit the start's runs: the first member's series at the
+    start (``first``, for the figure; None in a checkpoint written without it) and the sizes
+    of an ensemble's neighbour list as its runs left it (``lists``, as :func:`sphjax.
+    neighbours.allocate` takes them; None: the start's own), so that the overflows the
+    earlier part met are not met again."""
+
+    theta: jax.Array
+    state: object
+    history: list
+    iterates: list
+    first: np.ndarray | None = None
+    lists: dict | None = None
+
+
+def _list_sizes(nb) -> dict:
+    """The sizes of a neighbour list, as :func:`sphjax.neighbours.allocate` takes them."""
+    return dict(width=nb.width, cell_depth=nb.cell_depth, band_capacity=list(nb.band_capacity))
+
+
+def _save_fit_checkpoint(path, key, theta, opt_state, history, iterates, first, lists) -> None:
     leaves = [np.asarray(a).tolist() for a in jax.tree.leaves(opt_state)]
     data = dict(version=CHECKPOINT_VERSION, key=key, theta=np.asarray(theta).tolist(),
                 opt_state=leaves, history=history,
-                iterates=[np.asarray(t).tolist() for t in iterates])  # fmt: skip
+                iterates=[np.asarray(t).tolist() for t in iterates],
+                first=np.round(np.asarray(first, np.float64), 10).tolist(),  # 0.1 nm
+                lists=lists)  # fmt: skip
     with atomic_path(path, ".json") as tmp, open(tmp, "w") as f:
         json.dump(data, f)
 
 
-def _load_fit_checkpoint(path, key, theta, opt_state):
-    """(θ, optimiser state, history, iterates) from the checkpoint at ``path``, refused
-    (naming what differs) unless it was written by the same fit."""
+def _load_fit_checkpoint(path, key, theta, opt_state) -> _Kept:
+    """What the checkpoint at ``path`` holds (:class:`_Kept`), refused (naming what
+    differs) unless it was written by the same fit."""
     try:
         with open(path) as f:
             data = json.load(f)
@@ -402,7 +433,10 @@ def _load_fit_checkpoint(path, key, theta, opt_state):
     leaves = [jnp.asarray(v, dtype=t.dtype) for v, t in zip(data["opt_state"], template)]
     state = jax.tree.unflatten(treedef, leaves)
     th = jnp.asarray(data["theta"], dtype=theta.dtype)
-    return th, state, data["history"], [np.asarray(t, np.float64) for t in data["iterates"]]
+    first = data.get("first")
+    return _Kept(th, state, data["history"], [np.asarray(t, np.float64) for t in data["iterates"]],
+                 first=None if first is None else np.asarray(first, np.float64),
+                 lists=data.get("lists"))  # fmt: skip
 
 
 def rerun_note(entry: dict) -> str:
@@ -464,11 +498,13 @@ def calibrate(
     (:func:`rerun_note`). ``rezone_interval`` [s]: rezone onto the lattice this often
     (:mod:`sphjax.rezone`).
     ``checkpoint``: a path written (atomically) after every iteration with what resuming
-    needs: θ, the optimiser's state and the history. ``resume``: continue from it; the fit's
-    settings, scene, parameters and reference must be those it was written with (else
-    refused, naming what differs). A resumed fit ends as the uninterrupted one would (the
-    ensemble's starts and directions are fixed by ``seed``); it runs the start's forward
-    runs again for its ``first`` series.
+    needs: θ, the optimiser's state, the history, the start's ``first`` series and the sizes
+    of an ensemble's neighbour list. ``resume``: continue from it; the fit's settings, scene,
+    parameters and reference must be those it was written with (else refused, naming what
+    differs, before any run). A resumed fit ends as the uninterrupted one would (the
+    ensemble's starts and directions are fixed by ``seed``) without the start's runs, and
+    its runs start from the list the earlier part's overflows enlarged (a checkpoint
+    without these, of an earlier sphjax, runs the start again).
 
     ``estimator``: "exact" differentiates one run (exact, and useful while the run is short:
     ≲ 10³-10⁴ steps, beyond which the particles' chaos makes the pointwise gradient grow
@@ -554,6 +590,33 @@ def calibrate(
             f"ensemble_loss={ensemble_loss!r}: one of {ENSEMBLE_LOSSES}, and 'mean' with an "
             "ensemble (estimator='perturbation'; this run would use 'exact')"
         )
+    p0 = np.array([float(getattr(params, n)) for n in names])
+    theta = jnp.zeros(len(names))
+    # Adam with a cosine-decayed step: full steps while far off, small ones to settle
+    # (a constant step keeps oscillating about the minimum, the momentum overshooting).
+    schedule = optax.cosine_decay_schedule(learning_rate, max(1, iterations), alpha=0.02)
+    opt = optax.adam(schedule, b1=b1)
+    state = opt.init(theta)
+    history = []
+    iterates = []  # θ after each update
+    key = _fit_key(scene, params, reference, names=list(names), p0=p0.tolist(),
+                   iterations=iterations, learning_rate=learning_rate, b1=b1,
+                   estimator=estimator, members=members, sigma=sigma, seed=seed, scale=scale,
+                   window_periods=window_periods, tangent_filter=tangent_filter,
+                   n_steps=n_steps, dt=float(dt), record_every=record_every, fit_from=fit_from,
+                   temperature=float(temperature), mode=mode, tol=tol,
+                   **({"ensemble_loss": ensemble_loss} if ensemble_loss != "members" else {})
+                   )  # fmt: skip
+    kept = _Kept(theta, state, history, iterates)
+    if resume:
+        if checkpoint is None or not os.path.exists(checkpoint):
+            raise ConfigError(f"resume: no fit checkpoint {checkpoint} (give checkpoint=PATH)")
+        kept = _load_fit_checkpoint(checkpoint, key, theta, state)
+        theta, state, history, iterates = kept.theta, kept.state, kept.history, kept.iterates
+    start = len(history)
+    stopped = bool(history) and bool(history[-1].get("stopped"))
+    first = kept.first  # the start's series: kept by a resumed fit, else from its runs
+    start_value = None  # the objective at the start, from its runs (not kept)
     common = dict(
         names=names,
         n_steps=n_steps,
@@ -566,49 +629,29 @@ def calibrate(
         obj = Objective(scene, params, loss, remat=remat, **common)
         grad_fn = obj.value_and_grad if mode == "reverse" else obj.forward_grad
         member0 = lambda r: r
+        if resume and first is None:  # the start's series, as the first iteration gave it
+            first = obj.records(p0)["depth"] - depth
     else:
         window = max(1, round(window_periods * period / (record_every * dt))) * record_every
         runs = ensemble_runs(estimator, members, ensemble_loss, len(names))
+        nb = None
+        if kept.lists is not None:  # the list as the earlier part's runs left it
+            x0 = perturbed_states(scene, params, members, scale, seed).x[0]
+            nb = allocate(scene, x0, **dict(kept.lists, band_capacity=tuple(
+                kept.lists["band_capacity"])))  # fmt: skip
         obj = EnsembleObjective(
             scene, params, loss, members=members, estimator=estimator, sigma=sigma,
             window=window, filter=tangent_filter, scale=scale, seed=seed,
             mesh=ensemble_mesh(runs, mesh), ensemble_loss=ensemble_loss,
             misfit=lambda rec: misfit(rec["depth"] - depth), misfit_scale=loss_scale,
-            **common,
+            neighbours=nb, **common,
         )  # fmt: skip
         grad_fn = obj.value_and_grad
         member0 = lambda r: jax.tree.map(lambda a: a[0], r)
-        obj.values([float(getattr(params, n)) for n in names])
-        start_value = obj.last_value
-        first = member0(obj.last_records)["depth"] - depth  # the first member at the start
-    p0 = np.array([float(getattr(params, n)) for n in names])
-    theta = jnp.zeros(len(names))
-    # Adam with a cosine-decayed step: full steps while far off, small ones to settle
-    # (a constant step keeps oscillating about the minimum, the momentum overshooting).
-    schedule = optax.cosine_decay_schedule(learning_rate, max(1, iterations), alpha=0.02)
-    opt = optax.adam(schedule, b1=b1)
-    state = opt.init(theta)
-    history = []
-    iterates = []  # θ after each update
-    if estimator == "exact":
-        first = None
-    key = _fit_key(scene, params, reference, names=list(names), p0=p0.tolist(),
-                   iterations=iterations, learning_rate=learning_rate, b1=b1,
-                   estimator=estimator, members=members, sigma=sigma, seed=seed, scale=scale,
-                   window_periods=window_periods, tangent_filter=tangent_filter,
-                   n_steps=n_steps, dt=float(dt), record_every=record_every, fit_from=fit_from,
-                   temperature=float(temperature), mode=mode, tol=tol,
-                   **({"ensemble_loss": ensemble_loss} if ensemble_loss != "members" else {})
-                   )  # fmt: skip
-    start, stopped = 0, False
-    if resume:
-        if checkpoint is None or not os.path.exists(checkpoint):
-            raise ConfigError(f"resume: no fit checkpoint {checkpoint} (give checkpoint=PATH)")
-        theta, state, history, iterates = _load_fit_checkpoint(checkpoint, key, theta, state)
-        start = len(history)
-        stopped = bool(history) and bool(history[-1].get("stopped"))
-        if estimator == "exact":  # the start's series, as the first iteration gave it
-            first = obj.records(p0)["depth"] - depth
+        if first is None:  # the members at the start (a resumed fit has them kept)
+            obj.values(p0)
+            start_value = obj.last_value
+            first = member0(obj.last_records)["depth"] - depth  # the first member's series
     for it in range(start, iterations):
         if stopped:
             break
@@ -649,7 +692,8 @@ def calibrate(
         if stopped:
             entry["stopped"] = True  # by tol: a resumed fit ends here too
         if checkpoint is not None:
-            _save_fit_checkpoint(checkpoint, key, theta, state, history, iterates)
+            lists = None if estimator == "exact" else _list_sizes(obj.first_list())
+            _save_fit_checkpoint(checkpoint, key, theta, state, history, iterates, first, lists)
         if log is not None:
             log(entry)
     last = p0 * np.exp(np.asarray(theta, np.float64))

@@ -303,6 +303,61 @@ def test_an_interrupted_fit_resumes_from_its_checkpoint_to_the_same_end(tmp_path
         calibrate(scene, params, ref, checkpoint=tmp_path / "none.json", resume=True, **kw)
 
 
+def test_a_resumed_ensemble_fit_skips_the_start_runs_and_keeps_the_enlarged_list(
+    tmp_path, monkeypatch
+):
+    """An ensemble fit resumed from its checkpoint does not run the members at the start
+    again (the checkpoint keeps the first member's series there), starts from the list
+    sizes its earlier part left (an overflow there is not met again), and ends as the
+    uninterrupted fit (to rounding: the list is wider). A checkpoint without them (written
+    by an earlier sphjax) runs the start again and ends the same."""
+    from sphjax.ensemble import EnsembleObjective
+
+    scene, params = _tank(alpha=0.1)
+    ref = _twin_reference(scene, params)
+    kw = dict(names=("alpha",), iterations=3, records_per_period=200, estimator="perturbation",
+              members=1)  # fmt: skip
+    calls, widths = [], []
+    plain = EnsembleObjective.values
+    monkeypatch.setattr(EnsembleObjective, "values",
+                        lambda self, v=None: calls.append(1) or plain(self, v))  # fmt: skip
+    whole = calibrate(scene, params, ref, **kw)
+    assert len(calls) == 2  # the start, and the end
+
+    class Stop(Exception):
+        pass
+
+    def stop_at_0(entry):
+        if entry["iteration"] == 0:
+            raise Stop
+
+    ck = tmp_path / "fit-checkpoint.json"
+    with pytest.raises(Stop):
+        calibrate(scene, params, ref, checkpoint=ck, log=stop_at_0, **kw)
+    data = json.loads(ck.read_text())
+    width = data["lists"]["width"]
+    data["lists"]["width"] = width + 8  # as if the earlier part had overflowed and grown it
+    ck.write_text(json.dumps(data))
+    grad = EnsembleObjective.value_and_grad
+    monkeypatch.setattr(EnsembleObjective, "value_and_grad",
+                        lambda self, v=None: widths.append(self.first_list().width)
+                        or grad(self, v))  # fmt: skip
+    calls.clear()
+    resumed = calibrate(scene, params, ref, checkpoint=ck, resume=True, **kw)
+    assert len(calls) == 1 and set(widths) == {width + 8}  # no start runs; the kept list
+    # the same fit, to the rounding of sums over a wider list's padded slots
+    np.testing.assert_allclose(resumed.values["alpha"], whole.values["alpha"], rtol=1e-6)
+    np.testing.assert_allclose(resumed.loss, whole.loss, rtol=1e-5)
+    np.testing.assert_allclose(resumed.first, whole.first, rtol=1e-6, atol=1e-9)
+    for field in ("first", "lists"):
+        data.pop(field)
+    ck.write_text(json.dumps(data))
+    calls.clear()
+    older = calibrate(scene, params, ref, checkpoint=ck, resume=True, **kw)
+    assert len(calls) == 2 and older.values == whole.values
+    np.testing.assert_allclose(older.first, whole.first, rtol=1e-6, atol=1e-9)
+
+
 def test_a_parameter_the_record_does_not_determine_is_reported():
     """The first iterations of two fits of m = μ/μ_liquid to the interFoam maxima at H/dx = 3
     (`benchmarks/calibration_studies.py interfoam`, logged: loss and ∂L/∂ln m). Oil, rezoned
