@@ -272,6 +272,8 @@ def twin_key(a) -> str:
 
 
 def twin(a):
+    import jax
+
     scene, params = tank("glycerine", a.rows, 1.0)
     done = entry(a.json, twin_key(a))
     rows = [r for r in done.get("rows", []) if r["seed"] < a.first_seed]  # earlier seeds kept
@@ -289,6 +291,7 @@ def twin(a):
                          wall_s=wall, steps=res.n_steps, members=a.members,
                          ensemble_loss=a.ensemble_loss, averaged=a.average_last,
                          m_path=[e["mu"] / float(params.mu) for e in res.history],
+                         devices=jax.device_count(),  # the runs' share: mesh "auto"
                          reference_maxima=np.asarray(ref.values).tolist()))  # fmt: skip
         print(f"twin seed {seed}: m = {m:.4f} ({(m - 1) * 100:+.1f} %)", flush=True)
         save_twin(a, scene, rows)
