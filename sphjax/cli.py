@@ -19,6 +19,7 @@ import numpy as np
 from . import __version__, cli_calibrate, cli_sweep, compile_cache
 from .animate import animate
 from .config import ConfigError, Start
+from .devices import xla_flags_problem
 from .fields import displacement_thickness, slips
 from .figures import run_figures
 from .io import write_result
@@ -311,6 +312,9 @@ def main(argv=None) -> int:
     a = _parser().parse_args(argv)
     compile_cache.enable()  # $SPHJAX_COMPILE_CACHE=off disables it
     try:
+        problem = xla_flags_problem()  # before JAX starts its backend, which reads them
+        if problem:
+            raise ConfigError(problem)
         return a.func(a)
     except ConfigError as e:
         print(f"sphjax: error: {e}", file=sys.stderr)

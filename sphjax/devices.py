@@ -13,7 +13,38 @@ import os
 import jax
 import numpy as np
 
-__all__ = ["cpu_devices", "split_cpu", "device_mesh"]
+__all__ = ["cpu_devices", "split_cpu", "device_mesh", "xla_flags_problem"]
+
+
+def xla_flags_problem(flags: str | None = None) -> str | None:
+    """What is wrong with an XLA_FLAGS (``flags``, default the environment's) of which XLA
+    would read less than it says, with the order that works; None when nothing is.
+
+    XLA reads the words up to the first one that does not start with "--" and ignores the
+    rest without a word: after the common ``--xla_cpu_multi_thread_eigen=false
+    intra_op_parallelism_threads=1`` (the second word is no XLA flag, harmless last), a
+    ``--xla_force_host_platform_device_count=2`` leaves one CPU device. A first word
+    without "--" is read as the name of a file of flags (fatal when there is none)."""
+    flags = os.environ.get("XLA_FLAGS", "") if flags is None else flags
+    words = flags.split()
+    if not words or (len(words) == 1 and os.path.isfile(words[0])):
+        return None  # none, or a file of flags
+    bare = [w for w in words if not w.startswith("--")]
+    dashed = [w for w in words if w.startswith("--")]
+    fixed = " ".join(dashed + bare)
+    if not words[0].startswith("--"):
+        return (
+            f"XLA_FLAGS={flags!r}: XLA reads a first word without '--' ({words[0]!r}) as the "
+            f'name of a file of flags; put the flags first: XLA_FLAGS="{fixed}"'
+        )
+    first = next((i for i, w in enumerate(words) if not w.startswith("--")), len(words))
+    ignored = [w for w in words[first:] if w.startswith("--")]
+    if not ignored:
+        return None
+    return (
+        f"XLA_FLAGS={flags!r}: XLA ignores every flag after {words[first]!r}, a word without "
+        f"'--', here {' '.join(ignored)}; put the flags first: XLA_FLAGS=\"{fixed}\""
+    )
 
 
 def cpu_devices(runs: int, devices: int | None) -> int:

@@ -441,3 +441,35 @@ def test_the_commands_start_without_matplotlib():
         "print('matplotlib' in sys.modules)"  # fmt: skip
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+@pytest.mark.parametrize(
+    "flags, named",
+    [
+        (
+            "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1 "
+            "--xla_force_host_platform_device_count=2",
+            "ignores every flag after 'intra_op_parallelism_threads=1'",
+        ),
+        ("intra_op_parallelism_threads=1 --xla_cpu_multi_thread_eigen=false", "file of flags"),
+    ],
+)
+def test_xla_flags_that_xla_would_not_read_are_refused_before_any_run(
+    flags, named, monkeypatch, capsys
+):
+    """XLA reads XLA_FLAGS up to the first word without '--' and drops the rest silently (a
+    device count there gave one CPU device where two were asked for); the command refuses
+    it, naming the flags and the order that works. The common form with that word last
+    runs."""
+    from sphjax.devices import xla_flags_problem
+
+    monkeypatch.setenv("XLA_FLAGS", flags)
+    rc = main(["run", "--rows", "3", "--periods", "0.05", "--no-figures"])
+    err = capsys.readouterr().err
+    assert rc == 2 and named in err, err
+    fixed = ("--xla_cpu_multi_thread_eigen=false --xla_force_host_platform_device_count=2 "
+             "intra_op_parallelism_threads=1")  # fmt: skip
+    assert (f'XLA_FLAGS="{fixed}"' in err) == ("device_count" in flags)
+    assert xla_flags_problem(flags) in err
+    for good in (fixed, "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1", ""):
+        assert xla_flags_problem(good) is None
