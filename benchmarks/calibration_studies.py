@@ -449,8 +449,8 @@ def scan_markdown(entry) -> str:
 def twin_markdown(entry) -> str:
     lines = [
         "| reference seed | fitted m (true 1, start 3) | error | iterations | loss start → end "
-        "| rms misfit of the maxima [mm] | wall [min] | members (pairs) |",
-        "|---|---|---|---|---|---|---|---|",
+        "| rms misfit of the maxima [mm] | wall [min] | members (pairs) | CPU devices |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in entry["rows"]:
         rms = "-" if r["rms_m"] is None else f"{r['rms_m'] * 1e3:.2f}"
@@ -458,11 +458,11 @@ def twin_markdown(entry) -> str:
         lines.append(
             f"| {r['seed']} | **{r['m_fitted']:.4f}** | {r['error'] * 100:+.1f} % | "
             f"{its} | {r['loss_initial']:.4g} → {r['loss']:.4g} | {rms} | "
-            f"{r['wall_s'] / 60:.0f} | {r['members']} |"
+            f"{r['wall_s'] / 60:.0f} | {r['members']} | {r.get('devices', '-')} |"
         )
         if r.get("m_path"):
             path = ", ".join(f"{m:.3f}" for m in r["m_path"])
-            lines.append(f"| | m by iteration: {path} | | | | | | |")
+            lines.append(f"| | m by iteration: {path} | | | | | | | |")
     n = len(entry["rows"])
     lines.append(
         f"\n{n} reference(s), {entry['particles']} particles, {entry['periods']:g} periods: "
@@ -546,6 +546,10 @@ def main(argv=None):
         src = sys.argv[sys.argv.index("--report") + 1]
         docs_tables.report(src, str(ROOT / "docs" / "gradients.md"), "calibration_studies", RENDER)
         return
+    from sphjax.devices import xla_flags_problem
+
+    if problem := xla_flags_problem():  # a device count XLA would drop: say so, run nothing
+        sys.exit(f"calibration_studies: {problem}")
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("what", choices=["twin", "interfoam", "collect", "scan"])
     ap.add_argument("--rows", type=int, default=6)
