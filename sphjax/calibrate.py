@@ -596,9 +596,6 @@ def calibrate(
     # (a constant step keeps oscillating about the minimum, the momentum overshooting).
     schedule = optax.cosine_decay_schedule(learning_rate, max(1, iterations), alpha=0.02)
     opt = optax.adam(schedule, b1=b1)
-    state = opt.init(theta)
-    history = []
-    iterates = []  # θ after each update
     key = _fit_key(scene, params, reference, names=list(names), p0=p0.tolist(),
                    iterations=iterations, learning_rate=learning_rate, b1=b1,
                    estimator=estimator, members=members, sigma=sigma, seed=seed, scale=scale,
@@ -607,12 +604,12 @@ def calibrate(
                    temperature=float(temperature), mode=mode, tol=tol,
                    **({"ensemble_loss": ensemble_loss} if ensemble_loss != "members" else {})
                    )  # fmt: skip
-    kept = _Kept(theta, state, history, iterates)
+    kept = _Kept(theta, opt.init(theta), history=[], iterates=[])  # iterates: θ after updates
     if resume:
         if checkpoint is None or not os.path.exists(checkpoint):
             raise ConfigError(f"resume: no fit checkpoint {checkpoint} (give checkpoint=PATH)")
-        kept = _load_fit_checkpoint(checkpoint, key, theta, state)
-        theta, state, history, iterates = kept.theta, kept.state, kept.history, kept.iterates
+        kept = _load_fit_checkpoint(checkpoint, key, kept.theta, kept.state)
+    theta, state, history, iterates = kept.theta, kept.state, kept.history, kept.iterates
     start = len(history)
     stopped = bool(history) and bool(history[-1].get("stopped"))
     first = kept.first  # the start's series: kept by a resumed fit, else from its runs
@@ -637,8 +634,7 @@ def calibrate(
         nb = None
         if kept.lists is not None:  # the list as the earlier part's runs left it
             x0 = perturbed_states(scene, params, members, scale, seed).x[0]
-            nb = allocate(scene, x0, **dict(kept.lists, band_capacity=tuple(
-                kept.lists["band_capacity"])))  # fmt: skip
+            nb = allocate(scene, x0, **kept.lists)
         obj = EnsembleObjective(
             scene, params, loss, members=members, estimator=estimator, sigma=sigma,
             window=window, filter=tangent_filter, scale=scale, seed=seed,
