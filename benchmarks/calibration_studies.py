@@ -328,10 +328,11 @@ def stopped_row(path, a, average=0) -> dict:
 def collect(a):
     """The twin rows of fits that were stopped before their end, from their logs
     (``OUT/twin-rows<R>[-mean]-seed<S>.jsonl``): the last logged iterate, marked as
-    stopped."""
+    stopped; the entry's rows of other seeds are kept."""
     scene, _ = tank("glycerine", a.rows, 1.0)
-    rows = []
-    for seed in range(a.first_seed, a.first_seed + a.seeds):
+    seeds = range(a.first_seed, a.first_seed + a.seeds)
+    rows = [r for r in entry(a.json, twin_key(a)).get("rows", []) if r["seed"] not in seeds]
+    for seed in seeds:
         path = os.path.join(a.out, twin_key(a).replace("_", "-") + f"-seed{seed}.jsonl")
         if not os.path.exists(path):
             continue
@@ -339,7 +340,7 @@ def collect(a):
         row.pop("mu")
         rows.append(dict(seed=seed, error=row["m_fitted"] - 1.0, rms_m=None,
                          members=a.members, **row))  # fmt: skip
-    save_twin(a, scene, rows)
+    save_twin(a, scene, sorted(rows, key=lambda r: r["seed"]))
 
 
 def interfoam(a):
