@@ -465,9 +465,11 @@ def twin_markdown(entry) -> str:
             path = ", ".join(f"{m:.3f}" for m in r["m_path"])
             lines.append(f"| | m by iteration: {path} | | | | | | | |")
     n = len(entry["rows"])
+    stopped = sum(bool(r.get("stopped")) for r in entry["rows"])
     lines.append(
         f"\n{n} reference(s), {entry['particles']} particles, {entry['periods']:g} periods: "
-        f"mean fitted m {entry['mean']:.4f}, spread (std) {entry['spread']:.4f}."
+        f"mean fitted m {entry['mean']:.4f}, spread (std) {entry['spread']:.4f}"
+        + (f" ({stopped} stopped: its last iterate)." if stopped else ".")
     )
     return "\n".join(lines)
 
