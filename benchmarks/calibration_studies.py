@@ -275,9 +275,9 @@ def twin(a):
     import jax
 
     scene, params = tank("glycerine", a.rows, 1.0)
-    done = entry(a.json, twin_key(a))
-    rows = [r for r in done.get("rows", []) if r["seed"] < a.first_seed]  # earlier seeds kept
-    for seed in range(a.first_seed, a.first_seed + a.seeds):
+    seeds = range(a.first_seed, a.first_seed + a.seeds)
+    rows = other_seeds(a, seeds)
+    for seed in seeds:
         name = twin_key(a).replace("_", "-") + f"-seed{seed}"
         # a fit in progress keeps the reference it started with: a chaotic run is not
         # bit-identical on another CPU, and calibrate's checkpoint refuses another record
@@ -297,8 +297,15 @@ def twin(a):
         save_twin(a, scene, rows)
 
 
+def other_seeds(a, seeds) -> list[dict]:
+    """The twin entry's rows of the references outside ``seeds``: a run over some seeds
+    (``twin`` or ``collect``) keeps the others' rows, finished or stopped, as they are."""
+    return [r for r in entry(a.json, twin_key(a)).get("rows", []) if r["seed"] not in seeds]
+
+
 def save_twin(a, scene, rows):
-    """The twin study's entry: its rows, the mean fitted m and its spread."""
+    """The twin study's entry: its rows by seed, the mean fitted m and its spread."""
+    rows = sorted(rows, key=lambda r: r["seed"])
     ms = [r["m_fitted"] for r in rows]
     save(a.json, twin_key(a), dict(rows=rows, mean=float(np.mean(ms)), spread=float(np.std(ms)),
          periods=a.periods, particles=scene.n_particles,
@@ -331,7 +338,7 @@ def collect(a):
     stopped; the entry's rows of other seeds are kept."""
     scene, _ = tank("glycerine", a.rows, 1.0)
     seeds = range(a.first_seed, a.first_seed + a.seeds)
-    rows = [r for r in entry(a.json, twin_key(a)).get("rows", []) if r["seed"] not in seeds]
+    rows = other_seeds(a, seeds)
     for seed in seeds:
         path = os.path.join(a.out, twin_key(a).replace("_", "-") + f"-seed{seed}.jsonl")
         if not os.path.exists(path):
@@ -340,7 +347,7 @@ def collect(a):
         row.pop("mu")
         rows.append(dict(seed=seed, error=row["m_fitted"] - 1.0, rms_m=None,
                          members=a.members, **row))  # fmt: skip
-    save_twin(a, scene, sorted(rows, key=lambda r: r["seed"]))
+    save_twin(a, scene, rows)
 
 
 def interfoam(a):
