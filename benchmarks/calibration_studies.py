@@ -271,6 +271,12 @@ def twin_key(a) -> str:
     return f"twin_rows{a.rows}" + ("_mean" if a.ensemble_loss == "mean" else "")
 
 
+def twin_name(a, seed) -> str:
+    """One reference's fit: ``twin-rows{H/dx}[-mean]-seed{S}``, its files' stem in OUT and
+    its key under "in_progress"."""
+    return twin_key(a).replace("_", "-") + f"-seed{seed}"
+
+
 def twin(a):
     import jax
 
@@ -278,7 +284,7 @@ def twin(a):
     seeds = range(a.first_seed, a.first_seed + a.seeds)
     rows = other_seeds(a, seeds)
     for seed in seeds:
-        name = twin_key(a).replace("_", "-") + f"-seed{seed}"
+        name = twin_name(a, seed)
         # a fit in progress keeps the reference it started with: a chaotic run is not
         # bit-identical on another CPU, and calibrate's checkpoint refuses another record
         ref = kept_reference(a.json, name)
@@ -340,7 +346,7 @@ def collect(a):
     seeds = range(a.first_seed, a.first_seed + a.seeds)
     rows = other_seeds(a, seeds)
     for seed in seeds:
-        path = os.path.join(a.out, twin_key(a).replace("_", "-") + f"-seed{seed}.jsonl")
+        path = os.path.join(a.out, twin_name(a, seed) + ".jsonl")
         if not os.path.exists(path):
             continue
         row = stopped_row(path, a)
