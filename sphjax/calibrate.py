@@ -495,7 +495,9 @@ def calibrate(
     forward runs alone (no gradient is taken).
     ``log(entry)`` is called after every iteration; an entry whose runs overflowed their
     neighbour list, and were run again with a larger one, says how often in ``reruns``
-    (:func:`rerun_note`). ``rezone_interval`` [s]: rezone onto the lattice this often
+    (:func:`rerun_note`); with an ensemble estimator an entry also counts its gradient's
+    neighbour-list rebuilds (``rebuilds``, summed over the runs; more rebuilds, more cost).
+    ``rezone_interval`` [s]: rezone onto the lattice this often
     (:mod:`sphjax.rezone`).
     ``checkpoint``: a path written (atomically) after every iteration with what resuming
     needs: θ, the optimiser's state, the history, the start's ``first`` series and the sizes
@@ -680,6 +682,8 @@ def calibrate(
         entry.update({f"grad_{n}": g[n] for n in names})
         if reruns:
             entry["reruns"] = reruns
+        if getattr(obj, "last_rebuilds", None) is not None:
+            entry["rebuilds"] = obj.last_rebuilds  # the gradient's runs' list rebuilds
         history.append(entry)
         updates, state = opt.update(gth, state)
         theta = optax.apply_updates(theta, updates)

@@ -206,7 +206,9 @@ class EnsembleObjective:
     ``value_and_grad(v)`` returns (⟨L⟩, {name: d⟨L⟩/dname estimate}) and keeps the runs'
     losses in ``last_losses`` and the members' gradient estimates in ``last_grads``
     [M, len(names)]; ``values(v)`` the members' losses at ``v`` itself (forward only, M runs).
-    ``reruns`` counts the calls re-run (all their runs) with an enlarged list after an overflow.
+    ``reruns`` counts the calls re-run (all their runs) with an enlarged list after an overflow;
+    ``last_rebuilds`` holds the neighbour-list rebuilds of the last call's runs, summed (runs
+    vmapped together rebuild together and count once), a measure of what the call cost.
     ``neighbours``: one member's list to start from (e.g. ``first_list()`` of an objective
     whose runs enlarged it), else one allocated for the start; an overflow re-runs with a
     larger list. ``mesh``: a one-axis :class:`jax.sharding.Mesh` whose devices share the
@@ -291,6 +293,7 @@ class EnsembleObjective:
         nb = self.neighbours  # one member's list to start from (a run's enlarged one), or new
         self._nb1 = allocate(self.scene, self.starts.x[0]) if nb is None else nb
         self.reruns = 0
+        self.last_rebuilds = None
         self._compile()
 
     @property
@@ -311,8 +314,9 @@ class EnsembleObjective:
         starts = self.starts
 
         def runs_at(pvals, states):
-            """(records, lists) of the runs with parameter rows ``pvals`` [B, d] from
-            ``states``."""
+            """(records, (lists, rebuilds)) of the runs with parameter rows ``pvals`` [B, d]
+            from ``states``: the lists as the runs left them, and the list rebuilds of all the
+            runs together."""
             b = pvals.shape[0]
             pb = jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + jnp.shape(a)), base)
             pb = pb.replace(**{n: pvals[:, i] for i, n in enumerate(names)})
@@ -325,11 +329,11 @@ class EnsembleObjective:
             d = 1 if shard is None else shard.size
             blk = block if block is not None and (b // d) % block == 0 else None
             if shard is None and blk is None:
-                _, nb_out, records, _ = simulate(scene, pb, s, nb0, **kw)
+                _, nb_out, records, count = simulate(scene, pb, s, nb0, **kw)
             else:  # each device its share of the runs, in blocks
-                _, nb_out, records, _ = simulate_members(scene, pb, s, nb0, mesh=shard, block=blk,
-                                                         **kw)  # fmt: skip
-            return records, nb_out
+                _, nb_out, records, count = simulate_members(scene, pb, s, nb0, mesh=shard,
+                                                             block=blk, **kw)  # fmt: skip
+            return records, (nb_out, count)  # the lists as the runs left them, their rebuilds
 
         pooled, misfit, mscale = self.pooled, self.misfit, float(self.misfit_scale)
 
@@ -347,17 +351,17 @@ class EnsembleObjective:
         m = self.members
 
         def at(values):
-            records, nb_out = runs_at(jnp.broadcast_to(values, (m, len(names))), starts)
+            records, ran = runs_at(jnp.broadcast_to(values, (m, len(names))), starts)
             losses, value = scored(records)
-            return losses, value, records, nb_out
+            return losses, value, records, ran
 
         def tangent(values):
             basis = jnp.eye(len(names), dtype=values.dtype)
             primal, (grads, *_) = jax.vmap(
                 lambda e: jax.jvp(at, (values,), (e,)), out_axes=(None, 0)
             )(basis)
-            losses, value, records, nb_out = primal
-            return losses, grads.T, value, records, nb_out  # grads [M, d]
+            losses, value, records, ran = primal
+            return losses, grads.T, value, records, ran  # grads [M, d]
 
         xi = jnp.asarray(self.directions, base.dtype)
         sigma = self.sigma
@@ -366,11 +370,11 @@ class EnsembleObjective:
         def perturbation(values):
             up = values[None] * jnp.exp(sigma * xi)
             down = values[None] * jnp.exp(-sigma * xi)
-            records, nb_out = runs_at(jnp.concatenate([up, down]), both)
+            records, ran = runs_at(jnp.concatenate([up, down]), both)
             losses, value = scored(records)
             lp, lm = losses[:m], losses[m:]
             glog = ((lp - lm) / (2 * sigma))[:, None] * xi  # [M, d]: d⟨L⟩/dlog θ, per pair
-            return losses, glog / values[None], value, records, nb_out
+            return losses, glog / values[None], value, records, ran
 
         def perturbation_of_mean(values):
             # Each parameter in turn at θ e^(±σ), all M members there from their own starts:
@@ -379,7 +383,7 @@ class EnsembleObjective:
             rows = values[None] * jnp.exp(sigma * jnp.concatenate([jnp.eye(d), -jnp.eye(d)]))
             rows = jnp.repeat(rows, m, axis=0)  # [2dM, d]: each row's M members together
             states = jax.tree.map(lambda a: jnp.concatenate([a] * (2 * d)), starts)
-            records, nb_out = runs_at(rows, states)
+            records, ran = runs_at(rows, states)
             mis = jax.vmap(misfit)(records)
             mis = mis.reshape((2, d, m) + mis.shape[1:])
             ends = mean_square(jnp.mean(mis, axis=2), 2)  # [2, d]: up, down
@@ -392,7 +396,7 @@ class EnsembleObjective:
             pseudo = m * glog[:, None] - (m - 1) * gj
             per = (pseudo - jnp.mean(pseudo, axis=1, keepdims=True) + glog[:, None]).T
             losses = mean_square(mis, 3).reshape(-1)  # the runs' own losses [2dM]
-            return losses, per / values[None], value, records, nb_out
+            return losses, per / values[None], value, records, ran
 
         if self.estimator == "tangent":
             grad = tangent
@@ -405,8 +409,9 @@ class EnsembleObjective:
         v = parameter_vector(self.params, self.names, values)
         for _ in range(4):
             out = call(v)
-            nb_out = out[-1]  # the members' lists as the run left them: they know what overflowed
+            nb_out, rebuilds = out[-1]  # the runs' lists as they left them know what overflowed
             if not bool(jnp.any(nb_out.overflowed)):
+                self.last_rebuilds = int(rebuilds)
                 return out
             self._nb1 = enlarged(self.scene, self.starts.x[0], nb_out)
             self.reruns += 1

@@ -1,6 +1,7 @@
 """The ensemble estimator (sphjax.ensemble): perturbed starts, tangent filters, gradients of
 the ensemble-averaged loss against central differences."""
 
+import dataclasses
 import math
 import os
 import subprocess
@@ -123,6 +124,24 @@ def test_an_overflowed_list_is_enlarged_counted_and_changes_nothing(tank):
     roomy = EnsembleObjective(scene, params, _loss, neighbours=ens.first_list(), **kw)
     assert roomy.value_and_grad() == (pytest.approx(val, rel=1e-6), pytest.approx(g, rel=1e-5))
     assert roomy.reruns == 0
+
+
+def test_the_runs_list_rebuilds_are_counted(tank):
+    """``last_rebuilds`` is the sum of the runs' own rebuild counts, as :func:`simulate`
+    counts them for one run (the members here start alike, so they rebuild alike; a thin
+    skin makes them rebuild within the test's 300 steps)."""
+    scene, params = tank
+    scene = dataclasses.replace(scene, skin=0.01)
+    kw = dict(n_steps=300, dt=2e-4, observe=_observe, record_every=20)
+    ens = EnsembleObjective(scene, params, _loss, names=("mu",), members=2, scale=0.0, **kw)
+    assert ens.last_rebuilds is None
+    ens.values()
+    nb = ens.first_list()
+    s = prime(scene, params, initial_state(scene, params), nb)
+    kw["dt"] = jnp.asarray(kw["dt"], params.dtype)
+    one = int(simulate(scene, params, s, nb, **kw)[3])
+    assert one > 0
+    assert ens.last_rebuilds == 2 * one
 
 
 def test_estimator_options_are_checked(tank):
