@@ -495,8 +495,9 @@ def calibrate(
     forward runs alone (no gradient is taken).
     ``log(entry)`` is called after every iteration; an entry whose runs overflowed their
     neighbour list, and were run again with a larger one, says how often in ``reruns``
-    (:func:`rerun_note`); with an ensemble estimator an entry also counts its gradient's
-    neighbour-list rebuilds (``rebuilds``, summed over the runs; more rebuilds, more cost).
+    (:func:`rerun_note`); with an ensemble estimator each entry also counts the
+    neighbour-list rebuilds of the runs that gave its loss (``rebuilds``, summed over the
+    runs; more rebuilds, more cost).
     ``rezone_interval`` [s]: rezone onto the lattice this often
     (:mod:`sphjax.rezone`).
     ``checkpoint``: a path written (atomically) after every iteration with what resuming
@@ -682,7 +683,7 @@ def calibrate(
         entry.update({f"grad_{n}": g[n] for n in names})
         if reruns:
             entry["reruns"] = reruns
-        if getattr(obj, "last_rebuilds", None) is not None:
+        if estimator != "exact":
             entry["rebuilds"] = obj.last_rebuilds  # the gradient's runs' list rebuilds
         history.append(entry)
         updates, state = opt.update(gth, state)
@@ -715,6 +716,8 @@ def calibrate(
     entry = {"iteration": len(history), "loss": final_loss, **dict(zip(names, values.tolist()))}
     if averaged > 1:
         entry["averaged"] = averaged
+    if estimator != "exact" and obj.last_rebuilds is not None:
+        entry["rebuilds"] = obj.last_rebuilds  # of the runs that measured the final loss
     if log is not None:
         log(entry)
     history.append(entry)

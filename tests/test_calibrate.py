@@ -241,9 +241,8 @@ def test_an_iteration_whose_runs_were_rerun_after_an_overflow_says_so(monkeypatc
                     estimator="perturbation", members=1)  # fmt: skip
     assert fit.history[0]["reruns"] == 1
     assert "reruns" not in fit.history[1] and "reruns" not in fit.history[2]
-    # each iteration counts its runs' list rebuilds; the final entry took no gradient
-    assert all(isinstance(e["rebuilds"], int) for e in fit.history[:2])
-    assert "rebuilds" not in fit.history[2]
+    # each entry counts the list rebuilds of the runs that gave its loss, the final one too
+    assert all(isinstance(e["rebuilds"], int) for e in fit.history)
     assert rerun_note(fit.history[0]) == ", 1 re-run after a list overflow"
     assert rerun_note(fit.history[1]) == ""
 
