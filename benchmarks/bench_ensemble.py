@@ -106,21 +106,17 @@ def measure(a) -> dict:
 
 
 def markdown(entry) -> str:
-    lines = [
+    caption = (
         f"{entry['particles']} particles, {entry['steps']} steps, {entry['members']} pairs "
         f"({entry['runs']} runs) per estimate; one forward run {entry['forward_wall_s']:.2f} s "
-        f"wall; medians of {entry['rounds']} rounds.",
-        "",
-        "| layout | wall [s] | CPU [s] | speed against vmapped | forward runs per estimate "
-        "| ⟨L⟩ | d⟨L⟩/dμ |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    for r in entry["rows"]:
-        lines.append(
-            f"| {r['layout']} | {r['wall_s']:.2f} | {r['cpu_s']:.2f} | {r['speedup']:.2f}× "
-            f"| {r['forward_runs']:.1f} | {r['loss']:.6g} | {r['grad_mu']:.6g} |"
-        )
-    return "\n".join(lines) + "\n"
+        f"wall; medians of {entry['rounds']} rounds."
+    )
+    columns = ["layout", "wall [s]", "CPU [s]", "speed against vmapped",
+               "forward runs per estimate", "⟨L⟩", "d⟨L⟩/dμ"]  # fmt: skip
+    rows = [(r["layout"], f"{r['wall_s']:.2f}", f"{r['cpu_s']:.2f}", f"{r['speedup']:.2f}×",
+             f"{r['forward_runs']:.1f}", f"{r['loss']:.6g}", f"{r['grad_mu']:.6g}")
+            for r in entry["rows"]]  # fmt: skip
+    return docs_tables.markdown_table(caption, columns, rows)
 
 
 RENDER = {"ensemble_layouts": markdown}
@@ -136,15 +132,9 @@ def main(argv=None):
     ap.add_argument("--devices", type=int, default=1, help="CPU devices (set before JAX starts)")
     docs_tables.add_arguments(ap, PAGE)
     a = ap.parse_args(argv)
-    if a.report:
-        docs_tables.report(a.report, a.page, "bench_ensemble", RENDER)
-        return
-    _devices_first(argv)
-    entry = measure(a)
-    print(markdown(entry), flush=True)
-    if a.json:
-        out = dict(docs_tables.meta("bench_ensemble", argv, **vars(a)), ensemble_layouts=entry)
-        docs_tables.write_json(a.json, out)
+    if not a.report:
+        _devices_first(argv)
+    docs_tables.report_or_measure("bench_ensemble", a, argv, RENDER, measure)
 
 
 if __name__ == "__main__":

@@ -54,6 +54,28 @@ def add_arguments(ap, page: str) -> None:
     ap.add_argument("--page", default=page, help="the page --report rewrites")
 
 
+def markdown_table(caption: str, columns: list[str], rows) -> str:
+    """``caption``, a blank line and a table of ``columns`` with ``rows`` (lists of cells)."""
+    lines = [caption, "", "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines) + "\n"
+
+
+def report_or_measure(script: str, a, argv, render: Mapping[str, Callable], measure) -> None:
+    """The end of a one-table script's ``main``, after parsing into ``a``: with ``--report``,
+    rewrite the page from that JSON and run nothing; else ``measure(a)``, print its table
+    (``render``'s one entry) and, with ``--json``, write it under the table's name with
+    :func:`meta`."""
+    if a.report:
+        report(a.report, a.page, script, render)
+        return
+    ((name, table),) = render.items()
+    entry = measure(a)
+    print(table(entry), flush=True)
+    if a.json:
+        write_json(a.json, dict(meta(script, argv, **vars(a)), **{name: entry}))
+
+
 def write_json(path: str, data) -> None:
     """Write ``data`` as JSON whole: to a temporary file beside ``path``, renamed over it."""
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)

@@ -84,21 +84,18 @@ def measure(a) -> dict:
                 runs=rows)  # fmt: skip
 
 
+CAPTION = ("{particles} particles (H/dx = {rows_per_depth}), {periods:g} periods, {steps} "
+           "steps of {dt:.4g} s, list width {width}; medians of {rounds} rounds.")  # fmt: skip
+COLUMNS = ["m = μ/μ0", "list rebuilds", "steps per rebuild", "wall [s]", "wall against the first"]
+
+
 def markdown(entry) -> str:
-    lines = [
-        f"{entry['particles']} particles (H/dx = {entry['rows_per_depth']}), "
-        f"{entry['periods']:g} periods, {entry['steps']} steps of {entry['dt']:.4g} s, list "
-        f"width {entry['width']}; medians of {entry['rounds']} rounds.",
-        "",
-        "| m = μ/μ0 | list rebuilds | steps per rebuild | wall [s] | wall against the first |",
-        "|---|---|---|---|---|",
-    ]
-    for r in entry["runs"]:
-        lines.append(
-            f"| {r['m']:g} | {r['rebuilds']} | {entry['steps'] / max(r['rebuilds'], 1):.0f} "
-            f"| {r['wall_s']:.1f} | {r['against_first']:.3f}× |"
-        )
-    return "\n".join(lines) + "\n"
+    def row(r):
+        per = entry["steps"] / max(r["rebuilds"], 1)
+        return (f"{r['m']:g}", r["rebuilds"], f"{per:.0f}", f"{r['wall_s']:.1f}",
+                f"{r['against_first']:.3f}×")  # fmt: skip
+
+    return docs_tables.markdown_table(CAPTION.format(**entry), COLUMNS, map(row, entry["runs"]))
 
 
 RENDER = {"rebuild_cost": markdown}
@@ -112,15 +109,7 @@ def main(argv=None):
     ap.add_argument("--m", default="3,0.95", help="μ multipliers, comma-separated")
     ap.add_argument("--rounds", type=int, default=3)
     docs_tables.add_arguments(ap, PAGE)
-    a = ap.parse_args(argv)
-    if a.report:
-        docs_tables.report(a.report, a.page, "rebuild_cost", RENDER)
-        return
-    entry = measure(a)
-    print(markdown(entry), flush=True)
-    if a.json:
-        out = dict(docs_tables.meta("rebuild_cost", argv, **vars(a)), rebuild_cost=entry)
-        docs_tables.write_json(a.json, out)
+    docs_tables.report_or_measure("rebuild_cost", ap.parse_args(argv), argv, RENDER, measure)
 
 
 if __name__ == "__main__":
