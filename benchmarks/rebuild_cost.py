@@ -91,8 +91,8 @@ COLUMNS = ["m = μ/μ0", "list rebuilds", "steps per rebuild", "wall [s]", "wall
 
 def markdown(entry) -> str:
     def row(r):
-        per = entry["steps"] / max(r["rebuilds"], 1)
-        return (f"{r['m']:g}", r["rebuilds"], f"{per:.0f}", f"{r['wall_s']:.1f}",
+        per = f"{entry['steps'] / r['rebuilds']:.0f}" if r["rebuilds"] else "-"
+        return (f"{r['m']:g}", r["rebuilds"], per, f"{r['wall_s']:.1f}",
                 f"{r['against_first']:.3f}×")  # fmt: skip
 
     return docs_tables.markdown_table(CAPTION.format(**entry), COLUMNS, map(row, entry["runs"]))
