@@ -497,7 +497,7 @@ def calibrate(
     neighbour list, and were run again with a larger one, says how often in ``reruns``
     (:func:`rerun_note`); with an ensemble estimator each entry also counts the
     neighbour-list rebuilds of the runs that gave its loss (``rebuilds``, summed over the
-    runs; more rebuilds, more cost).
+    runs).
     ``rezone_interval`` [s]: rezone onto the lattice this often
     (:mod:`sphjax.rezone`).
     ``checkpoint``: a path written (atomically) after every iteration with what resuming

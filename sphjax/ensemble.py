@@ -208,7 +208,7 @@ class EnsembleObjective:
     [M, len(names)]; ``values(v)`` the members' losses at ``v`` itself (forward only, M runs).
     ``reruns`` counts the calls re-run (all their runs) with an enlarged list after an overflow;
     ``last_rebuilds`` holds the neighbour-list rebuilds of the last call's runs, summed (runs
-    vmapped together rebuild together and count once), a measure of what the call cost.
+    vmapped together rebuild together and count once).
     ``neighbours``: one member's list to start from (e.g. ``first_list()`` of an objective
     whose runs enlarged it), else one allocated for the start; an overflow re-runs with a
     larger list. ``mesh``: a one-axis :class:`jax.sharding.Mesh` whose devices share the
