@@ -17,6 +17,7 @@ round (the machine's drift cancels), after compilation.
 from __future__ import annotations
 
 import argparse
+import inspect
 import math
 import os
 import statistics
@@ -33,6 +34,7 @@ def measure(a) -> dict:
     import jax.numpy as jnp
     from calibration_studies import tank
 
+    from sphjax.calibrate import calibrate
     from sphjax.integrate import prime
     from sphjax.neighbours import allocate, enlarged
     from sphjax.run import simulate_jit
@@ -43,7 +45,14 @@ def measure(a) -> dict:
     scene, params = tank("glycerine", a.rows, 1.0)
     period = 2 * math.pi / float(params.omega)
     start = params.replace(mu=params.mu * 3.0)  # the fit's start fixes its step
-    n_steps, dt, _ = plan_fit(scene, start, a.periods * period, 100, 0.9)
+    fit = inspect.signature(calibrate).parameters  # the step the fits plan by default
+    n_steps, dt, _ = plan_fit(
+        scene,
+        start,
+        a.periods * period,
+        fit["records_per_period"].default,
+        fit["dt_factor"].default,
+    )
     x0 = initial_state(scene, params).x
     nb = allocate(scene, x0)
 
