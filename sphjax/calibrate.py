@@ -496,8 +496,8 @@ def calibrate(
     ``log(entry)`` is called after every iteration; an entry whose runs overflowed their
     neighbour list, and were run again with a larger one, says how often in ``reruns``
     (:func:`rerun_note`); with an ensemble estimator each entry also counts the
-    neighbour-list rebuilds of the runs that gave its loss (``rebuilds``, summed over the
-    runs).
+    neighbour-list rebuilds of the runs that gave its loss (``rebuilds``, as
+    ``EnsembleObjective.last_rebuilds`` counts them: runs vmapped together count once).
     ``rezone_interval`` [s]: rezone onto the lattice this often
     (:mod:`sphjax.rezone`).
     ``checkpoint``: a path written (atomically) after every iteration with what resuming
