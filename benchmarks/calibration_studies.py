@@ -128,7 +128,7 @@ def method(liquid) -> dict:
 
 
 def fit(name, scene, params, ref, m0, a, out, **extra):
-    from sphjax.calibrate import calibrate, rerun_note
+    from sphjax.calibrate import calibrate, gradient_note, rerun_note
 
     log_path, ck = fit_files(out, name)
     mu_liquid = float(params.mu)
@@ -138,7 +138,8 @@ def fit(name, scene, params, ref, m0, a, out, **extra):
         with open(log_path, "a") as f:
             f.write(json.dumps(entry) + "\n")
         print(f"  {name} iter {entry['iteration']}: m = {entry['m']:.4f}, loss "
-              f"{entry['loss']:.4g} ({entry['t_wall']:.0f} s{rerun_note(entry)})",
+              f"{entry['loss']:.4g}{gradient_note(entry, ('mu',))} ({entry['t_wall']:.0f} s"
+              f"{rerun_note(entry)})",
               flush=True)  # fmt: skip
         keep_progress(a.json, name, log_path, ck, ref)  # calibrate writes ck before it logs
 

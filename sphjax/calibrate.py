@@ -439,6 +439,32 @@ def _load_fit_checkpoint(path, key, theta, opt_state) -> _Kept:
                  lists=data.get("lists"))  # fmt: skip
 
 
+def _ensemble_spread(obj, names) -> dict:
+    """What an ensemble's history entry adds about its noise: the losses of the runs behind
+    the estimate (``run_losses``; with "perturbation" the θ·e^(σξ) runs first) and the
+    standard error over the members of each parameter's gradient estimate
+    (``grad_<name>_se``; with one member there is none)."""
+    out = {"run_losses": np.asarray(obj.last_losses, np.float64).tolist()}
+    se = obj.standard_error()
+    out.update({f"grad_{n}_se": se[n] for n in names if math.isfinite(se[n])})
+    return out
+
+
+def gradient_note(entry: dict, names) -> str:
+    """ ", dL/dln p = G ± SE" per parameter of a history entry: the step's gradient in the
+    log-parameter that the fit steps, with the members' standard error where it has one
+    (:func:`calibrate`'s ``grad_<name>_se``); "" for an entry without a gradient (the
+    final one)."""
+    parts = []
+    for n in names:
+        if f"grad_{n}" not in entry:
+            continue
+        se = entry.get(f"grad_{n}_se")
+        pm = f" ± {se * entry[n]:.2g}" if se is not None else ""
+        parts.append(f", dL/dln {n} = {entry[f'grad_{n}'] * entry[n]:.3g}{pm}")
+    return "".join(parts)
+
+
 def rerun_note(entry: dict) -> str:
     """ ", N re-run after a list overflow" for a history entry that re-ran, else ""."""
     return f", {entry['reruns']} re-run after a list overflow" if "reruns" in entry else ""
@@ -497,7 +523,10 @@ def calibrate(
     neighbour list, and were run again with a larger one, says how often in ``reruns``
     (:func:`rerun_note`); with an ensemble estimator each entry also counts the
     neighbour-list rebuilds of the runs that gave its loss (``rebuilds``, as
-    ``EnsembleObjective.last_rebuilds`` counts them: runs vmapped together count once).
+    ``EnsembleObjective.last_rebuilds`` counts them: runs vmapped together count once), the
+    losses of those runs (``run_losses``) and, with two members or more, the standard error
+    over the members of each gradient estimate (``grad_<name>_se``, in the units of
+    ``grad_<name>``): whether an iteration's step follows the loss or the members' noise.
     ``rezone_interval`` [s]: rezone onto the lattice this often
     (:mod:`sphjax.rezone`).
     ``checkpoint``: a path written (atomically) after every iteration with what resuming
@@ -685,6 +714,7 @@ def calibrate(
             entry["reruns"] = reruns
         if estimator != "exact":
             entry["rebuilds"] = obj.last_rebuilds  # the gradient's runs' list rebuilds
+            entry.update(_ensemble_spread(obj, names))
         history.append(entry)
         updates, state = opt.update(gth, state)
         theta = optax.apply_updates(theta, updates)

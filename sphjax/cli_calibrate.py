@@ -20,7 +20,15 @@ import time
 
 import jax
 
-from .calibrate import ESTIMATORS, calibrate, load_reference, plot_fit, rerun_note, write_fit
+from .calibrate import (
+    ESTIMATORS,
+    calibrate,
+    gradient_note,
+    load_reference,
+    plot_fit,
+    rerun_note,
+    write_fit,
+)
 from .config import ConfigError
 from .devices import cpu_devices, device_mesh, split_cpu
 from .ensemble import ensemble_mesh, ensemble_runs
@@ -278,8 +286,8 @@ def iteration_log(names, iterations: int, enabled: bool, stream=None):
             eta = format_seconds((iterations - done) / rate) if rate else "?"
             took = format_seconds(time.perf_counter() - bar.t0)
             print(
-                f"  iter {entry['iteration']:3d}  loss {entry['loss']:.6g}  {vals}  "
-                f"({took}, ETA {eta}{rerun_note(entry)})",
+                f"  iter {entry['iteration']:3d}  loss {entry['loss']:.6g}  {vals}"
+                f"{gradient_note(entry, names)}  ({took}, ETA {eta}{rerun_note(entry)})",
                 file=stream or sys.stderr,
                 flush=True,
             )

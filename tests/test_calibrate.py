@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from types import SimpleNamespace
 
 import h5py
 import numpy as np
@@ -18,7 +19,14 @@ import pytest
 
 import sphjax as sj
 from sphjax import scenes, tank
-from sphjax.calibrate import Reference, calibrate, load_reference, rerun_note
+from sphjax.calibrate import (
+    Reference,
+    _ensemble_spread,
+    calibrate,
+    gradient_note,
+    load_reference,
+    rerun_note,
+)
 from sphjax.config import ConfigError, Start, Viscosity
 from sphjax.probes import depth_at
 
@@ -245,6 +253,34 @@ def test_an_iteration_whose_runs_were_rerun_after_an_overflow_says_so(monkeypatc
     assert all(isinstance(e["rebuilds"], int) for e in fit.history)
     assert rerun_note(fit.history[0]) == ", 1 re-run after a list overflow"
     assert rerun_note(fit.history[1]) == ""
+
+
+def test_an_ensemble_iteration_keeps_its_runs_losses_and_the_estimates_standard_error():
+    """Each ensemble iteration keeps the losses of its 2M runs (θ·e^(σξ) first; their mean is
+    the entry's loss) and the members' standard error of the gradient: with two members
+    the per-pair estimates (L⁺ − L⁻)ξ/2σθ are the estimate ± its standard error, so the two
+    pair differences of ``run_losses`` give back both. One member has no standard error."""
+    scene, params = _tank(alpha=0.1)
+    ref = _twin_reference(scene, params)
+    sigma = 0.1
+    kw = dict(names=("alpha",), iterations=1, records_per_period=200, estimator="perturbation")
+    fit = calibrate(scene, params.replace(alpha=0.2), ref, members=2, sigma=sigma, **kw)
+    e = fit.history[0]
+    runs = np.asarray(e["run_losses"])
+    assert runs.shape == (4,)
+    np.testing.assert_allclose(runs.mean(), e["loss"], rtol=1e-6)
+    pairs = np.abs(runs[:2] - runs[2:]) / (2 * sigma * e["alpha"])  # |per-pair estimates|
+    g, se = e["grad_alpha"], e["grad_alpha_se"]
+    np.testing.assert_allclose(np.sort(pairs), np.sort(np.abs([g - se, g + se])), rtol=1e-4)
+    assert se > 0 and "run_losses" not in fit.history[-1]  # the final entry took no gradient
+    note = gradient_note(e, ("alpha",))
+    assert note == f", dL/dln alpha = {g * e['alpha']:.3g} ± {se * e['alpha']:.2g}"
+    assert gradient_note(fit.history[-1], ("alpha",)) == ""
+    # one member: its standard error is NaN (EnsembleObjective.standard_error), left out
+    obj = SimpleNamespace(last_losses=runs[::2], standard_error=lambda: {"alpha": math.nan})
+    assert _ensemble_spread(obj, ("alpha",)) == {"run_losses": runs[::2].tolist()}
+    bare = {k: v for k, v in e.items() if k != "grad_alpha_se"}
+    assert gradient_note(bare, ("alpha",)) == f", dL/dln alpha = {g * e['alpha']:.3g}"
 
 
 def test_average_last_fits_the_geometric_mean_of_the_last_iterates():
