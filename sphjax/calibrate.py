@@ -444,7 +444,7 @@ def _ensemble_spread(obj, names) -> dict:
     the estimate (``run_losses``; with "perturbation" the θ·e^(σξ) runs first) and the
     standard error over the members of each parameter's gradient estimate
     (``grad_<name>_se``; with one member there is none)."""
-    out = {"run_losses": np.asarray(obj.last_losses, np.float64).tolist()}
+    out = {"run_losses": obj.last_losses.tolist()}  # float64 already (value_and_grad)
     se = obj.standard_error()
     out.update({f"grad_{n}_se": se[n] for n in names if math.isfinite(se[n])})
     return out
