@@ -432,6 +432,7 @@ def scan(a):
             maxima = period_maxima(r.t, r.fitted, period)[0]  # every whole period, as ref
             row = dict(m=m, seed=a.seed, loss=r.loss, rms_m=r.rms, steps=r.n_steps,
                        rebuilds=r.history[-1].get("rebuilds"),
+                       reruns=r.history[-1].get("reruns", 0),  # after a list overflow
                        maxima_mm=(maxima.mean(axis=0) * 1e3).tolist(),
                        reference_mm=(np.asarray(ref.values).mean(axis=0) * 1e3).tolist(),
                        wall_s=time.perf_counter() - t0)  # fmt: skip
@@ -448,18 +449,19 @@ def scan(a):
 def scan_markdown(entry) -> str:
     lines = [
         "| case | H/dx | m | seed | loss | rms misfit [mm] | mean maxima 1 / 5 / 50 cm [mm] "
-        "| interFoam [mm] | steps | list rebuilds | wall [min] |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| interFoam [mm] | steps | list rebuilds | re-runs (list overflow) | wall [min] |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for key, e in sorted(entry.items(), key=lambda kv: (kv[0].split("_")[0], kv[1]["rows"])):
         for r in sorted(e["runs"], key=lambda x: (x["m"], x["seed"])):
             mx = " / ".join(f"{v:.1f}" for v in r["maxima_mm"])
             rebuilds = "-" if r.get("rebuilds") is None else r["rebuilds"]
+            reruns = r.get("reruns", "-")  # not kept by the earlier rows
             rf = " / ".join(f"{v:.1f}" for v in r["reference_mm"])
             lines.append(
                 f"| {label(key, r)} | {e['rows']} | {r['m']:g} | {r['seed']} | {r['loss']:.4g} "
                 f"| {r['rms_m'] * 1e3:.2f} | {mx} | {rf} | {r['steps']} "
-                f"| {rebuilds} | {r['wall_s'] / 60:.0f} |"
+                f"| {rebuilds} | {reruns} | {r['wall_s'] / 60:.0f} |"
             )
     return "\n".join(lines)
 

@@ -735,7 +735,9 @@ def calibrate(
         final_loss = float(loss(jax.tree.map(jnp.asarray, rec)))
         rms = float(np.sqrt(np.mean(np.asarray(misfit(jnp.asarray(rec["depth"] - depth))) ** 2)))
     else:  # with no iteration, the runs at the start are the final ones
+        before = obj.reruns if history else 0
         final_loss = start_value if not history else obj.value(values)
+        final_reruns = obj.reruns - before  # calls of the final runs re-run after an overflow
         etas = obj.last_records["depth"] - depth
         rms = float(np.sqrt(np.mean([np.mean(np.asarray(misfit(jnp.asarray(e))) ** 2)
                                      for e in etas])))  # fmt: skip
@@ -748,6 +750,8 @@ def calibrate(
         entry["averaged"] = averaged
     if estimator != "exact" and obj.last_rebuilds is not None:
         entry["rebuilds"] = obj.last_rebuilds  # of the runs that measured the final loss
+        if final_reruns:
+            entry["reruns"] = final_reruns
     if log is not None:
         log(entry)
     history.append(entry)

@@ -255,6 +255,26 @@ def test_an_iteration_whose_runs_were_rerun_after_an_overflow_says_so(monkeypatc
     assert rerun_note(fit.history[1]) == ""
 
 
+def test_a_fit_of_no_iteration_counts_its_runs_rerun_after_an_overflow(monkeypatch):
+    """With no iteration the start's runs are the final ones: the final entry counts their
+    re-runs after a list overflow (what made a scan's run cost twice its neighbours')."""
+    from sphjax.ensemble import EnsembleObjective
+
+    plain = EnsembleObjective.values
+
+    def overflowing(self, values=None):
+        out = plain(self, values)
+        self.reruns += 1
+        return out
+
+    monkeypatch.setattr(EnsembleObjective, "values", overflowing)
+    scene, params = _tank(alpha=0.1)
+    ref = _twin_reference(scene, params)
+    fit = calibrate(scene, params, ref, names=("alpha",), iterations=0, records_per_period=200,
+                    estimator="perturbation", members=1)  # fmt: skip
+    assert fit.history[-1]["reruns"] == 1
+
+
 def test_an_ensemble_iteration_keeps_its_runs_losses_and_the_estimates_standard_error():
     """Each ensemble iteration keeps the losses of its 2M runs (θ·e^(σξ) first; their mean is
     the entry's loss) and the members' standard error of the gradient: with two members
