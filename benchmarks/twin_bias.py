@@ -16,11 +16,13 @@ the one whose mean maxima match the reference.
 
     python benchmarks/twin_bias.py --json docs/twin-bias.json
     python benchmarks/twin_bias.py --report docs/twin-bias.json     # the table in the docs
+    python benchmarks/twin_bias.py --rows 6 --m-values 1,1.1 --json docs/twin-bias-rows6.json
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import time
@@ -110,8 +112,10 @@ def main():
     ap.add_argument("--periods", type=float, default=10.0)
     docs_tables.add_arguments(ap, PAGE)
     a = ap.parse_args()
-    if a.report:
-        docs_tables.report(a.report, a.page, "twin_bias", {"twin_bias": markdown})
+    if a.report:  # the table of its size (twin_bias at H/dx = 3, else twin_bias_rowsN)
+        with open(a.report) as f:
+            names = [k for k in json.load(f) if k.startswith("twin_bias")]
+        docs_tables.report(a.report, a.page, "twin_bias", dict.fromkeys(names, markdown))
         return
     m_values = [float(v) for v in a.m_values.split(",")]
     seeds = [int(v) for v in a.seeds.split(",")]
@@ -119,7 +123,8 @@ def main():
     print(markdown(entry))
     if a.json:
         meta = docs_tables.meta("twin_bias", **vars(a))
-        docs_tables.write_json(a.json, dict(meta, twin_bias=entry))
+        name = "twin_bias" if a.rows == 3 else f"twin_bias_rows{a.rows}"  # a table per size
+        docs_tables.write_json(a.json, dict(meta, **{name: entry}))
 
 
 if __name__ == "__main__":
