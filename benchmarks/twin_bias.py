@@ -64,9 +64,11 @@ def measure(rows: int, members: int, m_values, seeds, periods: float) -> dict:
         row = dict(m=m, cpu_s=time.process_time() - t0, refs={})
         for s, (misfit, scale) in scored.items():
             mis = np.stack([np.asarray(misfit(jnp.asarray(e))) for e in eta])  # [M, k, P]
-            row["refs"][str(s)] = dict(
-                members=float(np.mean(mis**2)) / scale,
+            own = np.mean(mis**2, axis=(1, 2)) / scale  # each member's loss: a paired
+            row["refs"][str(s)] = dict(  # comparison of two m (the same starts) needs them
+                members=float(np.mean(own)),
                 mean=float(np.mean(np.mean(mis, axis=0) ** 2)) / scale,
+                member_losses=own.tolist(),
             )
         sims = np.stack([np.asarray(misfit(jnp.asarray(e))) for e in eta])  # any reference
         row["spread_mm2"] = float(np.mean(np.var(sims, axis=0))) * 1e6
