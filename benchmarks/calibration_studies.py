@@ -12,6 +12,8 @@ with ``sphjax.calibrate`` and its ensemble perturbation estimator (``estimator=
     python benchmarks/calibration_studies.py collect --rows 3   # twin fits stopped early, from
                                                                 # their logs
     python benchmarks/calibration_studies.py scan --liquids oil --oil-rows 12 --m 1,2 --seed 0
+    python benchmarks/calibration_studies.py interfoam --liquids oil --oil-rows 12 --members 2 \
+        --m-start 4 --sigma 0.3   # a fit from the scan's best m, smoothed wider: its own rows
 
 ``twin``: the reference is the same scene at m = 1 from a start of its own (perturbed by
 10⁻³ dx, seeds 101, 102, 103: a statistical twin, not a bit-identical one); the fit starts
@@ -364,7 +366,8 @@ def interfoam(a):
         key, path, ratio, rows = record(a, liquid)
         scene, params, period, ref = against(path, liquid, rows, ratio)
         extra = method(liquid)
-        name = f"interfoam-{key}-rows{rows}"
+        variant = fit_variant(a)  # a fit from another start or σ: a name and rows of its own
+        name = f"interfoam-{key}-rows{rows}{variant}"
         if a.from_log:  # a fit stopped before its end: its last iterate, from its log
             log_path, ck = fit_files(a.out, name)
             restore_progress(a.json, name, log_path, ck)
@@ -375,7 +378,7 @@ def interfoam(a):
             if row.get("averaged"):  # measured at the mean
                 row["loss"] = rms_loss[1]
         else:
-            res, wall = fit(name, scene, params, ref, 1.0, a, a.out, **extra)
+            res, wall = fit(name, scene, params, ref, a.m_start, a, a.out, **extra)
             fitted = params.replace(mu=res.values["mu"])
             row = dict(m_fitted=res.values["mu"] / float(params.mu), averaged=res.averaged,
                        m_last=res.last["mu"] / float(params.mu),
@@ -383,6 +386,8 @@ def interfoam(a):
                        iterations=len(res.history) - 1, wall_s=wall,
                        m_path=[h["mu"] / float(params.mu) for h in res.history],
                        warnings=list(res.warnings))  # fmt: skip
+        if variant:  # the table says which fit this is
+            row.update(m_start=a.m_start, sigma=a.sigma)
         # an averaged fit is a row of its own beside the last iterate's, and each resolution
         # has rows of its own; what they share (the misfit at m = 1, here and at 1.1) is
         # measured once per resolution
@@ -392,7 +397,7 @@ def interfoam(a):
         initial = before["rms_m_initial"] if same else None
         if initial is None:
             initial = misfit(scene, params, ref, a.members, **extra)[0]
-        out[entry_key(key, rows, tail)] = dict(
+        out[entry_key(key, rows, tail, variant)] = dict(
             rows=rows, rms_m_initial=initial, members=a.members,
             rezone_interval=extra.get("rezone_interval"), particles=scene.n_particles, **row,
         )  # fmt: skip
@@ -403,7 +408,7 @@ def interfoam(a):
             at_1 = (
                 (t11["rms_m_at_1"], t11["loss_at_1"]) if t11 else misfit(s11, p11, r11, a.members)
             )
-            out[entry_key(TRANSFER, rows, tail)] = dict(
+            out[entry_key(TRANSFER, rows, tail, variant)] = dict(
                 zip(("rms_m_at_1", "loss_at_1"), at_1),
                 **dict(zip(("rms_m_fitted", "loss_fitted"),
                            misfit(s11, p11.replace(mu=fitted.mu), r11, a.members))),
@@ -496,11 +501,21 @@ def twin_markdown(entry) -> str:
 TRANSFER = "glycerine_1.1_transfer"
 
 
-def entry_key(case, rows, averaged=False) -> str:
+def entry_key(case, rows, averaged=False, variant="") -> str:
     """The "interfoam" entry's key of a fit (``case`` "glycerine_1.0", "oil_0.9") or of the
     glycerine transfer run (:data:`TRANSFER`) at H/dx = ``rows``: "glycerine_1.0_rows6",
-    "…_rows6_averaged" for the fit of the mean of the last K iterates."""
-    return f"{case}_rows{rows}" + ("_averaged" if averaged else "")
+    "…_rows6_averaged" for the fit of the mean of the last K iterates, "…_rows6-from4-sigma0.3…"
+    for a fit from another start or σ (:func:`fit_variant`)."""
+    return f"{case}_rows{rows}{variant}" + ("_averaged" if averaged else "")
+
+
+def fit_variant(a) -> str:
+    """'' for the interFoam fits' defaults (start m = 1, σ = 0.1), else what differs, as
+    '-from4-sigma0.3': the part of a fit's name and entry key that keeps it from resuming, or
+    overwriting, the default fit of the same case."""
+    if a.m_start == 1.0 and a.sigma == 0.1:
+        return ""
+    return f"-from{a.m_start:g}-sigma{a.sigma:g}"
 
 
 def interfoam_markdown(entry) -> str:
@@ -545,6 +560,8 @@ def label(key, r) -> str:
     """The table's name of an interFoam fit: 'glycerine ω/ω1 = 1.0', '… (mean of last 8)'."""
     liquid, ratio = key.split("_")[:2]
     tail = f" (mean of last {r['averaged']})" if r.get("averaged", 1) > 1 else ""
+    if "m_start" in r:  # a fit from another start or σ than the defaults
+        tail += f" (from m = {r['m_start']:g}, σ = {r['sigma']:g})"
     return f"{liquid} ω/ω1 = {ratio}{tail}"
 
 
@@ -582,6 +599,8 @@ def main(argv=None):
     ap.add_argument("--first-seed", type=int, default=101, help="twin: seeds from this one on")
     ap.add_argument("--members", type=int, default=4)
     ap.add_argument("--sigma", type=float, default=0.1)
+    ap.add_argument("--m-start", type=float, default=1.0,
+                    help="interfoam: the fit's start, m = μ/μ_liquid (default 1)")  # fmt: skip
     ap.add_argument("--iterations", type=int, default=20)
     ap.add_argument("--learning-rate", type=float, default=0.2)
     ap.add_argument("--tol", type=float, default=0.0)
