@@ -228,25 +228,32 @@ def test_zero_iterations_evaluate_the_start_without_a_gradient(monkeypatch):
     assert zero.rms > 0 and np.all(np.isfinite(zero.fitted))
 
 
+def _fit_with_a_rerun(monkeypatch, method, iterations, once=False):
+    """A tiny ensemble fit of α whose ``EnsembleObjective.<method>`` counts one re-run after
+    a neighbour-list overflow on each call (on its first only, with ``once``), as an
+    overflow would."""
+    from sphjax.ensemble import EnsembleObjective
+
+    plain = getattr(EnsembleObjective, method)
+
+    def overflowing(self, values=None):
+        out = plain(self, values)
+        if not (once and getattr(self, "_overflowed_once", False)):
+            self._overflowed_once, self.reruns = True, self.reruns + 1
+        return out
+
+    monkeypatch.setattr(EnsembleObjective, method, overflowing)
+    scene, params = _tank(alpha=0.1)
+    ref = _twin_reference(scene, params)
+    return calibrate(scene, params, ref, names=("alpha",), iterations=iterations,
+                     records_per_period=200, estimator="perturbation", members=1)  # fmt: skip
+
+
 def test_an_iteration_whose_runs_were_rerun_after_an_overflow_says_so(monkeypatch):
     """The history entry of an iteration whose gradient call re-ran after a neighbour-list
     overflow counts the re-runs (what made that iteration cost more); the others say
     nothing."""
-    from sphjax.ensemble import EnsembleObjective
-
-    plain = EnsembleObjective.value_and_grad
-
-    def overflowing_once(self, values=None):
-        out = plain(self, values)
-        if not getattr(self, "_overflowed_once", False):
-            self._overflowed_once, self.reruns = True, self.reruns + 1
-        return out
-
-    monkeypatch.setattr(EnsembleObjective, "value_and_grad", overflowing_once)
-    scene, params = _tank(alpha=0.1)
-    ref = _twin_reference(scene, params)
-    fit = calibrate(scene, params, ref, names=("alpha",), iterations=2, records_per_period=200,
-                    estimator="perturbation", members=1)  # fmt: skip
+    fit = _fit_with_a_rerun(monkeypatch, "value_and_grad", iterations=2, once=True)
     assert fit.history[0]["reruns"] == 1
     assert "reruns" not in fit.history[1] and "reruns" not in fit.history[2]
     # each entry counts the list rebuilds of the runs that gave its loss, the final one too
@@ -258,20 +265,7 @@ def test_an_iteration_whose_runs_were_rerun_after_an_overflow_says_so(monkeypatc
 def test_a_fit_of_no_iteration_counts_its_runs_rerun_after_an_overflow(monkeypatch):
     """With no iteration the start's runs are the final ones: the final entry counts their
     re-runs after a list overflow (what made a scan's run cost twice its neighbours')."""
-    from sphjax.ensemble import EnsembleObjective
-
-    plain = EnsembleObjective.values
-
-    def overflowing(self, values=None):
-        out = plain(self, values)
-        self.reruns += 1
-        return out
-
-    monkeypatch.setattr(EnsembleObjective, "values", overflowing)
-    scene, params = _tank(alpha=0.1)
-    ref = _twin_reference(scene, params)
-    fit = calibrate(scene, params, ref, names=("alpha",), iterations=0, records_per_period=200,
-                    estimator="perturbation", members=1)  # fmt: skip
+    fit = _fit_with_a_rerun(monkeypatch, "values", iterations=0)
     assert fit.history[-1]["reruns"] == 1
 
 
