@@ -390,13 +390,14 @@ def interfoam(a):
             row.update(m_start=a.m_start, sigma=a.sigma)
         # an averaged fit is a row of its own beside the last iterate's, and each resolution
         # has rows of its own; what they share (the misfit at m = 1, here and at 1.1) is
-        # measured once per resolution
+        # measured once per resolution (a fit from another start: here at its start)
         tail = "_averaged" if row.get("averaged", 1) > 1 else ""
         before = out.get(entry_key(key, rows), out.get(entry_key(key, rows, True), {}))
         same = before.get("members") == a.members
-        initial = before["rms_m_initial"] if same else None
-        if initial is None:
-            initial = misfit(scene, params, ref, a.members, **extra)[0]
+        initial = before["rms_m_initial"] if same and not variant else None
+        if initial is None:  # at the fit's start, as its loss before: m = 1 unless --m-start
+            start = params.replace(mu=float(params.mu) * a.m_start)
+            initial = misfit(scene, start, ref, a.members, **extra)[0]
         out[entry_key(key, rows, tail, variant)] = dict(
             rows=rows, rms_m_initial=initial, members=a.members,
             rezone_interval=extra.get("rezone_interval"), particles=scene.n_particles, **row,
