@@ -394,7 +394,7 @@ def interfoam(a):
         tail = "_averaged" if row.get("averaged", 1) > 1 else ""
         before = out.get(entry_key(key, rows), out.get(entry_key(key, rows, True), {}))
         same = before.get("members") == a.members
-        initial = before["rms_m_initial"] if same and not variant else None
+        initial = before["rms_m_initial"] if same and a.m_start == 1.0 else None
         if initial is None:  # at the fit's start, as its loss before: m = 1 unless --m-start
             start = params.replace(mu=float(params.mu) * a.m_start)
             initial = misfit(scene, start, ref, a.members, **extra)[0]
