@@ -51,6 +51,7 @@ from .grad import Objective, period_soft_maxima
 from .io import _write_params, atomic_h5, atomic_path, scene_to_dict
 from .neighbours import allocate
 from .rezone import with_rezoning
+from .run import SimulationError
 from .tank import (
     ProbeDepths,
     excitation_period,
@@ -520,8 +521,9 @@ def calibrate(
     ``iterations=0`` fits nothing: the result holds the loss and misfit at ``params``, from
     forward runs alone (no gradient is taken).
     ``log(entry)`` is called after every iteration; an entry whose runs overflowed their
-    neighbour list, and were run again with a larger one, says how often in ``reruns``
-    (:func:`rerun_note`); with an ensemble estimator each entry also counts the
+    neighbour list, and were run again with a larger one (an ensemble's: the chunk that
+    overflowed), says how often in ``reruns`` (:func:`rerun_note`); with an ensemble
+    estimator each entry also counts the
     neighbour-list rebuilds of the runs that gave its loss (``rebuilds``, as
     ``EnsembleObjective.last_rebuilds`` counts them: runs vmapped together count once), the
     losses of those runs (``run_losses``) and, with two members or more, the standard error
@@ -536,7 +538,9 @@ def calibrate(
     differs, before any run). A resumed fit ends as the uninterrupted one would (the
     ensemble's starts and directions are fixed by ``seed``) without the start's runs, and
     its runs start from the list the earlier part's overflows enlarged (a checkpoint
-    without these, of an earlier sphjax, runs the start again).
+    without these, of an earlier sphjax, runs the start again). A run of an ensemble's
+    gradient that blows up raises :class:`sphjax.SimulationError` naming the iteration, the
+    parameters and the blow-up's step, member and particle.
 
     ``estimator``: "exact" differentiates one run (exact, and useful while the run is short:
     ≲ 10³-10⁴ steps, beyond which the particles' chaos makes the pointwise gradient grow
@@ -691,7 +695,16 @@ def calibrate(
                 f"{ratio:.2f} × the stable step; lower dt_factor (now {dt_factor})"
             )
         before = obj.reruns
-        val, g = grad_fn(values)
+        try:
+            val, g = grad_fn(values)
+        except SimulationError as e:  # a run of this iteration's estimate blew up
+            at = dict(zip(names, values.tolist()))
+            raise SimulationError(
+                f"iteration {it}: a run of the gradient at {at} blew up: {e}; lower the "
+                "learning rate, start nearer or lower sigma"
+                + (f" ({checkpoint} keeps the iterations before it)" if checkpoint else ""),
+                e.result,
+            ) from None
         reruns = obj.reruns - before  # calls re-run with an enlarged list (overflow)
         if not math.isfinite(val) or not all(math.isfinite(v) for v in g.values()):
             hint = (

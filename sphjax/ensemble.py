@@ -6,7 +6,7 @@ glycerine, d η/d log μ reaches 10²¹ mm in the second period and overflows in
 What a fit needs is the derivative of the *expected* loss, ⟨L⟩(θ): the loss averaged over
 runs that differ only in what an experiment does not control, here the particles' start,
 perturbed by ``scale`` · dx (:func:`perturbed_states`). :class:`EnsembleObjective` evaluates
-⟨L⟩ over M members advanced in one program (vmapped, one rebuild decision for the batch) and
+⟨L⟩ over M members advanced together (vmapped, one rebuild decision for the batch) and
 estimates its gradient in one of two ways.
 
 - ``"perturbation"`` (the default; Gaussian smoothing, the estimator evolution strategies use
@@ -48,7 +48,7 @@ from .grad import _check_names, fixed_steps, parameter_vector, stable_ratio
 from .integrate import prime
 from .kernels import kernel_w
 from .neighbours import Neighbours, allocate, enlarged
-from .run import simulate
+from .run import chunk_bound, run, simulate
 from .scan import resolve_member_block, simulate_members
 from .state import State, initial_state
 
@@ -206,18 +206,25 @@ class EnsembleObjective:
     ``value_and_grad(v)`` returns (⟨L⟩, {name: d⟨L⟩/dname estimate}) and keeps the runs'
     losses in ``last_losses`` and the members' gradient estimates in ``last_grads``
     [M, len(names)]; ``values(v)`` the members' losses at ``v`` itself (forward only, M runs).
-    ``reruns`` counts the calls re-run (all their runs) with an enlarged list after an overflow;
-    ``last_rebuilds`` holds the neighbour-list rebuilds of the last call's runs, summed (runs
-    vmapped together rebuild together and count once).
-    ``neighbours``: one member's list to start from (e.g. ``first_list()`` of an objective
-    whose runs enlarged it), else one allocated for the start; an overflow re-runs with a
-    larger list. ``mesh``: a one-axis :class:`jax.sharding.Mesh` whose devices share the
-    runs (each advances its own, with its own rebuild decision; the runs, and the members
-    for ``values``, a multiple of its size, else that call runs on one device), or None
-    (one device; :func:`ensemble_mesh` picks one). ``member_block``: runs vmapped together
-    on a device, the blocks one after another (:func:`sphjax.scan.resolve_member_block`;
-    "auto": one at a time on a CPU, all together elsewhere). The estimates are the same to
-    rounding whatever the mesh and the blocks.
+    The forward runs (``values``, and the gradients of "perturbation") advance in chunks of
+    ``chunk_steps`` steps (default: :func:`sphjax.run.chunk_bound` of all the runs
+    together) through :func:`sphjax.run.run`: a chunk whose lists overflow is re-run alone,
+    from its start, with larger lists, and a blow-up raises
+    :class:`sphjax.run.SimulationError` naming its step, member and particle. ``reruns``
+    counts the list enlargements so far (each re-runs one chunk; with "tangent", whose runs
+    and tangents are one program, each re-runs the whole call), ``last_rerun_steps`` the
+    steps the last forward call advanced again; ``last_rebuilds`` holds the neighbour-list
+    rebuilds of the last call's runs, summed (runs vmapped together rebuild together and
+    count once). ``neighbours``: one member's list to start from (e.g. ``first_list()`` of
+    an objective whose runs enlarged it), else one allocated for the start; the objective
+    keeps the enlarged list for its later calls. ``mesh``: a one-axis :class:`jax.sharding.Mesh`
+    whose devices share the runs (each advances its own, with its own rebuild decision; the
+    runs, and the members for ``values``, a multiple of its size, else that call runs on one
+    device), or None (one device; :func:`ensemble_mesh` picks one). ``member_block``: runs
+    vmapped together on a device, the blocks one after another
+    (:func:`sphjax.scan.resolve_member_block`; "auto": one at a time on a CPU, all together
+    elsewhere). The estimates are the same to rounding whatever the mesh, the blocks and the
+    chunks.
     """
 
     scene: Scene
@@ -245,6 +252,7 @@ class EnsembleObjective:
     ensemble_loss: str = "members"
     misfit: Callable | None = None
     misfit_scale: float = 1.0
+    chunk_steps: int | None = None
 
     def __post_init__(self):
         self.names = _check_names(self.params, self.names)
@@ -294,6 +302,7 @@ class EnsembleObjective:
         self._nb1 = allocate(self.scene, self.starts.x[0]) if nb is None else nb
         self.reruns = 0
         self.last_rebuilds = None
+        self.last_rerun_steps = 0
         self._compile()
 
     @property
@@ -365,25 +374,17 @@ class EnsembleObjective:
 
         xi = jnp.asarray(self.directions, base.dtype)
         sigma = self.sigma
-        both = jax.tree.map(lambda a: jnp.concatenate([a, a]), starts)
 
-        def perturbation(values):
-            up = values[None] * jnp.exp(sigma * xi)
-            down = values[None] * jnp.exp(-sigma * xi)
-            records, ran = runs_at(jnp.concatenate([up, down]), both)
+        def perturbation(values, records):
             losses, value = scored(records)
             lp, lm = losses[:m], losses[m:]
             glog = ((lp - lm) / (2 * sigma))[:, None] * xi  # [M, d]: d⟨L⟩/dlog θ, per pair
-            return losses, glog / values[None], value, records, ran
+            return losses, glog / values[None], value
 
-        def perturbation_of_mean(values):
+        def perturbation_of_mean(values, records):
             # Each parameter in turn at θ e^(±σ), all M members there from their own starts:
             # central differences of the loss of the members' mean misfit.
             d = len(names)
-            rows = values[None] * jnp.exp(sigma * jnp.concatenate([jnp.eye(d), -jnp.eye(d)]))
-            rows = jnp.repeat(rows, m, axis=0)  # [2dM, d]: each row's M members together
-            states = jax.tree.map(lambda a: jnp.concatenate([a] * (2 * d)), starts)
-            records, ran = runs_at(rows, states)
             mis = jax.vmap(misfit)(records)
             mis = mis.reshape((2, d, m) + mis.shape[1:])
             ends = mean_square(jnp.mean(mis, axis=2), 2)  # [2, d]: up, down
@@ -396,14 +397,22 @@ class EnsembleObjective:
             pseudo = m * glog[:, None] - (m - 1) * gj
             per = (pseudo - jnp.mean(pseudo, axis=1, keepdims=True) + glog[:, None]).T
             losses = mean_square(mis, 3).reshape(-1)  # the runs' own losses [2dM]
-            return losses, per / values[None], value, records, ran
+            return losses, per / values[None], value
 
-        if self.estimator == "tangent":
-            grad = tangent
-        else:
-            grad = perturbation_of_mean if pooled else perturbation
-        self._value = jax.jit(at)
-        self._grad = jax.jit(grad)
+        def rows(values):
+            """The parameter rows [runs, d] of a gradient's runs, in ``last_records``' order."""
+            if not pooled:
+                return jnp.concatenate([values[None] * jnp.exp(s * sigma * xi) for s in (1, -1)])
+            d = len(names)
+            ends = values[None] * jnp.exp(sigma * jnp.concatenate([jnp.eye(d), -jnp.eye(d)]))
+            return jnp.repeat(ends, m, axis=0)  # [2dM, d]: each row's M members together
+
+        self._score = jax.jit(scored)  # of forward runs in chunks (_forward)
+        if self.estimator == "tangent":  # one program, the runs' tangents with them
+            self._grad = jax.jit(tangent)
+        else:  # forward runs in chunks, then the estimate from their records
+            self._rows = jax.jit(rows)
+            self._estimate = jax.jit(perturbation_of_mean if pooled else perturbation)
 
     def _retry(self, call, values):
         v = parameter_vector(self.params, self.names, values)
@@ -417,6 +426,40 @@ class EnsembleObjective:
             self.reruns += 1
             self._compile()
         raise RuntimeError("neighbour list still overflows after 4 enlargements")
+
+    def _forward(self, pvals) -> dict:
+        """The records of forward runs with parameter rows ``pvals`` [B, d], B a multiple
+        of M, the members' starts repeated: by :func:`sphjax.run.run` in chunks of
+        ``chunk_steps``, so that a chunk whose lists overflow is re-run alone with larger ones
+        (counted in ``reruns``, and kept for the later calls) and a blow-up is named at its
+        chunk (:class:`sphjax.run.SimulationError`)."""
+        pvals = jnp.asarray(pvals)
+        b, mesh, block = pvals.shape[0], self.mesh, self._block
+        base = self.params
+        pb = jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + jnp.shape(a)), base)
+        pb = pb.replace(**{n: pvals[:, i] for i, n in enumerate(self.names)})
+        states = jax.tree.map(lambda a: jnp.concatenate([a] * (b // self.members)), self.starts)
+        nb0 = jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + a.shape), self._nb1)
+        shard = mesh if mesh is not None and b % mesh.size == 0 else None
+        d = 1 if shard is None else shard.size
+        blk = block if block is not None and (b // d) % block == 0 else None
+        chunk = self.chunk_steps or chunk_bound(self.scene.n_particles, self.record_every, b)
+        res = run(
+            self.scene, pb, n_steps=self.n_steps, dt=self.dt, allow_unstable_dt=True,
+            observe=self.observe, record_every=self.record_every, state=states,
+            neighbours=nb0, chunk_steps=chunk, mesh=shard, member_block=blk,
+            allow_unstable=self.allow_unstable,
+        )  # fmt: skip
+        if res.n_retries:  # later calls start from the enlarged list
+            self.reruns += res.n_retries
+            one = jax.tree.map(lambda a: a[0], res.neighbours)
+            self._nb1 = allocate(
+                self.scene, self.starts.x[0], width=one.width, cell_depth=one.cell_depth,
+                band_capacity=list(one.band_capacity),
+            )  # fmt: skip
+        self.last_rebuilds = int(res.n_rebuilds)
+        self.last_rerun_steps = int(res.rerun_steps)
+        return res.records
 
     def first_list(self) -> Neighbours:
         """One member's list as the objective holds it now (enlarged by any overflow)."""
@@ -440,8 +483,10 @@ class EnsembleObjective:
     def values(self, values=None) -> np.ndarray:
         """The members' own losses [M] at ``values`` (forward only); the objective over
         them (their mean, or the loss of their mean misfit) in ``last_value``."""
-        losses, value, rec, _ = self._retry(lambda v: self._value(v), values)  # recompiled
-        self.last_records = jax.tree.map(np.asarray, rec)
+        v = self.vector(values)
+        rec = self._forward(jnp.broadcast_to(v, (self.members, len(self.names))))
+        losses, value = self._score(rec)
+        self.last_records = rec
         self.last_value = float(value)
         return np.asarray(losses, np.float64)
 
@@ -455,8 +500,14 @@ class EnsembleObjective:
         """(the objective, {name: estimate of its derivative by name}); the records of the
         runs (2M with "perturbation": the θ·e^(σξ) runs first; with ``ensemble_loss="mean"``
         2dM, parameter by parameter, up then down) in ``last_records``."""
-        losses, g, value, rec, _ = self._retry(lambda v: self._grad(v), values)
-        self.last_records = jax.tree.map(np.asarray, rec)
+        if self.estimator == "tangent":
+            losses, g, value, rec, _ = self._retry(lambda v: self._grad(v), values)
+            rec = jax.tree.map(np.asarray, rec)
+        else:
+            v = self.vector(values)
+            rec = self._forward(self._rows(v))
+            losses, g, value = self._estimate(v, rec)
+        self.last_records = rec
         self.last_losses = np.asarray(losses, np.float64)
         self.last_grads = np.asarray(g, np.float64)
         self.last_value = float(value)

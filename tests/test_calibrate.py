@@ -249,6 +249,38 @@ def _fit_with_a_rerun(monkeypatch, method, iterations, once=False):
                      records_per_period=200, estimator="perturbation", members=1)  # fmt: skip
 
 
+def test_a_run_that_blows_up_in_a_gradient_names_the_iteration_and_keeps_its_cause(
+    monkeypatch, tmp_path
+):
+    """A gradient's run that blows up (the objective's :class:`sphjax.SimulationError`, which
+    names its step, member and particle) stops the fit with the iteration, the parameters and
+    what to change, its cause kept, and the checkpoint named that holds the iterations before
+    it."""
+    from sphjax.ensemble import EnsembleObjective
+
+    plain = EnsembleObjective.value_and_grad
+    calls = []
+
+    def second_blows_up(self, values=None):
+        calls.append(values)
+        if len(calls) == 2:
+            raise sj.SimulationError("blow-up: non-finite velocity between steps 40 and 60")
+        return plain(self, values)
+
+    monkeypatch.setattr(EnsembleObjective, "value_and_grad", second_blows_up)
+    scene, params = _tank(alpha=0.1)
+    ref = _twin_reference(scene, params)
+    ck = tmp_path / "fit.json"
+    with pytest.raises(sj.SimulationError) as e:
+        calibrate(scene, params, ref, names=("alpha",), iterations=3, records_per_period=200,
+                  estimator="perturbation", members=1, checkpoint=ck)  # fmt: skip
+    message = str(e.value)
+    assert message.startswith("iteration 1: a run of the gradient at {'alpha': ")
+    assert "non-finite velocity between steps 40 and 60" in message
+    assert "learning rate" in message and f"{ck} keeps the iterations" in message
+    assert json.loads(ck.read_text())["history"][0]["iteration"] == 0
+
+
 def test_an_iteration_whose_runs_were_rerun_after_an_overflow_says_so(monkeypatch):
     """The history entry of an iteration whose gradient call re-ran after a neighbour-list
     overflow counts the re-runs (what made that iteration cost more); the others say

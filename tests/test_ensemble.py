@@ -108,8 +108,8 @@ def test_without_a_filter_one_member_is_the_exact_gradient(tank):
 
 
 def test_an_overflowed_list_is_enlarged_counted_and_changes_nothing(tank):
-    """Ghost bands of capacity 1 overflow at once: the call is re-run with a larger list,
-    counted in ``reruns``, and gives the losses and estimates of an objective that had room
+    """Ghost bands of capacity 1 overflow at once: the runs start again with a larger list,
+    counted in ``reruns``, and give the losses and estimates of an objective that had room
     from the start (the enlarged list, so that it needs no re-run)."""
     scene, params = tank
     x0 = initial_state(scene, params).x
@@ -124,6 +124,31 @@ def test_an_overflowed_list_is_enlarged_counted_and_changes_nothing(tank):
     roomy = EnsembleObjective(scene, params, _loss, neighbours=ens.first_list(), **kw)
     assert roomy.value_and_grad() == (pytest.approx(val, rel=1e-6), pytest.approx(g, rel=1e-5))
     assert roomy.reruns == 0
+
+
+def test_an_overflow_mid_run_reruns_only_its_chunk(tank):
+    """Ghost bands with exactly the start's populations fit at first and overflow once the
+    liquid runs up a wall (in one of the fifteen chunks of 100 steps): that chunk alone is
+    re-run with larger lists (100 steps advanced again, not the record), and the estimate is
+    that of an objective with room from the start, to the float32 reordering of a list
+    rebuilt mid-run. The chunks themselves change nothing: one chunk or fifteen give the
+    same estimate."""
+    from sphjax.neighbours import _band_counts
+
+    scene, params = tank
+    x0 = initial_state(scene, params).x
+    tight = allocate(scene, x0, band_capacity=tuple(_band_counts(scene, x0)))
+    kw = dict(names=("mu",), n_steps=1500, dt=2e-4, observe=_observe, record_every=20,
+              members=2)  # fmt: skip
+    ens = EnsembleObjective(scene, params, _loss, neighbours=tight, chunk_steps=100, **kw)
+    val, g = ens.value_and_grad()
+    assert ens.reruns == 1 and ens.last_rerun_steps == 100
+    roomy = dict(neighbours=ens.first_list(), **kw)
+    chunked = EnsembleObjective(scene, params, _loss, chunk_steps=100, **roomy).value_and_grad()
+    whole = EnsembleObjective(scene, params, _loss, chunk_steps=1500, **roomy)
+    assert whole.value_and_grad() == (chunked[0], pytest.approx(chunked[1], rel=1e-9))
+    assert whole.reruns == 0
+    assert chunked == (pytest.approx(val, rel=1e-5), pytest.approx(g, rel=1e-4))
 
 
 def test_the_runs_list_rebuilds_are_counted(tank):
