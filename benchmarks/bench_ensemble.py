@@ -1,11 +1,13 @@
 """Cost of one ensemble gradient over a whole record, by layout, against one forward run.
 
 The calibration's estimate (:class:`sphjax.ensemble.EnsembleObjective`, "perturbation"):
-M pairs of runs at θ·e^(±σξ), 2M systems in one program. They can be vmapped together
+M pairs of runs at θ·e^(±σξ), 2M systems advanced together. They can be vmapped together
 (``member_block=None``) or advanced one after another inside the program
 (``member_block=1``: each its own rebuilds and single-system gathers), and shared over
-devices (``--devices N``: one CPU device per core, set before JAX starts). The case is the
-calibration studies' tank: glycerine, no-slip, ω/ω1 = 1.0, H/dx = 3, a part of a period
+devices (``--devices N``: one CPU device per core, set before JAX starts). The runs advance
+in chunks (``EnsembleObjective.chunk_steps``; one here, by default); a layout in chunks of
+an eighth of the record (``--chunk-steps``) gives the cost of the chunks' boundaries. The
+case is the calibration studies' tank: glycerine, no-slip, ω/ω1 = 1.0, H/dx = 3, a part of a period
 (``--periods``; the cost per step does not depend on the duration).
 
     python benchmarks/bench_ensemble.py                      # one device, vmapped and blocks
@@ -71,6 +73,12 @@ def measure(a) -> dict:
         layouts[f"{mesh.size} devices, vmapped"] = dict(member_block=None, mesh=mesh)
     objs = {k: EnsembleObjective(scene, params, loss, **kw, **v) for k, v in layouts.items()}
     n_steps, dt = objs["vmapped"].n_steps, objs["vmapped"].dt
+    # the cost of the chunks' boundaries (host checks, records fetched): the runs in chunks of
+    # an eighth of the record, where the layouts above advance it in one (chunk_bound)
+    k = a.chunk_steps or max(50, n_steps // 8 // 50 * 50)
+    objs[f"blocks of 1, chunks of {k} steps"] = EnsembleObjective(
+        scene, params, loss, member_block=1, chunk_steps=k, **kw
+    )
 
     def forward():
         r = run(scene, params, n_steps=n_steps, dt=dt, observe=observe, record_every=50,
@@ -129,6 +137,12 @@ def main(argv=None):
     ap.add_argument("--periods", type=float, default=0.5)
     ap.add_argument("--members", type=int, default=4, help="pairs of runs per estimate")
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument(
+        "--chunk-steps",
+        type=int,
+        default=0,
+        help="the chunked layout's chunk [steps] (default: an eighth of the run)",
+    )
     ap.add_argument("--devices", type=int, default=1, help="CPU devices (set before JAX starts)")
     docs_tables.add_arguments(ap, PAGE)
     a = ap.parse_args(argv)
