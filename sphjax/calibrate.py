@@ -503,6 +503,7 @@ def calibrate(
     checkpoint=None,
     resume: bool = False,
     ensemble_loss: str = "members",
+    run_progress: Callable[[int, int], None] | None = None,
 ) -> FitResult:
     """Fit ``names`` (from α, μ, ω, A, c_s) of ``params`` to ``reference`` by Adam.
 
@@ -558,7 +559,9 @@ def calibrate(
     ensemble the loss, the gradient and ``rms`` are ensemble means, and ``fitted``/``first``
     are the first member's series. ``mesh``: the devices the ensemble's runs are shared
     over (:func:`sphjax.ensemble.ensemble_mesh`; "auto": all visible devices that divide
-    them, None: one device).
+    them, None: one device). ``run_progress(done, total)``: called after each chunk of an
+    ensemble's forward runs (steps of that call's runs, from 0 again in each call; the
+    iterations of a whole-record fit are long), e.g. a :class:`sphjax.progress.Progress`.
     Adam (optax) steps θ = log(p/p0) with a
     cosine-decayed ``learning_rate`` and momentum ``b1`` = 0.5 (optax's 0.9 overshoots a
     near-quadratic minimum by tens of percent and needs ≫ 30 iterations to settle).
@@ -674,7 +677,7 @@ def calibrate(
         obj = EnsembleObjective(
             scene, params, loss, members=members, estimator=estimator, sigma=sigma,
             window=window, filter=tangent_filter, scale=scale, seed=seed,
-            mesh=ensemble_mesh(runs, mesh), ensemble_loss=ensemble_loss,
+            mesh=ensemble_mesh(runs, mesh), ensemble_loss=ensemble_loss, progress=run_progress,
             misfit=lambda rec: misfit(rec["depth"] - depth), misfit_scale=loss_scale,
             neighbours=nb, **common,
         )  # fmt: skip

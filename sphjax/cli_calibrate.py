@@ -295,6 +295,22 @@ def iteration_log(names, iterations: int, enabled: bool, stream=None):
     return log
 
 
+def runs_progress(enabled: bool | None, stream=None):
+    """``run_progress(done, total)`` for :func:`sphjax.calibrate.calibrate`: a bar of the
+    steps of each call's ensemble runs (an iteration's gradient, the start's and the final
+    runs), drawn on a terminal unless ``enabled`` is False; a call's first chunk starts a new
+    bar, with its own rate and ETA."""
+    state = {"bar": None, "done": None}
+
+    def progress(done, total):
+        if state["bar"] is None or done <= state["done"]:  # a new call's runs
+            state["bar"] = Progress("runs", unit="steps", stream=stream, enabled=enabled)
+        state["done"] = done
+        state["bar"](done, total)
+
+    return progress
+
+
 def _runs(estimator: str, members: int, ensemble_loss: str = "members", names: int = 1) -> int:
     """The runs of an estimate: 1 for "exact", else the ensemble's ("auto" over a whole
     record is "perturbation")."""
@@ -347,6 +363,7 @@ def cmd_calibrate(a) -> int:
         dt_factor=c.dt_factor,
         mode=o.mode,
         log=iteration_log(o.names, o.iterations, enabled=c.progress is not False),
+        run_progress=runs_progress(enabled=c.progress),
         allow_unstable=c.allow_unstable,
         rezone_interval=tc.rezone_interval,
         estimator=o.estimator,

@@ -210,7 +210,9 @@ class EnsembleObjective:
     ``chunk_steps`` steps (default: :func:`sphjax.run.chunk_bound` of all the runs
     together) through :func:`sphjax.run.run`: a chunk whose lists overflow is re-run alone,
     from its start, with larger lists, and a blow-up raises
-    :class:`sphjax.run.SimulationError` naming its step, member and particle. ``reruns``
+    :class:`sphjax.run.SimulationError` naming its step, member and particle;
+    ``progress(done, total)`` is called after each chunk (steps of the call's runs, from 0
+    again in each call: :class:`sphjax.progress.Progress` draws it). ``reruns``
     counts the list enlargements so far (each re-runs one chunk; with "tangent", whose runs
     and tangents are one program, each re-runs the whole call), ``last_rerun_steps`` the
     steps the last forward call advanced again; ``last_rebuilds`` holds the neighbour-list
@@ -253,6 +255,7 @@ class EnsembleObjective:
     misfit: Callable | None = None
     misfit_scale: float = 1.0
     chunk_steps: int | None = None
+    progress: Callable[[int, int], None] | None = None
 
     def __post_init__(self):
         self.names = _check_names(self.params, self.names)
@@ -448,7 +451,7 @@ class EnsembleObjective:
             self.scene, pb, n_steps=self.n_steps, dt=self.dt, allow_unstable_dt=True,
             observe=self.observe, record_every=self.record_every, state=states,
             neighbours=nb0, chunk_steps=chunk, mesh=shard, member_block=blk,
-            allow_unstable=self.allow_unstable,
+            allow_unstable=self.allow_unstable, progress=self.progress,
         )  # fmt: skip
         if res.n_retries:  # later calls start from the enlarged list
             self.reruns += res.n_retries

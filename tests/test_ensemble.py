@@ -144,7 +144,11 @@ def test_an_overflow_mid_run_reruns_only_its_chunk(tank):
     val, g = ens.value_and_grad()
     assert ens.reruns == 1 and ens.last_rerun_steps == 100
     roomy = dict(neighbours=ens.first_list(), **kw)
-    chunked = EnsembleObjective(scene, params, _loss, chunk_steps=100, **roomy).value_and_grad()
+    seen = []
+    chunked = EnsembleObjective(
+        scene, params, _loss, chunk_steps=100, progress=lambda d, t: seen.append((d, t)), **roomy
+    ).value_and_grad()
+    assert seen == [(k, 1500) for k in range(100, 1501, 100)]  # after each chunk
     whole = EnsembleObjective(scene, params, _loss, chunk_steps=1500, **roomy)
     assert whole.value_and_grad() == (chunked[0], pytest.approx(chunked[1], rel=1e-9))
     assert whole.reruns == 0

@@ -53,6 +53,31 @@ def test_sweep_progress_bar_is_the_same_display():
     assert "sweep of 3: [" in out.getvalue()
 
 
+def test_calibrate_draws_a_bar_per_call_of_its_runs(monkeypatch):
+    """The calibration's runs bar: a call's steps on one line (over itself), a new line with
+    its own start, rate and ETA for the next call (its steps start again), nothing off a
+    terminal."""
+    import sphjax.progress
+    from sphjax.cli_calibrate import runs_progress
+
+    now = [0.0]
+    monkeypatch.setattr(sphjax.progress.time, "perf_counter", lambda: now[0])
+    out = Terminal()
+    p = runs_progress(enabled=None, stream=out)
+    for t, done in enumerate((100, 200, 300, 100, 300)):  # two calls of 300 steps, 10 s apart
+        now[0] = 10.0 * t
+        p(done, 300)
+    text = out.getvalue()
+    assert text.count("\n") == 2 and text.endswith("\n")
+    first, second = text.split("\n")[:2]
+    assert first.count("\r") == 3 and second.count("\r") == 2
+    # the second call's 200 steps in its own 10 s (not the first call's 40)
+    assert "runs: [" in second and "300/300 steps, 20 steps/s, 10 s," in second
+    quiet = io.StringIO()
+    runs_progress(enabled=None, stream=quiet)(300, 300)
+    assert quiet.getvalue() == ""
+
+
 def test_format_seconds():
     assert format_seconds(3.4) == "3 s"
     assert format_seconds(245) == "4 min 05 s"
