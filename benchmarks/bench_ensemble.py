@@ -13,6 +13,7 @@ case is the calibration studies' tank: glycerine, no-slip, ω/ω1 = 1.0, H/dx = 
     python benchmarks/bench_ensemble.py                      # one device, vmapped and blocks
     python benchmarks/bench_ensemble.py --devices 2          # and over two CPU devices
     python benchmarks/bench_ensemble.py --json docs/ensemble-layouts.json
+    python benchmarks/bench_ensemble.py --devices 2 --periods 10 --layout "2 devices, blocks of 1"
     python benchmarks/bench_ensemble.py --report docs/ensemble-layouts.json
 
 Every layout is timed in turn within each round (the machine's drift cancels), after its
@@ -71,14 +72,20 @@ def measure(a) -> dict:
         mesh = ensemble_mesh(2 * a.members)
         layouts[f"{mesh.size} devices, blocks of 1"] = dict(member_block=1, mesh=mesh)
         layouts[f"{mesh.size} devices, vmapped"] = dict(member_block=None, mesh=mesh)
+    if a.layout:  # one layout only (a whole record's cost, without the slower ones)
+        if a.layout not in layouts:
+            sys.exit(f"--layout {a.layout!r}: one of {', '.join(map(repr, layouts))}")
+        layouts = {a.layout: layouts[a.layout]}
     objs = {k: EnsembleObjective(scene, params, loss, **kw, **v) for k, v in layouts.items()}
-    n_steps, dt = objs["vmapped"].n_steps, objs["vmapped"].dt
-    # the cost of the chunks' boundaries (host checks, records fetched): the runs in chunks of
-    # an eighth of the record, where the layouts above advance it in one (chunk_bound)
-    k = a.chunk_steps or max(50, n_steps // 8 // 50 * 50)
-    objs[f"blocks of 1, chunks of {k} steps"] = EnsembleObjective(
-        scene, params, loss, member_block=1, chunk_steps=k, **kw
-    )
+    first = next(iter(objs.values()))
+    n_steps, dt = first.n_steps, first.dt
+    if not a.layout:
+        # the cost of the chunks' boundaries (host checks, records fetched): the runs in
+        # chunks of an eighth of the record, where the layouts above use chunk_bound's
+        k = a.chunk_steps or max(50, n_steps // 8 // 50 * 50)
+        objs[f"blocks of 1, chunks of {k} steps"] = EnsembleObjective(
+            scene, params, loss, member_block=1, chunk_steps=k, **kw
+        )
 
     def forward():
         r = run(scene, params, n_steps=n_steps, dt=dt, observe=observe, record_every=50,
@@ -105,7 +112,7 @@ def measure(a) -> dict:
     rows = []
     for k in objs:
         rows.append(dict(layout=k, wall_s=med(wall[k]), cpu_s=med(cpu[k]),
-                         speedup=med(wall["vmapped"]) / med(wall[k]),
+                         speedup=med(wall[next(iter(objs))]) / med(wall[k]),
                          forward_runs=med(wall[k]) / fwd, loss=values[k][0],
                          grad_mu=values[k][1]))  # fmt: skip
     return dict(particles=scene.n_particles, steps=n_steps, members=a.members,
@@ -119,7 +126,7 @@ def markdown(entry) -> str:
         f"({entry['runs']} runs) per estimate; one forward run {entry['forward_wall_s']:.2f} s "
         f"wall; medians of {entry['rounds']} rounds."
     )
-    columns = ["layout", "wall [s]", "CPU [s]", "speed against vmapped",
+    columns = ["layout", "wall [s]", "CPU [s]", f"speed against {entry['rows'][0]['layout']}",
                "forward runs per estimate", "⟨L⟩", "d⟨L⟩/dμ"]  # fmt: skip
     rows = [(r["layout"], f"{r['wall_s']:.2f}", f"{r['cpu_s']:.2f}", f"{r['speedup']:.2f}×",
              f"{r['forward_runs']:.1f}", f"{r['loss']:.6g}", f"{r['grad_mu']:.6g}")
@@ -127,7 +134,8 @@ def markdown(entry) -> str:
     return docs_tables.markdown_table(caption, columns, rows)
 
 
-RENDER = {"ensemble_layouts": markdown}
+# the layouts compared, and one layout's cost over a whole record (--layout)
+RENDER = {"ensemble_layouts": markdown, "ensemble_record": markdown}
 
 
 def main(argv=None):
@@ -144,11 +152,17 @@ def main(argv=None):
         help="the chunked layout's chunk [steps] (default: an eighth of the run)",
     )
     ap.add_argument("--devices", type=int, default=1, help="CPU devices (set before JAX starts)")
+    ap.add_argument("--layout", default="", help="time this layout only, e.g. '2 devices, "
+                    "blocks of 1' (calibrate's on two CPU devices)")  # fmt: skip
     docs_tables.add_arguments(ap, PAGE)
     a = ap.parse_args(argv)
     if not a.report:
         _devices_first(argv)
-    docs_tables.report_or_measure("bench_ensemble", a, argv, RENDER, measure)
+    if a.report:
+        docs_tables.report_or_measure("bench_ensemble", a, argv, RENDER, measure)
+        return
+    name = "ensemble_record" if a.layout else "ensemble_layouts"
+    docs_tables.report_or_measure("bench_ensemble", a, argv, {name: RENDER[name]}, measure)
 
 
 if __name__ == "__main__":
