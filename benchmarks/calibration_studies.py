@@ -439,6 +439,7 @@ def scan(a):
             row = dict(m=m, seed=a.seed, loss=r.loss, rms_m=r.rms, steps=r.n_steps,
                        rebuilds=r.history[-1].get("rebuilds"),
                        reruns=r.history[-1].get("reruns", 0),  # after a list overflow
+                       rerun_steps=r.history[-1].get("rerun_steps", 0),  # of those re-runs
                        maxima_mm=(maxima.mean(axis=0) * 1e3).tolist(),
                        reference_mm=(np.asarray(ref.values).mean(axis=0) * 1e3).tolist(),
                        wall_s=time.perf_counter() - t0)  # fmt: skip
@@ -463,6 +464,8 @@ def scan_markdown(entry) -> str:
             mx = " / ".join(f"{v:.1f}" for v in r["maxima_mm"])
             rebuilds = "-" if r.get("rebuilds") is None else r["rebuilds"]
             reruns = r.get("reruns", "-")  # not kept by the earlier rows
+            if r.get("rerun_steps"):  # the steps run again (a chunk's; the earlier: the whole)
+                reruns = f"{reruns} ({r['rerun_steps']} steps)"
             rf = " / ".join(f"{v:.1f}" for v in r["reference_mm"])
             lines.append(
                 f"| {label(key, r)} | {e['rows']} | {r['m']:g} | {r['seed']} | {r['loss']:.4g} "

@@ -467,8 +467,12 @@ def gradient_note(entry: dict, names) -> str:
 
 
 def rerun_note(entry: dict) -> str:
-    """ ", N re-run after a list overflow" for a history entry that re-ran, else ""."""
-    return f", {entry['reruns']} re-run after a list overflow" if "reruns" in entry else ""
+    """ ", N re-run after a list overflow (K steps)" for a history entry that re-ran, else
+    ""."""
+    if "reruns" not in entry:
+        return ""
+    steps = f" ({entry['rerun_steps']} steps)" if "rerun_steps" in entry else ""
+    return f", {entry['reruns']} re-run after a list overflow{steps}"
 
 
 def calibrate(
@@ -523,8 +527,9 @@ def calibrate(
     forward runs alone (no gradient is taken).
     ``log(entry)`` is called after every iteration; an entry whose runs overflowed their
     neighbour list, and were run again with a larger one (an ensemble's: the chunk that
-    overflowed), says how often in ``reruns`` (:func:`rerun_note`); with an ensemble
-    estimator each entry also counts the
+    overflowed), says how often in ``reruns`` and, with an ensemble, the steps advanced
+    again in ``rerun_steps`` (:func:`rerun_note`); with an ensemble estimator each entry
+    also counts the
     neighbour-list rebuilds of the runs that gave its loss (``rebuilds``, as
     ``EnsembleObjective.last_rebuilds`` counts them: runs vmapped together count once), the
     losses of those runs (``run_losses``) and, with two members or more, the standard error
@@ -728,6 +733,8 @@ def calibrate(
         entry.update({f"grad_{n}": g[n] for n in names})
         if reruns:
             entry["reruns"] = reruns
+            if estimator != "exact":  # the steps advanced again (the chunks that overflowed)
+                entry["rerun_steps"] = obj.last_rerun_steps
         if estimator != "exact":
             entry["rebuilds"] = obj.last_rebuilds  # the gradient's runs' list rebuilds
             entry.update(_ensemble_spread(obj, names))
@@ -768,6 +775,7 @@ def calibrate(
         entry["rebuilds"] = obj.last_rebuilds  # of the runs that measured the final loss
         if final_reruns:
             entry["reruns"] = final_reruns
+            entry["rerun_steps"] = obj.last_rerun_steps
     if log is not None:
         log(entry)
     history.append(entry)

@@ -419,11 +419,12 @@ class EnsembleObjective:
 
     def _retry(self, call, values):
         v = parameter_vector(self.params, self.names, values)
-        for _ in range(4):
+        for tries in range(4):
             out = call(v)
             nb_out, rebuilds = out[-1]  # the runs' lists as they left them know what overflowed
             if not bool(jnp.any(nb_out.overflowed)):
                 self.last_rebuilds = int(rebuilds)
+                self.last_rerun_steps = tries * self.n_steps  # the whole call, each time
                 return out
             self._nb1 = enlarged(self.scene, self.starts.x[0], nb_out)
             self.reruns += 1

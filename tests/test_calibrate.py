@@ -229,9 +229,9 @@ def test_zero_iterations_evaluate_the_start_without_a_gradient(monkeypatch):
 
 
 def _fit_with_a_rerun(monkeypatch, method, iterations, once=False):
-    """A tiny ensemble fit of α whose ``EnsembleObjective.<method>`` counts one re-run after
-    a neighbour-list overflow on each call (on its first only, with ``once``), as an
-    overflow would."""
+    """A tiny ensemble fit of α whose ``EnsembleObjective.<method>`` counts one re-run of
+    100 steps after a neighbour-list overflow on each call (on its first only, with
+    ``once``), as an overflow in a chunk of 100 steps would."""
     from sphjax.ensemble import EnsembleObjective
 
     plain = getattr(EnsembleObjective, method)
@@ -240,6 +240,7 @@ def _fit_with_a_rerun(monkeypatch, method, iterations, once=False):
         out = plain(self, values)
         if not (once and getattr(self, "_overflowed_once", False)):
             self._overflowed_once, self.reruns = True, self.reruns + 1
+            self.last_rerun_steps = 100  # one chunk of 100 steps advanced again
         return out
 
     monkeypatch.setattr(EnsembleObjective, method, overflowing)
@@ -290,7 +291,8 @@ def test_an_iteration_whose_runs_were_rerun_after_an_overflow_says_so(monkeypatc
     assert "reruns" not in fit.history[1] and "reruns" not in fit.history[2]
     # each entry counts the list rebuilds of the runs that gave its loss, the final one too
     assert all(isinstance(e["rebuilds"], int) for e in fit.history)
-    assert rerun_note(fit.history[0]) == ", 1 re-run after a list overflow"
+    assert fit.history[0]["rerun_steps"] == 100
+    assert rerun_note(fit.history[0]) == ", 1 re-run after a list overflow (100 steps)"
     assert rerun_note(fit.history[1]) == ""
 
 
@@ -298,7 +300,7 @@ def test_a_fit_of_no_iteration_counts_its_runs_rerun_after_an_overflow(monkeypat
     """With no iteration the start's runs are the final ones: the final entry counts their
     re-runs after a list overflow (what made a scan's run cost twice its neighbours')."""
     fit = _fit_with_a_rerun(monkeypatch, "values", iterations=0)
-    assert fit.history[-1]["reruns"] == 1
+    assert fit.history[-1]["reruns"] == 1 and fit.history[-1]["rerun_steps"] == 100
 
 
 def test_an_ensemble_iteration_keeps_its_runs_losses_and_the_estimates_standard_error():
