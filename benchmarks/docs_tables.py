@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import sys
 from collections.abc import Callable, Mapping
 
@@ -35,7 +36,7 @@ def meta(script: str, argv: list[str] | None = None, **args) -> dict:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = {k: v for k, v in args.items() if k not in ("report", "page")}  # not the figures'
     return dict(
-        command=" ".join(["python", f"benchmarks/{script}.py", *argv]),
+        command=shlex.join(["python", f"benchmarks/{script}.py", *argv]),  # as a shell reads it
         args=args,
         xla_flags=os.environ.get("XLA_FLAGS", ""),
         jax_version=jax.__version__,
