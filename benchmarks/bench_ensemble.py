@@ -8,8 +8,8 @@ devices (``--devices N``: one CPU device per core, set before JAX starts). The r
 in chunks (``EnsembleObjective.chunk_steps``; one here, by default); a layout in chunks of
 an eighth of the record (``--chunk-steps``) gives the cost of the chunks' boundaries. The
 case is the calibration studies' tank: glycerine, no-slip, ω/ω1 = 1.0, H/dx = 3, half a
-period by default (``--periods``; a whole record, 10, costs more per step: the sloshing
-grows, and the lists are rebuilt more often).
+period by default (``--periods``; over a whole record, 10, one forward run cost 2.5× as
+much per step, as the sloshing grows).
 
     python benchmarks/bench_ensemble.py                      # one device, vmapped and blocks
     python benchmarks/bench_ensemble.py --devices 2          # and over two CPU devices
