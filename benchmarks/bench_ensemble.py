@@ -159,11 +159,9 @@ def main(argv=None):
     a = ap.parse_args(argv)
     if not a.report:
         _devices_first(argv)
-    if a.report:
-        docs_tables.report_or_measure("bench_ensemble", a, argv, RENDER, measure)
-        return
-    name = "ensemble_record" if a.layout else "ensemble_layouts"
-    docs_tables.report_or_measure("bench_ensemble", a, argv, {name: RENDER[name]}, measure)
+    name = "ensemble_record" if a.layout else "ensemble_layouts"  # the table a run measures
+    render = RENDER if a.report else {name: RENDER[name]}
+    docs_tables.report_or_measure("bench_ensemble", a, argv, render, measure)
 
 
 if __name__ == "__main__":

@@ -49,7 +49,7 @@ from .ensemble import (
 from .figures import fit_figure
 from .grad import Objective, period_soft_maxima
 from .io import _write_params, atomic_h5, atomic_path, scene_to_dict
-from .neighbours import allocate
+from .neighbours import allocate, list_sizes
 from .rezone import with_rezoning
 from .run import SimulationError
 from .tank import (
@@ -392,11 +392,6 @@ class _Kept:
     iterates: list
     first: np.ndarray | None = None
     lists: dict | None = None
-
-
-def _list_sizes(nb) -> dict:
-    """The sizes of a neighbour list, as :func:`sphjax.neighbours.allocate` takes them."""
-    return dict(width=nb.width, cell_depth=nb.cell_depth, band_capacity=list(nb.band_capacity))
 
 
 def _save_fit_checkpoint(path, key, theta, opt_state, history, iterates, first, lists) -> None:
@@ -746,7 +741,7 @@ def calibrate(
         if stopped:
             entry["stopped"] = True  # by tol: a resumed fit ends here too
         if checkpoint is not None:
-            lists = None if estimator == "exact" else _list_sizes(obj.first_list())
+            lists = None if estimator == "exact" else list_sizes(obj.first_list())
             _save_fit_checkpoint(checkpoint, key, theta, state, history, iterates, first, lists)
         if log is not None:
             log(entry)

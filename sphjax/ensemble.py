@@ -47,7 +47,7 @@ from .forces import rates
 from .grad import _check_names, fixed_steps, parameter_vector, stable_ratio
 from .integrate import prime
 from .kernels import kernel_w
-from .neighbours import Neighbours, allocate, enlarged
+from .neighbours import Neighbours, allocate, enlarged, list_sizes
 from .run import chunk_bound, run, simulate
 from .scan import resolve_member_block, simulate_members
 from .state import State, initial_state
@@ -321,7 +321,6 @@ class EnsembleObjective:
 
     def _compile(self):
         scene, base, names, nb1 = self.scene, self.params, self.names, self._nb1
-        mesh, block = self.mesh, self._block
         dt = jnp.asarray(self.dt, base.dtype)
         starts = self.starts
 
@@ -330,16 +329,12 @@ class EnsembleObjective:
             from ``states``: the lists as the runs left them, and the list rebuilds of all the
             runs together."""
             b = pvals.shape[0]
-            pb = jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + jnp.shape(a)), base)
-            pb = pb.replace(**{n: pvals[:, i] for i, n in enumerate(names)})
-            nb0 = jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + a.shape), nb1)
+            pb, nb0 = self._batch(pvals, nb1)
             s = jax.vmap(lambda pp, st, nn: prime(scene, pp, st, nn))(pb, states, nb0)
             kw = dict(n_steps=self.n_steps, dt=jnp.broadcast_to(dt, (b,)), observe=self.observe,
                       record_every=self.record_every, batched=True, remat="none",
                       between_records=self._filter)  # fmt: skip
-            shard = mesh if mesh is not None and b % mesh.size == 0 else None
-            d = 1 if shard is None else shard.size
-            blk = block if block is not None and (b // d) % block == 0 else None
+            shard, blk = self._layout(b)
             if shard is None and blk is None:
                 _, nb_out, records, count = simulate(scene, pb, s, nb0, **kw)
             else:  # each device its share of the runs, in blocks
@@ -431,6 +426,23 @@ class EnsembleObjective:
             self._compile()
         raise RuntimeError("neighbour list still overflows after 4 enlargements")
 
+    def _batch(self, pvals, nb):
+        """(parameters [B], lists [B]) of B runs: the objective's parameters with the rows
+        ``pvals`` [B, d] in its names, and the one list ``nb`` for each."""
+        b = pvals.shape[0]
+        pb = jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + jnp.shape(a)), self.params)
+        pb = pb.replace(**{n: pvals[:, i] for i, n in enumerate(self.names)})
+        return pb, jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + a.shape), nb)
+
+    def _layout(self, b: int):
+        """(mesh, member block) of a call of ``b`` runs: the objective's mesh when ``b`` is a
+        multiple of its size, its block when a device's share is a multiple of it, else None
+        (one device; all the runs vmapped together)."""
+        mesh, block = self.mesh, self._block
+        shard = mesh if mesh is not None and b % mesh.size == 0 else None
+        d = 1 if shard is None else shard.size
+        return shard, block if block is not None and (b // d) % block == 0 else None
+
     def _forward(self, pvals) -> dict:
         """The records of forward runs with parameter rows ``pvals`` [B, d], B a multiple
         of M, the members' starts repeated: by :func:`sphjax.run.run` in chunks of
@@ -438,15 +450,10 @@ class EnsembleObjective:
         (counted in ``reruns``, and kept for the later calls) and a blow-up is named at its
         chunk (:class:`sphjax.run.SimulationError`)."""
         pvals = jnp.asarray(pvals)
-        b, mesh, block = pvals.shape[0], self.mesh, self._block
-        base = self.params
-        pb = jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + jnp.shape(a)), base)
-        pb = pb.replace(**{n: pvals[:, i] for i, n in enumerate(self.names)})
+        b = pvals.shape[0]
+        pb, nb0 = self._batch(pvals, self._nb1)
         states = jax.tree.map(lambda a: jnp.concatenate([a] * (b // self.members)), self.starts)
-        nb0 = jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + a.shape), self._nb1)
-        shard = mesh if mesh is not None and b % mesh.size == 0 else None
-        d = 1 if shard is None else shard.size
-        blk = block if block is not None and (b // d) % block == 0 else None
+        shard, blk = self._layout(b)
         chunk = self.chunk_steps or chunk_bound(self.scene.n_particles, self.record_every, b)
         res = run(
             self.scene, pb, n_steps=self.n_steps, dt=self.dt, allow_unstable_dt=True,
@@ -457,10 +464,7 @@ class EnsembleObjective:
         if res.n_retries:  # later calls start from the enlarged list
             self.reruns += res.n_retries
             one = jax.tree.map(lambda a: a[0], res.neighbours)
-            self._nb1 = allocate(
-                self.scene, self.starts.x[0], width=one.width, cell_depth=one.cell_depth,
-                band_capacity=list(one.band_capacity),
-            )  # fmt: skip
+            self._nb1 = allocate(self.scene, self.starts.x[0], **list_sizes(one))
         self.last_rebuilds = int(res.n_rebuilds)
         self.last_rerun_steps = int(res.rerun_steps)
         return res.records

@@ -40,7 +40,7 @@ from .blocks import in_blocks
 from .config import Scene
 from .walls import band_mask, images
 
-__all__ = ["Neighbours", "allocate", "needs_rebuild", "rebuild", "brute_force_pairs"]
+__all__ = ["Neighbours", "allocate", "list_sizes", "needs_rebuild", "rebuild", "brute_force_pairs"]
 
 CAPACITY_MULTIPLIER = 1.25  # list slots: 1.25 × the longest list at allocation
 STRIPS_PER_CUTOFF = 6  # strip height r_c / 6: slots ≈ 1.13 × the circle's (measured)
@@ -309,6 +309,12 @@ _jit_build = jax.jit(_build, static_argnums=(0, 2, 3))
 
 
 GROWTH = 1.15  # an enlarged list: 1.15 × the longest list the overflowed run needed
+
+
+def list_sizes(nb: Neighbours) -> dict:
+    """The sizes of a list (one system's), as :func:`allocate` takes them: a fresh list of
+    the same room is ``allocate(scene, x, **list_sizes(nb))``."""
+    return dict(width=nb.width, cell_depth=nb.cell_depth, band_capacity=list(nb.band_capacity))
 
 
 def enlarged(scene: Scene, x, old: Neighbours, factor: float = 1.5) -> Neighbours:
