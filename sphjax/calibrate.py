@@ -40,6 +40,7 @@ import optax
 
 from .config import ConfigError, Params, Scene
 from .ensemble import (
+    AGREEING,
     ENSEMBLE_LOSSES,
     EnsembleObjective,
     ensemble_mesh,
@@ -264,7 +265,8 @@ class FitResult:
     fitted and the starting values; ``rms`` [m]: root-mean-square misfit of the fitted run
     (interpolated at the reference times, or of the soft per-period maxima). ``averaged``: how
     many of the last iterates ``values`` averages (1: ``values`` is the last iterate);
-    ``last``: the last iterate itself. ``warnings``: what :func:`undetermined` found."""
+    ``last``: the last iterate itself. ``warnings``: what :func:`undetermined` and
+    :func:`forgotten_starts` found."""
 
     names: tuple[str, ...]
     values: dict
@@ -320,6 +322,27 @@ def undetermined(history: Sequence[dict], names: Sequence[str]) -> tuple[str, ..
             "probes where it matters"
         )
     return tuple(out)
+
+
+def forgotten_starts(history: Sequence[dict], names: Sequence[str]) -> tuple[str, ...]:
+    """A warning when, at some iterations, the members' runs from different starts gave one
+    loss (the entries' ``agreeing``, :meth:`sphjax.ensemble.EnsembleObjective.agreeing`):
+    the ensemble was one run there, so the steps' standard errors count none of its noise."""
+    hits = [(e["iteration"], row) for e in history for row in e.get("agreeing", ())]
+    if not hits:
+        return ()
+    shown = "; ".join(
+        f"iteration {it}: " + ", ".join(f"{n} = {row[n]:.4g}" for n in names)
+        for it, row in hits[:4]
+    ) + ("; ..." if len(hits) > 4 else "")
+    return (
+        f"at {len(hits)} of the fit's parameter values ({shown}) the members, from different "
+        f"perturbed starts, gave one loss (to {AGREEING:g} of it): the runs forgot their "
+        "starts (a rezoned run does within seconds: benchmarks/start_memory.py) and nothing "
+        "later grew them apart, so there the ensemble was one run, the standard errors "
+        "(grad_*_se) count none of its noise, and more members would not add any. Read "
+        "those steps as central differences of single runs",
+    )
 
 
 def _loss_fn(ref: Reference, times, depth, fit_from, period, temperature):
@@ -439,10 +462,14 @@ def _ensemble_spread(obj, names) -> dict:
     """What an ensemble's history entry adds about its noise: the losses of the runs behind
     the estimate (``run_losses``; with "perturbation" the θ·e^(σξ) runs first) and the
     standard error over the members of each parameter's gradient estimate
-    (``grad_<name>_se``; with one member there is none)."""
+    (``grad_<name>_se``; with one member there is none), and the parameters at which the
+    members gave one loss (``agreeing``: :meth:`EnsembleObjective.agreeing`)."""
     out = {"run_losses": obj.last_losses.tolist()}  # float64 already (value_and_grad)
     se = obj.standard_error()
     out.update({f"grad_{n}_se": se[n] for n in names if math.isfinite(se[n])})
+    agree = obj.agreeing()
+    if len(agree):  # members that are one run there (forgotten_starts)
+        out["agreeing"] = [dict(zip(names, r.tolist())) for r in agree]
     return out
 
 
@@ -794,7 +821,7 @@ def calibrate(
         members=1 if estimator == "exact" else members,
         averaged=averaged,
         last=dict(zip(names, last.tolist())),
-        warnings=undetermined(history, names),
+        warnings=undetermined(history, names) + forgotten_starts(history, names),
     )
 
 

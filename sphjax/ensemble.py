@@ -53,6 +53,7 @@ from .scan import resolve_member_block, simulate_members
 from .state import State, initial_state
 
 __all__ = [
+    "AGREEING",
     "ENSEMBLE_LOSSES",
     "ensemble_runs",
     "ESTIMATORS",
@@ -64,6 +65,12 @@ __all__ = [
 ]
 
 FILTERS = ("none", "reset", "smooth")
+
+# Members whose losses at one parameter row spread by no more than this fraction are one run
+# (EnsembleObjective.agreeing): 10⁻⁴, well above float32 rounding of a loss (measured members
+# of a rezoned oil run at H/dx = 12 agreed to 2.5·10⁻⁶) and well below the spread of members
+# that sample a chaotic run's noise (2 % and more in the same tank at a lower μ).
+AGREEING = 1e-4
 
 
 def perturbed_states(scene: Scene, params: Params, members: int, scale: float = 1e-3, seed=0):
@@ -204,8 +211,10 @@ class EnsembleObjective:
       about the window over the record's memory; kept for short records and for study.
 
     ``value_and_grad(v)`` returns (⟨L⟩, {name: d⟨L⟩/dname estimate}) and keeps the runs'
-    losses in ``last_losses`` and the members' gradient estimates in ``last_grads``
-    [M, len(names)]; ``values(v)`` the members' losses at ``v`` itself (forward only, M runs).
+    losses in ``last_losses``, their parameter rows in ``last_rows`` and the members'
+    gradient estimates in ``last_grads`` [M, len(names)]; ``agreeing()`` names the rows where
+    members from different starts gave one loss; ``values(v)`` the members' losses at ``v``
+    itself (forward only, M runs).
     The forward runs (``values``, and the gradients of "perturbation") advance in chunks of
     ``chunk_steps`` steps (default: :func:`sphjax.run.chunk_bound` of all the runs
     together) through :func:`sphjax.run.run`: a chunk whose lists overflow is re-run alone,
@@ -508,19 +517,39 @@ class EnsembleObjective:
         """(the objective, {name: estimate of its derivative by name}); the records of the
         runs (2M with "perturbation": the θ·e^(σξ) runs first; with ``ensemble_loss="mean"``
         2dM, parameter by parameter, up then down) in ``last_records``."""
+        v = self.vector(values)
         if self.estimator == "tangent":
-            losses, g, value, rec, _ = self._retry(lambda v: self._grad(v), values)
+            losses, g, value, rec, _ = self._retry(lambda v: self._grad(v), v)
             rec = jax.tree.map(np.asarray, rec)
+            rows = jnp.broadcast_to(v, (self.members, len(self.names)))
         else:
-            v = self.vector(values)
-            rec = self._forward(self._rows(v))
+            rows = self._rows(v)
+            rec = self._forward(rows)
             losses, g, value = self._estimate(v, rec)
         self.last_records = rec
+        self.last_rows = np.asarray(rows, np.float64)
         self.last_losses = np.asarray(losses, np.float64)
         self.last_grads = np.asarray(g, np.float64)
         self.last_value = float(value)
         mean = self.last_grads.mean(axis=0)
         return self.last_value, {n: float(mean[i]) for i, n in enumerate(self.names)}
+
+    def agreeing(self, rtol: float = AGREEING) -> np.ndarray:
+        """The parameter rows [k, d] of the last gradient's runs (``last_rows``) at which two
+        or more members, from their different starts, gave one loss to ``rtol`` (the spread
+        over their largest). There the runs forgot their starts (measured in the rezoned oil tank,
+        ``benchmarks/start_memory.py``: each rezoning puts the members on the same lattice
+        nodes and the viscosity damps what differs in their velocities, to rounding within
+        seconds) and nothing later grew the rounding back: the members are one run, whose
+        loss has no start noise for them to average, and the standard error over the
+        members counts none of that row's noise."""
+        rows, losses = self.last_rows, self.last_losses
+        out = []
+        for r in np.unique(rows, axis=0):
+            at = losses[np.all(rows == r, axis=1)]
+            if len(at) > 1 and np.ptp(at) <= rtol * np.max(np.abs(at)):
+                out.append(r)
+        return np.asarray(out, np.float64).reshape(-1, rows.shape[1])
 
     def standard_error(self) -> dict:
         """Standard errors over the members of the last ⟨L⟩ and gradient estimates."""

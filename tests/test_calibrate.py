@@ -469,6 +469,25 @@ def test_a_parameter_the_record_does_not_determine_is_reported():
     assert undetermined([dict(iteration=0, loss=0.5, mu=1.0)], ("mu",)) == ()  # no gradient
 
 
+def test_members_that_were_one_run_are_reported():
+    """A fit whose members' starts are one (scale 0), so that at every parameter value they
+    give one loss, as the rezoned oil runs at H/dx = 12 did at m = 5.4 (0.0316159 and
+    0.0316160 from different starts), warns that its standard errors count none of the runs'
+    noise there; a fit whose members differ says nothing of it."""
+    scene, params = _tank(alpha=0.1)
+    ref = _twin_reference(scene, params)
+    kw = dict(names=("alpha",), iterations=2, records_per_period=200,
+              estimator="perturbation", members=2)  # fmt: skip
+    one = calibrate(scene, params, ref, scale=0.0, **kw)
+    assert [len(e["agreeing"]) for e in one.history[:2]] == [2, 2]
+    (w,) = [w for w in one.warnings if "forgot their starts" in w]
+    assert w.startswith("at 4 of the fit's parameter values (iteration 0: alpha = "), w
+    assert "standard errors (grad_*_se) count none of its noise" in w
+    apart = calibrate(scene, params, ref, **kw)
+    assert not any("agreeing" in e for e in apart.history)
+    assert not any("forgot their starts" in w for w in apart.warnings)
+
+
 # ---- the CLI -----------------------------------------------------------------------------
 
 

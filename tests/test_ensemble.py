@@ -173,6 +173,24 @@ def test_the_runs_list_rebuilds_are_counted(tank):
     assert ens.last_rebuilds == 2 * one
 
 
+def test_members_that_give_one_loss_are_named(tank):
+    """``agreeing()`` names the parameter rows at which the members, from their starts, gave
+    one loss: both rows when the starts are one (scale 0: the runs are bit for bit alike),
+    none when they differ by 10⁻³ dx (measured: the members' losses at one row 21 % apart)."""
+    scene, params = tank
+    kw = dict(names=("mu",), n_steps=300, dt=2e-4, observe=_observe, record_every=20, members=2)
+    same = EnsembleObjective(scene, params, _loss, scale=0.0, **kw)
+    same.value_and_grad()
+    rows = np.unique(same.last_rows, axis=0)
+    assert rows.shape == (2, 1)
+    np.testing.assert_array_equal(same.agreeing(), rows)
+    apart = EnsembleObjective(scene, params, _loss, **kw)
+    apart.value_and_grad()
+    np.testing.assert_array_equal(apart.last_rows, same.last_rows)
+    assert apart.agreeing().shape == (0, 1)
+    assert len(apart.agreeing(rtol=0.5)) == 2  # a looser bar counts them one run
+
+
 def test_estimator_options_are_checked(tank):
     scene, params = tank
     kw = dict(names=("mu",), n_steps=40, dt=2e-4, observe=_observe, record_every=20)
