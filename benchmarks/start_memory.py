@@ -8,22 +8,26 @@ The ensemble gradient (:mod:`sphjax.ensemble`) averages over runs whose starts d
 10⁻³ dx, the part of a start an experiment does not control. That only samples the run's
 noise if the members stay apart. Each case (liquid, H/dx, m = the μ multiplier, rezoning
 interval [s] or "none", duration [s]) runs three members in the paper's tank, at ω/ω1 = 0.9
-for oil and 1.0 for glycerine (the interFoam records' cases), as one batch, as a fit's
-members run: A and B, two members of ``perturbed_states`` (10⁻³ dx apart), and A', A moved
-by 10 times less (10⁻⁴ dx). Every 0.1 s (after each rezoning, when rezoned) it prints and
-keeps the largest difference of velocity [m/s] and of position [dx] of B and of A' from A,
-and the share of B's particles at A's position to the bit. While the runs remember their
-starts the differences keep their ratio, about 10·√2 at first; once both have fallen to what
-rounding leaves, the ratio is about 1: the 10⁻³ dx start is then as forgotten as the 10⁻⁴ dx
-one, and what the members differ by later is rounding, which only a chaotic flow grows.
-``--report FILE`` rewrites the table of ``docs/gradients.md`` from a ``--json`` file
-without running anything.
+for oil and 1.0 for glycerine (the interFoam records' cases), as one batch, one member at a
+time as a fit's members run on a CPU (:func:`sphjax.scan.resolve_member_block`): A and B,
+two members of ``perturbed_states`` (10⁻³ dx apart), and A', A moved by 10 times less
+(10⁻⁴ dx). Every 0.1 s (after each rezoning, when rezoned) it prints and keeps the largest
+difference of velocity [m/s] and of position [dx] of B and of A' from A, and the share of
+B's particles at A's position to the bit. While the runs remember their starts the
+differences keep their ratio, about 10·√2 at first; once both have fallen to what rounding
+leaves, the ratio is about 1: the 10⁻³ dx start is then as forgotten as the 10⁻⁴ dx one, and
+what the members differ by later is rounding, which only a chaotic flow grows.
+
+``--json FILE`` keeps the cases already in FILE that this run does not measure (processes
+with other cases add to one file). ``--report FILE`` rewrites the table of
+``docs/gradients.md`` from a ``--json`` file without running anything.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import math
 import os
 import time
@@ -38,7 +42,7 @@ from sphjax.calibrate import plan_fit
 from sphjax.ensemble import perturbed_states
 from sphjax.rezone import with_rezoning
 from sphjax.run import run
-from sphjax.scan import stack_params
+from sphjax.scan import resolve_member_block, stack_params
 from sphjax.theory import liquid as table
 
 PAGE = os.path.join(docs_tables.DOCS, "gradients.md")
@@ -105,8 +109,8 @@ def one(lq: str, rows: int, m: float, rezone: float | None, t_end: float, seed: 
 
     t0 = time.perf_counter()
     run(scene, stack_params([params] * 3), n_steps=n_steps, dt=dt, state=starts,
-        record_every=every, snapshot=sample, snapshot_every=every,
-        allow_unstable=True)  # fmt: skip
+        record_every=every, snapshot=sample, snapshot_every=every, allow_unstable=True,
+        member_block=resolve_member_block("auto"))  # fmt: skip
     return dict(
         liquid=lq, rows=rows, m=m, rezone_s=rezone, particles=scene.n_particles,
         steps=n_steps, dt=float(dt), seed=seed, samples=samples,
@@ -160,11 +164,21 @@ def main(argv=None):
     for case in parse_cases(a.cases, a.t_end):
         print(f"{case}:", flush=True)
         out.append(one(*case, a.seed))
+        if a.json:  # after each case, with the other cases the file holds
+            save(a.json, dict(docs_tables.meta("start_memory", argv, **vars(a))), out)
     print("\n" + table_markdown(out))
-    if a.json:
-        docs_tables.write_json(
-            a.json, dict(docs_tables.meta("start_memory", argv, **vars(a)), start_memory=out)
-        )
+
+
+def save(path: str, meta: dict, runs: list[dict]) -> None:
+    """``runs`` into the JSON ``path`` with ``meta``, after the runs of other cases that
+    ``path`` already holds (a case: liquid, H/dx, m, rezoning)."""
+    key = lambda r: (r["liquid"], r["rows"], r["m"], r["rezone_s"])
+    ours = {key(r) for r in runs}
+    kept = []
+    if os.path.exists(path):
+        with open(path) as f:
+            kept = [r for r in json.load(f)["start_memory"] if key(r) not in ours]
+    docs_tables.write_json(path, dict(meta, start_memory=kept + runs))
 
 
 if __name__ == "__main__":

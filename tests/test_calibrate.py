@@ -325,7 +325,8 @@ def test_an_ensemble_iteration_keeps_its_runs_losses_and_the_estimates_standard_
     assert note == f", dL/dln alpha = {g * e['alpha']:.3g} ± {se * e['alpha']:.2g}"
     assert gradient_note(fit.history[-1], ("alpha",)) == ""
     # one member: its standard error is NaN (EnsembleObjective.standard_error), left out
-    obj = SimpleNamespace(last_losses=runs[::2], standard_error=lambda: {"alpha": math.nan})
+    obj = SimpleNamespace(last_losses=runs[::2], standard_error=lambda: {"alpha": math.nan},
+                          agreeing=lambda: np.zeros((0, 1)))  # fmt: skip
     assert _ensemble_spread(obj, ("alpha",)) == {"run_losses": runs[::2].tolist()}
     bare = {k: v for k, v in e.items() if k != "grad_alpha_se"}
     assert gradient_note(bare, ("alpha",)) == f", dL/dln alpha = {g * e['alpha']:.3g}"
