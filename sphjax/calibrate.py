@@ -327,7 +327,8 @@ def undetermined(history: Sequence[dict], names: Sequence[str]) -> tuple[str, ..
 def forgotten_starts(history: Sequence[dict], names: Sequence[str]) -> tuple[str, ...]:
     """A warning when, at some iterations, the members' runs from different starts gave one
     loss (the entries' ``agreeing``, :meth:`sphjax.ensemble.EnsembleObjective.agreeing`):
-    the ensemble was one run there, so the steps' standard errors count none of its noise."""
+    the loss did not depend on the start there, so the steps' standard errors were zero from
+    those runs and say nothing of the estimate's error."""
     hits = [(e["iteration"], row) for e in history for row in e.get("agreeing", ())]
     if not hits:
         return ()
@@ -339,9 +340,10 @@ def forgotten_starts(history: Sequence[dict], names: Sequence[str]) -> tuple[str
         f"at {len(hits)} of the fit's parameter values ({shown}) the members, from different "
         f"perturbed starts, gave one loss (to {AGREEING:g} of it): the runs forgot their "
         "starts (a rezoned run does within seconds: benchmarks/start_memory.py) and nothing "
-        "later grew them apart, so there the ensemble was one run, the standard errors "
-        "(grad_*_se) count none of its noise, and more members would not add any. Read "
-        "those steps as central differences of single runs",
+        "later grew them apart, so the loss there does not depend on the start. The members' "
+        "standard errors (grad_*_se) are zero from those runs and more members add nothing: "
+        "a step there is a central difference of one run's loss over the parameter's e^(±σ), "
+        "and how the loss varies between those two values is what no standard error shows",
     )
 
 

@@ -537,12 +537,12 @@ class EnsembleObjective:
     def agreeing(self, rtol: float = AGREEING) -> np.ndarray:
         """The parameter rows [k, d] of the last gradient's runs (``last_rows``) at which two
         or more members, from their different starts, gave one loss to ``rtol`` (the spread
-        over their largest). There the runs forgot their starts (measured in the rezoned oil tank,
+        over their largest). There the runs forgot their starts and nothing later grew the
+        rounding they differ by (measured in the rezoned oil tank by
         ``benchmarks/start_memory.py``: each rezoning puts the members on the same lattice
         nodes and the viscosity damps what differs in their velocities, to rounding within
-        seconds) and nothing later grew the rounding back: the members are one run, whose
-        loss has no start noise for them to average, and the standard error over the
-        members counts none of that row's noise."""
+        about 2 s), so the loss does not depend on the start: the members' standard error
+        is zero from those runs whatever their number."""
         rows, losses = self.last_rows, self.last_losses
         out = []
         for r in np.unique(rows, axis=0):

@@ -473,8 +473,8 @@ def test_a_parameter_the_record_does_not_determine_is_reported():
 def test_members_that_were_one_run_are_reported():
     """A fit whose members' starts are one (scale 0), so that at every parameter value they
     give one loss, as the rezoned oil runs at H/dx = 12 did at m = 5.4 (0.0316159 and
-    0.0316160 from different starts), warns that its standard errors count none of the runs'
-    noise there; a fit whose members differ says nothing of it."""
+    0.0316160 from different starts), warns that its standard errors are zero from those runs
+    and say nothing of the estimate's error; a fit whose members differ says nothing of it."""
     scene, params = _tank(alpha=0.1)
     ref = _twin_reference(scene, params)
     kw = dict(names=("alpha",), iterations=2, records_per_period=200,
@@ -483,7 +483,7 @@ def test_members_that_were_one_run_are_reported():
     assert [len(e["agreeing"]) for e in one.history[:2]] == [2, 2]
     (w,) = [w for w in one.warnings if "forgot their starts" in w]
     assert w.startswith("at 4 of the fit's parameter values (iteration 0: alpha = "), w
-    assert "standard errors (grad_*_se) count none of its noise" in w
+    assert "the loss there does not depend on the start" in w and "(grad_*_se) are zero" in w
     apart = calibrate(scene, params, ref, **kw)
     assert not any("agreeing" in e for e in apart.history)
     assert not any("forgot their starts" in w for w in apart.warnings)
