@@ -13,7 +13,8 @@ time as a fit's members run on a CPU (:func:`sphjax.scan.resolve_member_block`):
 two members of ``perturbed_states`` (10⁻³ dx apart), and A', A moved by 10 times less
 (10⁻⁴ dx). Every 0.1 s (after each rezoning, when rezoned) it prints and keeps the largest
 difference of velocity [m/s] and of position [dx] of B and of A' from A, and the share of
-B's particles at A's position to the bit. While the runs remember their starts the
+B's particles at A's position to the bit (rezoned: node by node, over the lattice nodes both
+hold, and the share of B's nodes that A holds too). While the runs remember their starts the
 differences keep their ratio, about 10·√2 at first; once both have fallen to what rounding
 leaves, the ratio is about 1: the 10⁻³ dx start is then as forgotten as the 10⁻⁴ dx one, and
 what the members differ by later is rounding, which only a chaotic flow grows.
@@ -81,15 +82,31 @@ def one(lq: str, rows: int, m: float, rezone: float | None, t_end: float, seed: 
     n_steps = every * max(1, round(t_end / (every * float(dt))))
     samples = []
 
+    def apart(x, v, i):
+        """(max |Δv| [m/s], max |Δx| [dx], share at one position) of member ``i`` from A.
+        Rezoned (sampled just after a rezoning), the particles sit on lattice nodes and are
+        numbered anew each time, so one node taken by one member and not the other renumbers
+        the rest: the members are compared node by node, over the nodes both hold, and Δx
+        is 0 there by construction."""
+        if not scene.rezone_every:
+            same = np.all(x[i] == x[0], axis=-1)
+            return np.max(np.abs(v[i] - v[0])), np.max(np.abs(x[i] - x[0])) / scene.dx, same
+        node = lambda y: (lambda k: k[:, 0] * (1 << 20) + k[:, 1])(
+            np.round(y / scene.dx - 0.5).astype(np.int64)
+        )  # a lattice node's number
+        _, ia, ib = np.intersect1d(node(x[0]), node(x[i]), return_indices=True)
+        return np.max(np.abs(v[i][ib] - v[0][ia])), 0.0, len(ia) / len(x[0])
+
     def sample(state, nb):
         x, v = np.asarray(state.x), np.asarray(state.v)
+        (dv, dx, same), (dv2, dx2, _) = apart(x, v, 1), apart(x, v, 2)
         row = dict(
             t=float(np.asarray(state.t)[0]),
-            dv=float(np.max(np.abs(v[1] - v[0]))),  # B − A: 10⁻³ dx apart at the start
-            dv_small=float(np.max(np.abs(v[2] - v[0]))),  # A' − A: 10⁻⁴ dx
-            dx=float(np.max(np.abs(x[1] - x[0]))) / scene.dx,
-            dx_small=float(np.max(np.abs(x[2] - x[0]))) / scene.dx,
-            same=float(np.mean(np.all(x[0] == x[1], axis=-1))),
+            dv=float(dv),  # B − A: 10⁻³ dx apart at the start
+            dv_small=float(dv2),  # A' − A: 10⁻⁴ dx
+            dx=float(dx),
+            dx_small=float(dx2),
+            same=float(np.mean(same)),  # B's share at A's positions (nodes, rezoned)
             vmax=float(np.max(np.abs(v))),
         )
         samples.append(row)
