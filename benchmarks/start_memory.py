@@ -150,7 +150,7 @@ def table_markdown(runs) -> str:
         "same position, last", "wall [s]",
     ]  # fmt: skip
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    for r in runs:
+    for r in sorted(runs, key=lambda r: (r["liquid"], r["rezone_s"] is None, r["rows"], r["m"])):
         rows = r["samples"]
         a, b = rows[0], rows[-1]
         low = min(rows, key=lambda q: q["dv"])

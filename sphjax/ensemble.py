@@ -7,7 +7,11 @@ What a fit needs is the derivative of the *expected* loss, ⟨L⟩(θ): the loss
 runs that differ only in what an experiment does not control, here the particles' start,
 perturbed by ``scale`` · dx (:func:`perturbed_states`). :class:`EnsembleObjective` evaluates
 ⟨L⟩ over M members advanced together (vmapped, one rebuild decision for the batch) and
-estimates its gradient in one of two ways.
+estimates its gradient in one of two ways. A rezoned scene forgets such a start within
+seconds (``benchmarks/start_memory.py``: each rezoning puts the members on the same nodes, and
+the viscosity damps their velocities' difference to rounding), so its members differ by what
+the flow's chaos grows from rounding, and where it grows nothing they give one loss
+(:meth:`EnsembleObjective.agreeing`).
 
 - ``"perturbation"`` (the default; Gaussian smoothing, the estimator evolution strategies use
   on chaotic unrolled systems): each member runs at θ·e^(σξ) and θ·e^(−σξ) from its own start
