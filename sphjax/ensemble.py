@@ -523,7 +523,7 @@ class EnsembleObjective:
         2dM, parameter by parameter, up then down) in ``last_records``."""
         v = self.vector(values)
         if self.estimator == "tangent":
-            losses, g, value, rec, _ = self._retry(lambda v: self._grad(v), v)
+            losses, g, value, rec, _ = self._retry(lambda v: self._grad(v), values)
             rec = jax.tree.map(np.asarray, rec)
             rows = jnp.broadcast_to(v, (self.members, len(self.names)))
         else:
