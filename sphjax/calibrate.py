@@ -478,8 +478,9 @@ def _ensemble_spread(obj, names) -> dict:
 def gradient_note(entry: dict, names) -> str:
     """ ", dL/dln p = G ± SE" per parameter of a history entry: the step's gradient in the
     log-parameter that the fit steps, with the members' standard error where it has one
-    (:func:`calibrate`'s ``grad_<name>_se``); "" for an entry without a gradient (the
-    final one)."""
+    (:func:`calibrate`'s ``grad_<name>_se``), and the values where the members gave one loss
+    (``agreeing``: :func:`forgotten_starts`); "" for an entry without a gradient (the final
+    one)."""
     parts = []
     for n in names:
         if f"grad_{n}" not in entry:
@@ -487,6 +488,9 @@ def gradient_note(entry: dict, names) -> str:
         se = entry.get(f"grad_{n}_se")
         pm = f" ± {se * entry[n]:.2g}" if se is not None else ""
         parts.append(f", dL/dln {n} = {entry[f'grad_{n}'] * entry[n]:.3g}{pm}")
+    if parts and entry.get("agreeing"):
+        at = "; ".join(", ".join(f"{n} = {row[n]:.4g}" for n in names) for row in entry["agreeing"])
+        parts.append(f" (the members gave one loss at {at})")
     return "".join(parts)
 
 

@@ -484,6 +484,7 @@ def test_members_that_were_one_run_are_reported():
     (w,) = [w for w in one.warnings if "forgot their starts" in w]
     assert w.startswith("at 4 of the fit's parameter values (iteration 0: alpha = "), w
     assert "the loss there does not depend on the start" in w and "(grad_*_se) are zero" in w
+    assert "(the members gave one loss at alpha = " in gradient_note(one.history[0], ("alpha",))
     apart = calibrate(scene, params, ref, **kw)
     assert not any("agreeing" in e for e in apart.history)
     assert not any("forgot their starts" in w for w in apart.warnings)
