@@ -44,6 +44,7 @@ from sphjax.ensemble import perturbed_states
 from sphjax.rezone import with_rezoning
 from sphjax.run import run
 from sphjax.scan import resolve_member_block, stack_params
+from sphjax.state import initial_state
 from sphjax.theory import liquid as table
 
 PAGE = os.path.join(docs_tables.DOCS, "gradients.md")
@@ -71,12 +72,13 @@ def parse_cases(text: str, t_end: float) -> list[tuple]:
 
 
 def one(lq: str, rows: int, m: float, rezone: float | None, t_end: float, seed: int) -> dict:
-    """Two members of one case over ``t_end`` [s], sampled every :data:`SAMPLE` s."""
+    """The three members of one case over ``t_end`` [s], sampled every :data:`SAMPLE` s (or
+    after each rezoning)."""
     props = table(lq)
     scene, params = scenes.sloshing_tank(
         rows=rows, omega_ratio=RATIOS[lq], rho0=props.rho, mu=props.mu * m
     )
-    n_steps, dt, _ = plan_fit(scene, params, t_end, 20, 0.9)  # the step a fit takes
+    _, dt, _ = plan_fit(scene, params, t_end, 20, 0.9)  # the step a fit takes
     scene = with_rezoning(scene, rezone, dt)
     every = scene.rezone_every or max(1, round(SAMPLE / float(dt)))  # after each rezoning
     n_steps = every * max(1, round(t_end / (every * float(dt))))
@@ -91,9 +93,11 @@ def one(lq: str, rows: int, m: float, rezone: float | None, t_end: float, seed: 
         if not scene.rezone_every:
             same = np.all(x[i] == x[0], axis=-1)
             return np.max(np.abs(v[i] - v[0])), np.max(np.abs(x[i] - x[0])) / scene.dx, same
-        node = lambda y: (lambda k: k[:, 0] * (1 << 20) + k[:, 1])(
-            np.round(y / scene.dx - 0.5).astype(np.int64)
-        )  # a lattice node's number
+
+        def node(y):  # the number of the lattice node each particle sits on
+            k = np.round(y / scene.dx - 0.5).astype(np.int64)
+            return k[:, 0] * (1 << 20) + k[:, 1]
+
         _, ia, ib = np.intersect1d(node(x[0]), node(x[i]), return_indices=True)
         return np.max(np.abs(v[i][ib] - v[0][ia])), 0.0, len(ia) / len(x[0])
 
@@ -119,8 +123,7 @@ def one(lq: str, rows: int, m: float, rezone: float | None, t_end: float, seed: 
         return {}
 
     ab = perturbed_states(scene, params, 2, 1e-3, seed)
-    s0 = perturbed_states(scene, params, 1, 0.0)
-    shift = perturbed_states(scene, params, 1, 1e-4, seed + 1).x - s0.x  # 10⁻⁴ dx
+    shift = perturbed_states(scene, params, 1, 1e-4, seed + 1).x - initial_state(scene, params).x
     starts = jax.tree.map(lambda a: jnp.concatenate([a, a[:1]]), ab)  # A, B, A
     starts = dataclasses.replace(starts, x=starts.x.at[2].add(shift[0]))  # A, B, A'
 
