@@ -41,7 +41,7 @@ import numpy as np
 from sphjax import scenes
 from sphjax.calibrate import plan_fit
 from sphjax.ensemble import perturbed_states
-from sphjax.rezone import with_rezoning
+from sphjax.rezone import lattice_shape, with_rezoning
 from sphjax.run import run
 from sphjax.scan import resolve_member_block, stack_params
 from sphjax.state import initial_state
@@ -94,9 +94,9 @@ def one(lq: str, rows: int, m: float, rezone: float | None, t_end: float, seed: 
             same = np.all(x[i] == x[0], axis=-1)
             return np.max(np.abs(v[i] - v[0])), np.max(np.abs(x[i] - x[0])) / scene.dx, same
 
-        def node(y):  # the number of the lattice node each particle sits on
+        def node(y):  # the lattice node each particle sits on, numbered as rezone numbers them
             k = np.round(y / scene.dx - 0.5).astype(np.int64)
-            return k[:, 0] * (1 << 20) + k[:, 1]
+            return k[:, 0] * lattice_shape(scene)[1] + k[:, 1]
 
         _, ia, ib = np.intersect1d(node(x[0]), node(x[i]), return_indices=True)
         return np.max(np.abs(v[i][ib] - v[0][ia])), 0.0, len(ia) / len(x[0])
