@@ -8,6 +8,7 @@
     python benchmarks/bench_engine.py --layouts --json FILE  # blocked pair loop against whole
     python benchmarks/bench_engine.py --profile --json FILE  # where the oil tank's step goes
     python benchmarks/bench_engine.py --targets --json FILE  # the targets, side by side
+    python benchmarks/bench_engine.py --pairs --json FILE    # the pair kernel against XLA
 
 Prints, for a dam-break column (walls on all four sides) of N ≈ 2k, 8k, 16k particles:
 particle-evaluations/s and pair-interactions/s of one force evaluation (fluid pairs + ghost
@@ -652,6 +653,146 @@ RENDER = {
 }
 
 
+def _with_backend(backend, threads=None):
+    """A context in which steps traced take the pair path ``backend`` (sphjax.pairs)."""
+    from sphjax import pairs
+
+    @contextlib.contextmanager
+    def ctx():
+        old = pairs.BACKEND, pairs.THREADS
+        pairs.BACKEND = backend
+        pairs.THREADS = old[1] if threads is None else threads
+        try:
+            yield
+        finally:
+            pairs.BACKEND, pairs.THREADS = old
+
+    return ctx()
+
+
+def pairs_table(rounds=2, t_window=0.3, quick=False, threads=1):
+    """The compiled pair kernel against the XLA path, side by side in one process, in
+    ``rounds`` interleaved rounds (medians of per-round ratios): on the 16.5k dam break
+    (2k with ``quick``) per kernel, one force evaluation and the full step over
+    T ∈ [0, t_window], float32 and float64; and the reverse-mode gradient of a short run
+    against its forward run. ``threads``: the kernel's shares of XLA's thread pool."""
+    rows = []
+    n_target = 2000 if quick else 16500
+    for kernel in (Kernel.GAUSSIAN, Kernel.WENDLAND_C2):
+        for dtype in ("float32", "float64"):
+            with jax.enable_x64(dtype == "float64"):
+                scene, params = _column(n_target, kernel, dtype)
+                dt = stable_dt(scene, params)
+                n_steps = int(np.ceil(t_window / np.sqrt(2 * 9.81 / 0.05715) / float(dt)))
+                s0 = initial_state(scene, params)
+                nb0 = allocate(scene, s0.x)
+                cases = {}
+                for backend in ("kernel", "xla"):
+                    with _with_backend(backend, threads):
+                        f = jax.jit(lambda x, v, d, nb, sc=scene, p=params: rates(
+                            sc, p, x, v, d, 0.0, nb)[:2])  # fmt: skip
+                        s = prime(scene, params, s0, nb0)
+                        sim = jax.jit(lambda s, nb, sc=scene, p=params, k=n_steps, d=dt:
+                                      simulate(sc, p, s, nb, n_steps=k, dt=d))  # fmt: skip
+                        nb = nb0
+                        while bool((r := jax.block_until_ready(sim(s, nb)))[1].overflowed):
+                            nb = enlarged(scene, s.x, r[1])
+                        cases[backend] = dict(f=f, sim=sim, s=s, nb=nb, force=[], step=[])
+                for _ in range(rounds):
+                    for backend, c in cases.items():
+                        with _with_backend(backend, threads):
+                            c["force"].append(_cpu_per_call(c["f"], s0.x, s0.v, s0.delta, nb0))
+                            out, _, cpu = _timed(c["sim"], c["s"], c["nb"])
+                            c["step"].append(cpu)
+                            c["rebuilds"] = int(out[3])
+                k, x = cases["kernel"], cases["xla"]
+                work = scene.n_particles * n_steps
+                rows.append(dict(
+                    part="dam break", kernel=kernel.value, dtype=dtype, n=scene.n_particles,
+                    width=nb0.width, steps=n_steps, rebuilds=k["rebuilds"], threads=threads,
+                    force_kernel_s=statistics.median(k["force"]),
+                    force_xla_s=statistics.median(x["force"]),
+                    force_speedup=_median_ratio(x["force"], k["force"]),
+                    step_kernel_cpu_s=k["step"], step_xla_cpu_s=x["step"],
+                    kernel_particle_steps_per_cpu_s=work / statistics.median(k["step"]),
+                    xla_particle_steps_per_cpu_s=work / statistics.median(x["step"]),
+                    step_speedup=_median_ratio(x["step"], k["step"]),
+                ))  # fmt: skip
+                print(f"pairs: {rows[-1]}", file=sys.stderr, flush=True)
+    rows.append(_gradient_cost(rounds, threads))
+    return rows
+
+
+def _gradient_cost(rounds, threads, n_steps=400):
+    """Reverse-mode gradient of Σv² after ``n_steps`` of the rows-9 glycerine tank wrt μ,
+    against the forward run, on each path (checkpointed scan, sphjax's default remat)."""
+    scene, params = scenes.sloshing_tank(rows=9)
+    s0 = initial_state(scene, params)
+    nb = allocate(scene, s0.x)
+    dt = 0.9 * float(stable_dt(scene, params))
+
+    def loss(mu):
+        p = params.replace(mu=mu)
+        out = simulate(scene, p, prime(scene, p, s0, nb), nb, n_steps=n_steps, dt=dt)[0]
+        return jnp.sum(out.v**2)
+
+    mu = jnp.asarray(params.mu)
+    fns = {}
+    for backend in ("kernel", "xla"):
+        with _with_backend(backend, threads):
+            fwd, grad = jax.jit(loss), jax.jit(jax.grad(loss))
+            jax.block_until_ready((fwd(mu), grad(mu)))
+            fns[backend] = dict(fwd=fwd, grad=grad, f=[], g=[])
+    for _ in range(rounds):
+        for backend, c in fns.items():
+            with _with_backend(backend, threads):
+                c["f"].append(_timed(c["fwd"], mu)[2])
+                c["g"].append(_timed(c["grad"], mu)[2])
+    k, x = fns["kernel"], fns["xla"]
+    row = dict(part="gradient", n=scene.n_particles, steps=n_steps, threads=threads,
+               forward_kernel_s=statistics.median(k["f"]), grad_kernel_s=statistics.median(k["g"]),
+               forward_xla_s=statistics.median(x["f"]), grad_xla_s=statistics.median(x["g"]),
+               grad_over_forward_kernel=_median_ratio(k["g"], k["f"]),
+               grad_over_forward_xla=_median_ratio(x["g"], x["f"]),
+               grad_speedup=_median_ratio(x["g"], k["g"]))  # fmt: skip
+    print(f"pairs: {row}", file=sys.stderr, flush=True)
+    return row
+
+
+def pairs_markdown(rows) -> str:
+    """The table of :func:`pairs_table`'s rows."""
+    lines = [
+        "| case | kernel | dtype | N | K | threads | force eval: kernel / XLA [ms] | × "
+        "| full step: kernel / XLA [particle-steps per CPU-s] | × |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        if r["part"] != "dam break":
+            continue
+        lines.append(
+            f"| dam break, {r['steps']} steps | {r['kernel']} | {r['dtype']} | {r['n']} "
+            f"| {r['width']} | {r['threads']} | {r['force_kernel_s'] * 1e3:.2f} / "
+            f"{r['force_xla_s'] * 1e3:.2f} | **{r['force_speedup']:.2f}×** "
+            f"| {r['kernel_particle_steps_per_cpu_s']:.3g} / "
+            f"{r['xla_particle_steps_per_cpu_s']:.3g} "
+            f"| **{r['step_speedup']:.2f}×** |"
+        )
+    for r in rows:
+        if r["part"] == "gradient":
+            lines.append(
+                f"\nReverse-mode gradient wrt μ through {r['steps']} steps of the rows-9 tank "
+                f"(N = {r['n']}): kernel {r['grad_kernel_s']:.2f} s = "
+                f"**{r['grad_over_forward_kernel']:.1f}×** its forward run "
+                f"({r['forward_kernel_s']:.2f} s); XLA path {r['grad_xla_s']:.2f} s = "
+                f"{r['grad_over_forward_xla']:.1f}× its forward ({r['forward_xla_s']:.2f} s); "
+                f"the kernel's gradient {r['grad_speedup']:.2f}× faster than the XLA path's."
+            )
+    return "\n".join(lines)
+
+
+RENDER["pairs"] = pairs_markdown
+
+
 def report(path_json, page):
     """Rewrite the generated regions of ``page`` from the JSON: each region lies between
     ``<!-- bench_engine: NAME -->`` and ``<!-- /bench_engine -->`` lines (see docs_tables)."""
@@ -672,6 +813,10 @@ def main():
         help="only the targets: layouts and dtypes side by side, the oil case's hours",
     )
     ap.add_argument(
+        "--pairs", action="store_true", help="only the pair kernel against the XLA path"
+    )
+    ap.add_argument("--threads", type=int, default=1, help="--pairs: the kernel's threads")
+    ap.add_argument(
         "--state", default=None, help="--profile/--targets at this oil-run checkpoint's state"
     )
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
@@ -691,6 +836,10 @@ def main():
     studies = {  # one study alone: (its table, its heading)
         "profile": (lambda: profile_table(state_path=args.state), "Where the oil tank's step goes"),
         "layouts": (lambda: layouts_table(quick=args.quick), "Full step: blocks against whole"),
+        "pairs": (
+            lambda: pairs_table(quick=args.quick, threads=args.threads),
+            "The pair kernel against the XLA path",
+        ),
         "targets": (
             lambda: targets_table(state_path=args.state, quick=args.quick),
             "Targets: full step by layout and dtype, and the oil case's 10 periods",

@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from .blocks import in_blocks
-from .config import GhostPressure, Params, Scene
+from . import pairs
+from .config import Params, Scene
 from .eos import pressure_over_rho0
-from .equations import Fields, pair_sums
+from .equations import Fields
 from .kernels import kernel_f, kernel_w
 from .motion import body_force
 from .neighbours import Neighbours
-from .walls import ImageMap, band_mask, image_map, images
+from .walls import ImageMap, band_mask, images
 
 __all__ = ["rates", "rates_and_bands", "concentration"]
 
@@ -37,25 +37,16 @@ def _take(fields: Fields, idx) -> Fields:
 
 
 def _ghost_slots(scene: Scene, params: Params, x, nb: Neighbours):
-    """Ghost pairs: the fluid particles near each wall and corner (see walls.py), all families
-    in one pass. Returns (band [M] the target particles, cand [M, K+1] the particles whose
-    images are their ghost neighbours (list + self), the affine map of each slot's family
-    [M, 1] per component, the members of each family [families])."""
+    """The ghost bands (:func:`sphjax.pairs.bands`): (band [M], the particles whose images
+    are each row's ghost neighbours (list + self) [M, K+1], the affine map of each row's
+    family [M, 1] per component, the members of each family [families])."""
     n = x.shape[0]
-    need = []
-    bands, maps = [], []
-    for im, cap in zip(images(scene), nb.band_capacity, strict=True):
-        mask = band_mask(scene, im, x[:, 0], x[:, 1])
-        need.append(jnp.sum(mask, dtype=jnp.int32))
-        bands.append(jnp.nonzero(mask, size=cap, fill_value=n)[0])
-        m = image_map(scene, params, im)
-        maps.append([jnp.full((cap,), c, x.dtype) for c in m])
-    band = jnp.concatenate(bands)
-    m = ImageMap(*(jnp.concatenate(c)[:, None] for c in zip(*maps)))
+    band, fam, need = pairs.bands(scene, x, nb.band_capacity)
+    m = ImageMap(*(c[fam][:, None] for c in pairs.families(scene, params, x.dtype)[:, :8].T))
     idx = nb.idx
     idx_pad = jnp.concatenate([idx, jnp.full((1, idx.shape[1]), n, idx.dtype)], axis=0)
     cand = jnp.concatenate([idx_pad[band], band[:, None]], axis=1)  # neighbours + self
-    return band, cand, m, jnp.stack(need)
+    return band, cand, m, need
 
 
 def concentration(scene: Scene, params: Params, x, nb: Neighbours):
@@ -96,49 +87,18 @@ def rates(scene: Scene, params: Params, x, v, delta, t, nb: Neighbours):
 
 def rates_and_bands(scene: Scene, params: Params, x, v, delta, t, nb: Neighbours):
     """:func:`rates` with the members of each ghost band [families] as its third value (what
-    :attr:`Neighbours.band_need` records). The pairs are evaluated in blocks of targets
-    (:func:`sphjax.blocks.in_blocks`)."""
-    n = x.shape[0]
+    :attr:`Neighbours.band_need` records). The pair sums, fluid and ghost, run in the
+    compiled kernel or on the XLA path (:func:`sphjax.pairs.pair_forces`)."""
     p = pressure_over_rho0(delta, params.c_s)
     inv = 1.0 / (1.0 + delta)
-    pterm = p * inv * inv
-    fp = _padded(x, v, delta, pterm, inv)
+    fp = _padded(x, v, delta, p * inv * inv, inv)
+    fields = jnp.stack([*fp, jnp.concatenate([p, jnp.zeros((1,), p.dtype)])], axis=-1)
     f_body = body_force(scene, params, t)
-
-    # Fluid-fluid pairs: the [n, K] Dense list, each field gathered on its own.
-    def fluid(me, idx):
-        a = Fields(*(f[me][:, None] for f in fp))
-        return pair_sums(scene, params, a, _take(fp, idx), f_body)
-
-    ax, ay, dd = in_blocks(fluid, jnp.arange(n), nb.idx)
-
-    need = jnp.zeros((len(nb.band_capacity),), jnp.int32)
-    if images(scene):
-        band, cand, m, need = _ghost_slots(scene, params, x, nb)
-        raw_p = jnp.concatenate([p, jnp.zeros((1,), p.dtype)])
-
-        def ghosts(band, cand, *m):
-            m = ImageMap(*m)
-            b = _take(fp, cand)
-            gx, gy = m.ox + m.sx * b.x, m.oy + m.sy * b.y
-            gu, gv = m.cu + m.su * b.u, m.cv + m.sv * b.v
-            if scene.ghost_pressure is GhostPressure.HYDROSTATIC:
-                # P_g = P_b + ρ_b f·(x_g − x_b): the wall's Neumann condition ∂P/∂n = ρ f·n.
-                head = f_body[0] * (gx - b.x) + f_body[1] * (gy - b.y)
-                g_pterm = (raw_p[cand] + (1.0 + b.delta) * head) * b.inv * b.inv
-                # The ghost's density carries the same head (first order), so that density
-                # diffusion sees the hydrostatic state across the wall.
-                g_delta = b.delta + head / params.c_s**2 if scene.density_diffusion else b.delta
-            else:
-                g_pterm, g_delta = b.pterm, b.delta
-            ghost = Fields(gx, gy, gu, gv, g_pterm, b.inv, g_delta)
-            target = Fields(*(f[band][:, None] for f in fp))
-            return pair_sums(scene, params, target, ghost, f_body)
-
-        gax, gay, gdd = in_blocks(ghosts, band, cand, *m)
-        ax = ax.at[band].add(gax, mode="drop")
-        ay = ay.at[band].add(gay, mode="drop")
-        dd = dd.at[band].add(gdd, mode="drop")
-
+    scal = pairs.scalars(scene, params, f_body, x.dtype)
+    fams = pairs.families(scene, params, x.dtype)
+    ax, ay, dd = pairs.pair_forces(scene, nb.band_capacity, fields, nb.idx, fams, scal)
+    need = jnp.stack(
+        [jnp.sum(band_mask(scene, im, x[:, 0], x[:, 1]), dtype=jnp.int32) for im in images(scene)]
+    ) if images(scene) else jnp.zeros((0,), jnp.int32)  # fmt: skip
     dvdt = jnp.stack([ax + f_body[0], ay + f_body[1]], axis=-1)
     return dvdt, dd, need

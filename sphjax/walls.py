@@ -28,7 +28,7 @@ import jax.numpy as jnp
 
 from .config import Params, Scene, Wall, WallCondition
 
-__all__ = ["Image", "ImageMap", "images", "image_map", "reflect", "band_mask"]
+__all__ = ["Image", "ImageMap", "images", "image_map", "reflect", "band_mask", "band_geometry"]
 
 _AXIS = {Wall.LEFT: 0, Wall.RIGHT: 0, Wall.BOTTOM: 1, Wall.TOP: 1}
 _CORNERS = (
@@ -117,14 +117,23 @@ def _position_map(scene: Scene, image: Image):
     return sx, ox, sy, oy
 
 
-def band_mask(scene: Scene, image: Image, x, y):
-    """Fluid particles whose support can reach a ghost of ``image`` ([n] bool)."""
-    r = scene.support
+def band_geometry(scene: Scene, image: Image) -> tuple[int, float, float]:
+    """The band of ``image`` as (kind, px, py): kind 0 holds the particles with
+    |x − px| < r, kind 1 those with |y − py| < r, kind 2 (a corner) those within r of
+    (px, py), r the support radius."""
     if len(image.walls) == 1:
         (w,) = image.walls
         p = _plane(scene, w)
-        d = (x - p) if _AXIS[w] == 0 else (y - p)
-        return jnp.abs(d) < r
-    cx = _plane(scene, image.walls[0])
-    cy = _plane(scene, image.walls[1])
-    return (x - cx) ** 2 + (y - cy) ** 2 < r * r
+        return (0, p, 0.0) if _AXIS[w] == 0 else (1, 0.0, p)
+    return 2, _plane(scene, image.walls[0]), _plane(scene, image.walls[1])
+
+
+def band_mask(scene: Scene, image: Image, x, y):
+    """Fluid particles whose support can reach a ghost of ``image`` ([n] bool)."""
+    r = scene.support
+    kind, px, py = band_geometry(scene, image)
+    if kind == 0:
+        return jnp.abs(x - px) < r
+    if kind == 1:
+        return jnp.abs(y - py) < r
+    return (x - px) ** 2 + (y - py) ** 2 < r * r

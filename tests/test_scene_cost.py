@@ -9,7 +9,7 @@ import dataclasses
 import jax
 import pytest
 
-from sphjax import Viscosity, Wall, scenes
+from sphjax import Viscosity, Wall, pairs, scenes
 from sphjax.forces import rates
 from sphjax.neighbours import allocate
 from sphjax.state import initial_state
@@ -78,10 +78,13 @@ def test_ghosts_are_absent_on_walls_without_them(tank):
     assert len(allocate(one, initial_state(one, params).x).band_capacity) == 1
 
 
-def test_unused_terms_cost_nothing_in_flops(tank):
-    """Compiled flop counts (XLA's cost analysis): removing the viscous term removes at
-    least a tenth of the work (it is ~ a third of the pair arithmetic), and a scene without
-    ghosts does less than one with four walls and corners."""
+def test_unused_terms_cost_nothing_in_flops(tank, monkeypatch):
+    """Compiled flop counts (XLA's cost analysis) of the XLA path (the compiled pair
+    kernel's work is invisible to it; there a scene's viscosity model is a template
+    parameter): removing the viscous term removes at least a tenth of the work (it is ~ a
+    third of the pair arithmetic), and a scene without ghosts does less than one with four
+    walls and corners."""
+    monkeypatch.setattr(pairs, "BACKEND", "xla")
     scene, params = tank
     f_none = _flops(scene.replace(viscosity=Viscosity.NONE), params)
     f_cleary = _flops(scene, params)

@@ -1,0 +1,352 @@
+"""The pair sums as a compiled kernel called through XLA's FFI, with their pure-JAX reference.
+
+XLA's CPU backend runs the pair sums of :mod:`sphjax.equations` at a few per cent of a core's
+arithmetic: each neighbour field is gathered into its own [M, K] array, one scalar load at a
+time, before any arithmetic (``docs/benchmarks.md``). ``_pairs.cc`` computes the same sums in
+one pass over the particles: each one's fluid neighbours (each pair once, added to both),
+then the ghosts of each wall and corner whose band holds it, reading each neighbour's
+fields as one interleaved record (docs/pair-kernel.md).
+It is called from inside the jitted step by ``jax.ffi.ffi_call``.
+
+Two paths, one interface (:func:`pair_forces`):
+
+- ``"kernel"``: the compiled loop. Built on first use with the system's C++ compiler against
+  the FFI headers that jaxlib ships, into ``$SPHJAX_KERNEL_CACHE`` (default
+  ``$XDG_CACHE_HOME/sphjax/kernels``), keyed by the source, the compiler flags, jaxlib's
+  version and the processor; written to a temporary name and renamed, so that a file found
+  there is whole. Later processes load it in milliseconds.
+- ``"xla"``: :func:`pair_forces_reference`, the gathers and
+  :func:`sphjax.equations.pair_sums` (the equations' one readable home) over the fluid list
+  and the ghost bands, in cache-sized blocks of targets. The kernel is tested against it.
+  Its ghost bands have capacities (overflow is reported by the caller); the kernel's have
+  none, so the two agree while no band overflows.
+
+Derivatives: the kernel is a ``jax.custom_jvp`` whose tangent is the reference's
+(``jax.jvp``), so forward mode works and reverse mode transposes the reference's linearised
+sums. A gradient therefore costs what the XLA path's does, plus the kernel's forward.
+
+Batches: under ``jax.vmap`` every input gets the batch's leading axes (``broadcast_all``) and
+the loop runs over the members itself, so a batch is one call.
+
+Which path: :data:`BACKEND` (``"auto"``, ``"kernel"`` or ``"xla"``; the environment's
+``SPHJAX_PAIRS`` when set), read when a step is traced. ``"auto"`` takes the kernel on a CPU
+when it builds, and the XLA path otherwise (other backends, or no compiler: one warning).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import threading
+import warnings
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .blocks import in_blocks
+from .config import GhostPressure, Scene, Viscosity
+from .equations import Fields, pair_sums
+from .kernels import Kernel
+from .walls import band_geometry, band_mask, image_map, images
+
+__all__ = [
+    "BACKEND",
+    "THREADS",
+    "FIELDS",
+    "Coefficients",
+    "bands",
+    "families",
+    "pair_forces",
+    "pair_forces_reference",
+    "reference_rows",
+    "scalars",
+    "use_kernel",
+    "kernel_available",
+    "build",
+]
+
+BACKEND = os.environ.get("SPHJAX_PAIRS", "auto")
+# Shares of the rows the kernel may split over XLA's intra-op thread pool (1: the calling
+# thread alone). Read when a step is traced.
+THREADS = int(os.environ.get("SPHJAX_PAIR_THREADS", "1"))
+FIELDS = ("x", "y", "u", "v", "pterm", "inv", "delta", "p")  # columns of the fields array
+_SOURCE = Path(__file__).with_name("_pairs.cc")
+_FLAGS = ["-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno"]
+_VISCOSITY = {Viscosity.NONE: 0, Viscosity.CLEARY: 1, Viscosity.ARTIFICIAL: 2, Viscosity.MORRIS: 3}
+_KERNEL = {Kernel.GAUSSIAN: 0, Kernel.WENDLAND_C2: 1}
+
+_lock = threading.Lock()
+_state: dict = {}  # "lib": the loaded library, or "error": why it is not there
+
+
+class Coefficients(NamedTuple):
+    """The traced coefficients of the sums, as :func:`pair_sums` reads them from ``Params``
+    (ν in place of μ/ρ0: ``mu`` holds ν and ``rho0`` is 1)."""
+
+    mu: object
+    rho0: object
+    alpha: object
+    c_s: object
+    eps: object
+    diffusion: object
+
+
+def scalars(scene: Scene, params, f_body, dtype):
+    """The kernel's scalar row [11]: h, V0, ν, α, c_s, ε, δ, f_x, f_y, length, and the
+    bands' radius (the support). A coefficient of a term the scene lacks is 0, not read
+    from ``params``, so that it is not traced."""
+    viscous = scene.viscosity in (Viscosity.CLEARY, Viscosity.MORRIS)
+    vals = [
+        scene.h,
+        scene.volume,
+        params.mu / params.rho0 if viscous else 0.0,
+        params.alpha if scene.viscosity is Viscosity.ARTIFICIAL else 0.0,
+        params.c_s,
+        params.eps if scene.viscosity is not Viscosity.NONE else 0.0,
+        params.diffusion if scene.density_diffusion else 0.0,
+        f_body[0],
+        f_body[1],
+        scene.length,
+        scene.support,
+    ]
+    return jnp.stack([jnp.asarray(v, dtype) for v in vals])
+
+
+def families(scene: Scene, params, dtype):
+    """The ghost families of ``scene`` [F, 11]: each one's image map (sx, ox, sy, oy, su, cu,
+    sv, cv of :class:`sphjax.walls.ImageMap`) and its band (:func:`band_geometry`)."""
+    rows = [
+        jnp.stack([jnp.asarray(v, dtype) for v in (*image_map(scene, params, im),
+                                                   *band_geometry(scene, im))])
+        for im in images(scene)
+    ]  # fmt: skip
+    return jnp.stack(rows) if rows else jnp.zeros((0, 11), dtype)
+
+
+def _cache_dir() -> Path:
+    value = os.environ.get("SPHJAX_KERNEL_CACHE")
+    if value:
+        return Path(value).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "sphjax" / "kernels"
+
+
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith(("model name", "flags")):
+                    return line
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def _library_path() -> Path:
+    import jaxlib
+
+    key = hashlib.sha256()
+    for part in (_SOURCE.read_bytes(), " ".join(_FLAGS).encode(), jaxlib.__version__.encode(),
+                 platform.machine().encode(), _cpu_model().encode()):
+        key.update(part)
+    return _cache_dir() / f"pairs-{key.hexdigest()[:16]}.so"
+
+
+def build() -> Path:
+    """Compile ``_pairs.cc`` (when no build of this source is cached) and return its path.
+    Raises ``RuntimeError`` naming what is missing."""
+    out = _library_path()
+    if out.exists():
+        return out
+    cxx = os.environ.get("CXX") or shutil.which("g++") or shutil.which("c++")
+    if cxx is None:
+        raise RuntimeError("no C++ compiler found (install g++, or set CXX)")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
+    os.close(fd)
+    cmd = [cxx, *_FLAGS, f"-I{jax.ffi.include_dir()}", str(_SOURCE), "-o", tmp]
+    try:
+        done = subprocess.run(cmd, capture_output=True, text=True)
+        if done.returncode != 0:
+            raise RuntimeError(f"{' '.join(cmd)} failed:\n{done.stderr[-2000:]}")
+        os.replace(tmp, out)  # whole or absent
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return out
+
+
+def _load():
+    """The loaded library (registered with XLA), or None with the reason kept."""
+    with _lock:
+        if "lib" in _state or "error" in _state:
+            return _state.get("lib")
+        try:
+            lib = ctypes.CDLL(str(build()))
+            for name, sym in (("sphjax_pairs_f32", "SphjaxPairsF32"),
+                              ("sphjax_pairs_f64", "SphjaxPairsF64")):
+                jax.ffi.register_ffi_target(
+                    name, jax.ffi.pycapsule(getattr(lib, sym)), platform="cpu"
+                )
+            _state["lib"] = lib
+        except (RuntimeError, OSError) as err:
+            _state["error"] = str(err)
+        return _state.get("lib")
+
+
+def kernel_available() -> bool:
+    """Whether the compiled kernel builds and loads here (built on the first call)."""
+    return _load() is not None
+
+
+def use_kernel() -> bool:
+    """Whether a step traced now takes the kernel (:data:`BACKEND`)."""
+    if BACKEND == "xla":
+        return False
+    if BACKEND not in ("auto", "kernel"):
+        raise ValueError(f"SPHJAX_PAIRS / pairs.BACKEND {BACKEND!r}: use auto, kernel or xla")
+    if BACKEND == "auto" and jax.default_backend() != "cpu":
+        return False
+    if _load() is not None:
+        return True
+    if BACKEND == "kernel":
+        raise RuntimeError(f"the pair kernel is not available: {_state['error']}")
+    if not _state.get("warned"):
+        _state["warned"] = True
+        warnings.warn(
+            f"sphjax: the compiled pair kernel is not available ({_state['error']}); "
+            "running the XLA path (slower, same results)",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+    return False
+
+
+def _gathered(fields, ids) -> Fields:
+    """Fields of the particles ``ids`` (any shape) from the [P, 8] array."""
+    return Fields(*(fields[:, i][ids] for i in range(7)))
+
+
+def bands(scene: Scene, x, capacity):
+    """The ghost bands with their capacities: (rows [M], the particles of every band in
+    turn, padded with n; family [M], each row's family; need [F], each band's members)."""
+    n = x.shape[0]
+    rows, fams, need = [], [], []
+    for f, (im, cap) in enumerate(zip(images(scene), capacity, strict=True)):
+        mask = band_mask(scene, im, x[:, 0], x[:, 1])
+        need.append(jnp.sum(mask, dtype=jnp.int32))
+        rows.append(jnp.nonzero(mask, size=cap, fill_value=n)[0])
+        fams.append(jnp.full((cap,), f, jnp.int32))
+    if not rows:
+        return jnp.zeros((0,), jnp.int32), jnp.zeros((0,), jnp.int32), jnp.zeros((0,), jnp.int32)
+    return jnp.concatenate(rows), jnp.concatenate(fams), jnp.stack(need)
+
+
+def pair_forces_reference(scene: Scene, capacity, fields, idx, fams, scal):
+    """The sums of :func:`pair_forces` on the XLA path: gathers and :func:`pair_sums`, in
+    blocks of targets (:func:`sphjax.blocks.in_blocks`), the ghost bands with ``capacity``."""
+    n = idx.shape[0]
+    one = lambda ghost: lambda tg, nr, mp: reference_rows(scene, ghost, fields, tg, nr, mp.T, scal)
+    maps0 = jnp.zeros((n, 1), fields.dtype)
+    ax, ay, dd = in_blocks(one(False), jnp.arange(n), idx, maps0)
+    if fams.shape[0]:
+        x = fields[:n, :2]
+        band, fam, _ = bands(scene, x, capacity)
+        idx_pad = jnp.concatenate([idx, jnp.full((1, idx.shape[1]), n, idx.dtype)], axis=0)
+        gax, gay, gdd = in_blocks(one(True), band, idx_pad[band], fams[fam, :8])
+        ax = ax.at[band].add(gax, mode="drop")
+        ay = ay.at[band].add(gay, mode="drop")
+        dd = dd.at[band].add(gdd, mode="drop")
+    return ax, ay, dd
+
+
+def reference_rows(scene: Scene, ghost: bool, fields, targets, nbrs, maps, scal):
+    """Σ_b over the rows ``targets`` [M] (each with its list row ``nbrs`` [M, K]): of the
+    fluid pairs, or (``ghost``) of the ghost pairs, the images under each row's map
+    ``maps`` [8, M] of its neighbours and of itself."""
+    coef = Coefficients(scal[2], 1.0, scal[3], scal[4], scal[5], scal[6])
+    f_body = scal[7:9]
+    a = Fields(*(f[:, None] for f in _gathered(fields, targets)))
+    if not ghost:
+        return pair_sums(scene, coef, a, _gathered(fields, nbrs), f_body)
+    cand = jnp.concatenate([nbrs, targets[:, None]], axis=1)  # neighbours + self
+    b = _gathered(fields, cand)
+    sx, ox, sy, oy, su, cu, sv, cv = (m[:, None] for m in maps)
+    gx, gy = ox + sx * b.x, oy + sy * b.y
+    gu, gv = cu + su * b.u, cv + sv * b.v
+    if scene.ghost_pressure is GhostPressure.HYDROSTATIC:
+        # P_g = P_b + ρ_b f·(x_g − x_b): the wall's Neumann condition ∂P/∂n = ρ f·n.
+        head = f_body[0] * (gx - b.x) + f_body[1] * (gy - b.y)
+        g_pterm = (fields[:, 7][cand] + (1.0 + b.delta) * head) * b.inv * b.inv
+        # The ghost's density carries the same head (first order), so that density
+        # diffusion sees the hydrostatic state across the wall.
+        g_delta = b.delta + head / coef.c_s**2 if scene.density_diffusion else b.delta
+    else:
+        g_pterm, g_delta = b.pterm, b.delta
+    return pair_sums(scene, coef, a, Fields(gx, gy, gu, gv, g_pterm, b.inv, g_delta), f_body)
+
+
+def _kernel_call(scene: Scene, fields, idx, fams, scal):
+    name = {np.dtype("float32"): "sphjax_pairs_f32", np.dtype("float64"): "sphjax_pairs_f64"}
+    dtype = np.dtype(fields.dtype)
+    if dtype not in name:
+        raise TypeError(f"the pair kernel takes float32 or float64, not {dtype}")
+    if _load() is None:
+        raise RuntimeError(f"the pair kernel is not available: {_state['error']}")
+    n = idx.shape[-2]
+    call = jax.ffi.ffi_call(
+        name[dtype],
+        jax.ShapeDtypeStruct((*fields.shape[:-2], 3, n), dtype),
+        vmap_method="broadcast_all",
+    )
+    out = call(
+        fields,
+        idx.astype(jnp.int32),
+        fams,
+        scal,
+        kernel=np.int64(_KERNEL[scene.kernel]),
+        viscosity=np.int64(_VISCOSITY[scene.viscosity]),
+        hydrostatic=scene.ghost_pressure is GhostPressure.HYDROSTATIC,
+        diffusion=bool(scene.density_diffusion),
+        periodic=bool(scene.periodic_x),
+        threads=np.int64(max(1, THREADS)),
+    )
+    return out[..., 0, :], out[..., 1, :], out[..., 2, :]
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _kernel_forces(scene, capacity, fields, idx, fams, scal):
+    return _kernel_call(scene, fields, idx, fams, scal)
+
+
+@_kernel_forces.defjvp
+def _kernel_forces_jvp(scene, capacity, primals, tangents):
+    """The kernel's value, with the reference's tangent."""
+    out = _kernel_forces(scene, capacity, *primals)
+    ref = lambda *p: pair_forces_reference(scene, capacity, *p)
+    return out, jax.jvp(ref, tuple(primals), tuple(tangents))[1]
+
+
+def pair_forces(scene: Scene, capacity, fields, idx, fams, scal, *, kernel=None):
+    """(dv_x/dt, dv_y/dt, dδ/dt) [n] from every pair: the fluid neighbours of each particle
+    and the ghosts of the walls and corners whose bands hold it (the body force not added).
+
+    ``capacity``: the ghost bands' capacities (the XLA path's; static). ``fields``
+    [n + 1, 8] (:data:`FIELDS`, the pad particle last), ``idx`` [n, K] padded with n,
+    ``fams`` from :func:`families`, ``scal`` from :func:`scalars`. ``kernel``: True or
+    False to choose the path, None for :func:`use_kernel`.
+    """
+    if kernel is None:
+        kernel = use_kernel()
+    if kernel:
+        return _kernel_forces(scene, tuple(capacity), fields, idx, fams, scal)
+    return pair_forces_reference(scene, tuple(capacity), fields, idx, fams, scal)
