@@ -178,11 +178,21 @@ def fit_files(out, name):
     return os.path.join(out, name + ".jsonl"), os.path.join(out, name + "-checkpoint.json")
 
 
+def progress_file(path) -> str:
+    """Where the fits in progress of the studies JSON ``path`` are kept: beside this script
+    (``benchmarks/progress/NAME``), not in docs/, which holds finished figures only."""
+    return os.path.join(os.path.dirname(os.path.abspath(__file__)), "progress",
+                        os.path.basename(path))  # fmt: skip
+
+
 def keep_progress(path, name, log_path, ck, ref=None):
     """Fit ``name`` so far, its logged iterations, its checkpoint and the record ``ref`` it
-    fits, into the JSON ``path`` under "in_progress" (tens of kB, most of it the start's
-    series in the checkpoint), so that a fit whose OUT is lost resumes from the repository;
+    fits, into :func:`progress_file` of the JSON ``path`` under "in_progress" (tens of kB,
+    most of it the start's series in the checkpoint), so that a fit whose OUT is lost
+    resumes from the repository;
     ``log_path`` None: drop it (the fit is done)."""
+    path = progress_file(path)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
     kept = entry(path, "in_progress")
     kept.pop(name, None)
     if log_path is not None:
@@ -204,7 +214,7 @@ def kept_reference(path, name):
     (:func:`keep_progress`), or None."""
     from sphjax.calibrate import Reference
 
-    r = entry(path, "in_progress").get(name, {}).get("reference")
+    r = entry(progress_file(path), "in_progress").get(name, {}).get("reference")
     if r is None:
         return None
     values = np.asarray(r["values"], float)
@@ -217,6 +227,7 @@ def restore_progress(path, name, log_path, ck):
     back into OUT, unless OUT has a checkpoint of its own."""
     if os.path.exists(ck):
         return
+    path = progress_file(path)
     kept = entry(path, "in_progress").get(name)
     if kept is None:
         return
