@@ -46,6 +46,9 @@ CASES = {
     "free-slip-1.2": ("free-slip", 1.2, 10),
     "no-slip-0.9": ("no-slip", 0.9, 5),
     "no-slip-1.0": ("no-slip", 1.0, 5),
+    # the first case again, run with the compiled pair kernel (the default since it landed;
+    # the four above ran on the XLA path)
+    "no-slip-1.2-kernel": ("no-slip", 1.2, 10),
 }
 DEPTH, LENGTH, DX = 0.06, 1.0, 0.002
 WALL_BAND = 0.02  # [m]: overhangs closer than this to a side wall are counted as at the wall
@@ -493,16 +496,35 @@ The first crests counted as overturning, per run (particles coloured by vorticit
 """
 
 
+def _earlier(docs: str) -> dict:
+    """The rows of ``docs/oil-runs.json`` by case: what ``report`` keeps for a run whose
+    outputs are not in OUT (measured by an earlier version, its files gone)."""
+    path = os.path.join(docs, "oil-runs.json")
+    if not os.path.exists(path):
+        return {}
+    with open(path) as f:
+        return {r["case"]: r for r in json.load(f)["runs"]}
+
+
 def report(out: str, docs: str) -> None:
-    results = [r for c in CASES if (r := analyse(c, out)) is not None]
+    earlier = _earlier(docs)
+    results = [r for c in CASES if (r := analyse(c, out) or earlier.get(c)) is not None]
+    drawable = [r for r in results if "_draw" in r]
     os.makedirs(docs, exist_ok=True)
     clean = [{k: v for k, v in r.items() if not k.startswith("_")} for r in results]
     with open(os.path.join(docs, "oil-runs.json"), "w") as f:
         json.dump(dict(command="python benchmarks/oil_runs.py report", xla_flags=ONE_THREAD,
                        runs=clean), f, indent=1)  # fmt: skip
     table = _markdown(results)
-    figure = _vorticity_figure(results, os.path.join(docs, "oil-vorticity.png"))
-    crests = _crest_figure(results, os.path.join(docs, "oil-crests.png"))
+
+    # The figures are redrawn when every run's outputs are at hand, else kept as they are.
+    def figure_of(draw, name):
+        if len(drawable) == len(results):
+            return draw(results, os.path.join(docs, name))
+        return os.path.exists(os.path.join(docs, name))
+
+    figure = figure_of(_vorticity_figure, "oil-vorticity.png")
+    crests = figure_of(_crest_figure, "oil-crests.png")
     text = (
         HEADER
         + table
