@@ -13,10 +13,13 @@
 //   idx     i32 [B, n, K]  neighbour list, padded with n
 //   fams    T   [B, F, 11] per ghost family: the image map sx, ox, sy, oy, su, cu, sv, cv, and
 //                          the band: kind (0: |x - px| < r, 1: |y - py| < r, 2: corner), px, py
-//   scalars T   [B, 11]    h, V0, nu, alpha, c_s, eps, diffusion, f_x, f_y, length, r_band
+//   scalars T   [B, 15]    h, V0, nu, alpha, c_s, eps, diffusion, f_x, f_y, length, r_band,
+//                          p_x, p_y, w2, wd: a rolling tank's affine body force
+//                          f(x) = f + w2 (x - p) + wd (y - p_y, -(x - p_x)) (sphjax.motion)
 //   out     T   [B, 3, n]  dv_x/dt, dv_y/dt, d(delta)/dt (the body force not included)
 // Attributes: kernel (0 Gaussian, 1 Wendland C2), viscosity (0 none, 1 Cleary, 2 artificial,
-// 3 Morris), hydrostatic, diffusion, periodic (bool), threads (1: the calling thread; more:
+// 3 Morris), hydrostatic, diffusion, periodic, rolling, walls_only (bool: the ghost pairs
+// alone, what the walls do to the liquid), threads (1: the calling thread; more:
 // that many shares of the rows on XLA's intra-op thread pool).
 
 #include <algorithm>
@@ -37,7 +40,7 @@ constexpr double kE9 = 1.2340980408667956e-04;  // exp(-9)
 constexpr double kPi = 3.14159265358979323846;
 constexpr double kGaussNorm = 1.0 / (kPi * (1.0 - 10.0 * kE9));
 constexpr double kWendlandNorm = 7.0 / (4.0 * kPi);
-constexpr int kScalars = 11;
+constexpr int kScalars = 15;
 constexpr int kFamily = 11;
 
 // exp(x) for x <= 0, in a form the compiler vectorises: Cody-Waite reduction to
@@ -95,7 +98,20 @@ struct Src {  // the particle fields, interleaved: particle b's eight values at 
 template <typename T>
 struct Coef {  // per-call constants
   T inv_h2, cf, eps_h2, nu, visc_art, inv_cs2, fx, fy, length, inv_length, diff, hydro;
+  T px, py, w2, wd;  // the rolling tank's field (ROT only)
 };
+
+// The affine body force's head over r = (rx, ry) with midpoint (mx, my):
+// f(midpoint) . r, exact for the affine field (sphjax.equations.body_head).
+template <typename T, bool ROT>
+inline T head(const Coef<T>& c, T mx, T my, T rx, T ry) {
+  T h = c.fx * rx + c.fy * ry;
+  if (ROT) {
+    const T dx = mx - c.px, dy = my - c.py;
+    h += c.w2 * (dx * rx + dy * ry) + c.wd * (dy * rx - dx * ry);
+  }
+  return h;
+}
 
 template <typename T>
 struct Terms {  // one pair's terms, as target a sees them (b sees gx, gy, mx, my, fdyn negated)
@@ -115,7 +131,7 @@ inline T kernel_f(T r2, const Coef<T>& c) {
 }
 
 // One pair within the support: target (xa..da) with source (xb..db, ib).
-template <typename T, int KERNEL, int VISC>
+template <typename T, int KERNEL, int VISC, bool ROT>
 inline void pair(const Coef<T>& c, T xa, T ya, T ua, T va, T pa, T ia, T da, T xb, T yb, T ub,
                  T vb, T pb, T ib, T db, Terms<T>& t) {
   T rx = xa - xb;
@@ -141,20 +157,22 @@ inline void pair(const Coef<T>& c, T xa, T ya, T ua, T va, T pa, T ia, T da, T x
     t.my = k * dv;
   }
   t.fvr = f * vr;
-  t.fdyn = f * ((da - db) - (c.fx * rx + c.fy * ry) * c.inv_cs2);
+  const T hd = head<T, ROT>(c, xa - T(0.5) * rx, ya - T(0.5) * ry, rx, ry);
+  t.fdyn = f * ((da - db) - hd * c.inv_cs2);
 }
 
 // The image of source b under a family's map m, then the pair with target a.
-template <typename T, int KERNEL, int VISC>
+template <typename T, int KERNEL, int VISC, bool ROT>
 inline void ghost_pair(const Coef<T>& c, const Src<T>& s, const T* m, int64_t b, T xa, T ya,
                        T ua, T va, T pa, T ia, T da, Terms<T>& acc) {
   const T xb = s.x(b), yb = s.y(b), ib = s.inv(b), db = s.d(b);
   const T gxb = m[1] + m[0] * xb, gyb = m[3] + m[2] * yb;
-  const T head = c.hydro * (c.fx * (gxb - xb) + c.fy * (gyb - yb));
-  const T pb = (s.p(b) + (T(1) + db) * head) * ib * ib;
-  const T gdb = db + c.diff * head * c.inv_cs2;
+  const T hd = c.hydro * head<T, ROT>(c, T(0.5) * (gxb + xb), T(0.5) * (gyb + yb), gxb - xb,
+                                      gyb - yb);
+  const T pb = (s.p(b) + (T(1) + db) * hd) * ib * ib;
+  const T gdb = db + c.diff * hd * c.inv_cs2;
   Terms<T> t;
-  pair<T, KERNEL, VISC>(c, xa, ya, ua, va, pa, ia, da, gxb, gyb, m[5] + m[4] * s.u(b),
+  pair<T, KERNEL, VISC, ROT>(c, xa, ya, ua, va, pa, ia, da, gxb, gyb, m[5] + m[4] * s.u(b),
                         m[7] + m[6] * s.v(b), pb, ib, gdb, t);
   acc += t;
 }
@@ -170,6 +188,7 @@ inline bool in_band(const T* fam, T xa, T ya, T r) {
 
 struct Shape {
   int64_t P, N, K, F;
+  bool walls_only;
 };
 
 template <typename T>
@@ -188,6 +207,10 @@ Coef<T> coefficients(const T* sc, int kernel, bool hydro, bool diffusion, bool p
   c.inv_length = periodic ? T(1) / sc[9] : T(0);
   c.diff = diffusion ? T(1) : T(0);
   c.hydro = hydro ? T(1) : T(0);
+  c.px = sc[11];
+  c.py = sc[12];
+  c.w2 = sc[13];
+  c.wd = sc[14];
   return c;
 }
 
@@ -195,10 +218,11 @@ Coef<T> coefficients(const T* sc, int kernel, bool hydro, bool diffusion, bool p
 // evaluated once, from the row of its lower index, and added to both particles: the list
 // holds every pair within the support in both rows (a pair in one row only lies beyond
 // the cutoff at the last build, so outside the support now).
-template <typename T, int KERNEL, int VISC>
+template <typename T, int KERNEL, int VISC, bool ROT>
 void rows(const T* fields, const int32_t* idx, const T* fams, const T* sc, Terms<T>* acc,
           const Shape& sh, const Coef<T>& c, int64_t begin, int64_t end) {
   const Src<T> s{fields};
+  const bool fluid = !sh.walls_only;
   const T r_band = sc[10];
   const T sup2 = KERNEL == 0 ? T(9) : T(4);  // the support, in q^2
   const int64_t K = sh.K, n = sh.N;
@@ -212,7 +236,7 @@ void rows(const T* fields, const int32_t* idx, const T* fams, const T* sc, Terms
     // The slots that interact, compacted without branches (which the slots' order would
     // make unpredictable), then evaluated: each pair once, from its lower index's row.
     int64_t m = 0;
-    for (int64_t k = 0; k < K; ++k) {
+    for (int64_t k = 0; k < K * fluid; ++k) {
       const int32_t b = row[k];  // the pad (n) lies outside every support
       T rx = xa - s.x(b);
       rx = rx - c.length * std::nearbyint(rx * c.inv_length);
@@ -223,7 +247,7 @@ void rows(const T* fields, const int32_t* idx, const T* fams, const T* sc, Terms
     for (int64_t k = 0; k < m; ++k) {
       const int32_t b = sel[k];
       Terms<T> t;
-      pair<T, KERNEL, VISC>(c, xa, ya, ua, va, pa, ia, da, s.x(b), s.y(b), s.u(b), s.v(b),
+      pair<T, KERNEL, VISC, ROT>(c, xa, ya, ua, va, pa, ia, da, s.x(b), s.y(b), s.u(b), s.v(b),
                             s.pt(b), s.inv(b), s.d(b), t);
       own += t;
       Terms<T>& o = acc[b];
@@ -242,7 +266,7 @@ void rows(const T* fields, const int32_t* idx, const T* fams, const T* sc, Terms
         m += (b < n) & ((rx * rx + ry * ry) * c.inv_h2 < sup2);
       }
       for (int64_t k = 0; k < m; ++k)
-        ghost_pair<T, KERNEL, VISC>(c, s, fm, sel[k], xa, ya, ua, va, pa, ia, da, own);
+        ghost_pair<T, KERNEL, VISC, ROT>(c, s, fm, sel[k], xa, ya, ua, va, pa, ia, da, own);
     }
     acc[a] += own;
   }
@@ -267,15 +291,25 @@ void finish(const Terms<T>* acc, const T* sc, const Coef<T>& c, bool diffusion, 
   }
 }
 
-template <typename T, int KERNEL>
+template <typename T, int KERNEL, bool ROT>
 void by_viscosity(int64_t visc, const T* f, const int32_t* i, const T* fm, const T* sc,
                   Terms<T>* acc, const Shape& sh, const Coef<T>& c, int64_t b, int64_t e) {
   switch (visc) {
-    case 1: rows<T, KERNEL, 1>(f, i, fm, sc, acc, sh, c, b, e); break;
-    case 2: rows<T, KERNEL, 2>(f, i, fm, sc, acc, sh, c, b, e); break;
-    case 3: rows<T, KERNEL, 3>(f, i, fm, sc, acc, sh, c, b, e); break;
-    default: rows<T, KERNEL, 0>(f, i, fm, sc, acc, sh, c, b, e); break;
+    case 1: rows<T, KERNEL, 1, ROT>(f, i, fm, sc, acc, sh, c, b, e); break;
+    case 2: rows<T, KERNEL, 2, ROT>(f, i, fm, sc, acc, sh, c, b, e); break;
+    case 3: rows<T, KERNEL, 3, ROT>(f, i, fm, sc, acc, sh, c, b, e); break;
+    default: rows<T, KERNEL, 0, ROT>(f, i, fm, sc, acc, sh, c, b, e); break;
   }
+}
+
+template <typename T>
+void by_kernel(int64_t kernel, bool rolling, int64_t visc, const T* f, const int32_t* i,
+               const T* fm, const T* sc, Terms<T>* acc, const Shape& sh, const Coef<T>& c,
+               int64_t b, int64_t e) {
+  if (kernel == 0 && !rolling) by_viscosity<T, 0, false>(visc, f, i, fm, sc, acc, sh, c, b, e);
+  else if (kernel == 0) by_viscosity<T, 0, true>(visc, f, i, fm, sc, acc, sh, c, b, e);
+  else if (!rolling) by_viscosity<T, 1, false>(visc, f, i, fm, sc, acc, sh, c, b, e);
+  else by_viscosity<T, 1, true>(visc, f, i, fm, sc, acc, sh, c, b, e);
 }
 
 int64_t batch_of(const ffi::AnyBuffer& buf, size_t rank) {
@@ -289,14 +323,15 @@ template <typename T>
 ffi::Error pairs_impl(ffi::ThreadPool pool, ffi::AnyBuffer fields, ffi::AnyBuffer idx,
                       ffi::AnyBuffer fams, ffi::AnyBuffer scalars,
                       ffi::Result<ffi::AnyBuffer> out, int64_t kernel, int64_t viscosity,
-                      bool hydrostatic, bool diffusion, bool periodic, int64_t threads) {
+                      bool hydrostatic, bool diffusion, bool periodic, bool rolling,
+                      bool walls_only, int64_t threads) {
   auto fd = fields.dimensions();
   auto id = idx.dimensions();
   auto md = fams.dimensions();
   if (fd.size() < 2 || id.size() < 2 || md.size() < 2)
     return ffi::Error::InvalidArgument("sphjax pairs: a buffer has too few dimensions");
   const int64_t B = batch_of(fields, 2);
-  const Shape sh{fd[fd.size() - 2], id[id.size() - 2], id.back(), md[md.size() - 2]};
+  const Shape sh{fd[fd.size() - 2], id[id.size() - 2], id.back(), md[md.size() - 2], walls_only};
   if (fd.back() != 8 || sh.N + 1 != sh.P || md.back() != kFamily ||
       batch_of(idx, 2) != B || batch_of(fams, 2) != B || batch_of(scalars, 1) != B ||
       scalars.dimensions().back() != kScalars)
@@ -325,8 +360,7 @@ ffi::Error pairs_impl(ffi::ThreadPool pool, ffi::AnyBuffer fields, ffi::AnyBuffe
     };
     auto run = [&](int64_t j) {
       const int64_t lo = bound(j), hi = j + 1 == shares ? n : bound(j + 1);
-      if (kernel == 0) by_viscosity<T, 0>(viscosity, f, ix, fm, sc, &acc[j * n], sh, c, lo, hi);
-      else by_viscosity<T, 1>(viscosity, f, ix, fm, sc, &acc[j * n], sh, c, lo, hi);
+      by_kernel<T>(kernel, rolling, viscosity, f, ix, fm, sc, &acc[j * n], sh, c, lo, hi);
     };
     if (shares > 1) {
       std::mutex mu;
@@ -368,6 +402,8 @@ ffi::Error pairs_impl(ffi::ThreadPool pool, ffi::AnyBuffer fields, ffi::AnyBuffe
                                     .Attr<bool>("hydrostatic") \
                                     .Attr<bool>("diffusion")   \
                                     .Attr<bool>("periodic")    \
+                                    .Attr<bool>("rolling")     \
+                                    .Attr<bool>("walls_only")  \
                                     .Attr<int64_t>("threads"));
 
 SPHJAX_PAIRS_HANDLER(SphjaxPairsF32, float)

@@ -59,15 +59,28 @@ def save(path, scene: Scene, params: Params, ck: Checkpoint) -> None:
     write_checkpoint(path, scene, params, arrays, meta)
 
 
+def _with_defaults(saved: dict) -> dict:
+    """A checkpoint's scene with the fields that later versions added (the tank's heave and
+    roll) at their defaults, so that a run checkpointed before them resumes."""
+    added = {
+        f.name: f.default
+        for f in dataclasses.fields(Scene)
+        if f.name not in saved and f.default is not dataclasses.MISSING
+    }
+    return {**added, **saved}
+
+
 def load(path, scene: Scene, params: Params, n_steps, record_every, batch) -> Checkpoint:
     """The checkpoint at ``path``, refused (:class:`~sphjax.config.ConfigError`) unless it is
     of this scene, these parameters, this step count, record interval and batch size."""
     ck = read_checkpoint(path)
     meta, arrays = ck["meta"], ck["arrays"]
-    if ck["scene"] != scene_to_dict(scene):
+    if _with_defaults(ck["scene"]) != scene_to_dict(scene):
         raise ConfigError(f"{path}: checkpoint of another scene")
+    default = Params.make(dtype=params.dtype)
     for f in dataclasses.fields(params):
-        if not np.array_equal(ck["params"][f.name], np.asarray(getattr(params, f.name))):
+        saved = ck["params"].get(f.name, np.asarray(getattr(default, f.name)))
+        if not np.array_equal(saved, np.asarray(getattr(params, f.name))):
             raise ConfigError(f"{path}: checkpoint has another value of parameter {f.name}")
     if (meta["n_steps"], meta["record_every"], meta["batch"]) != (n_steps, record_every, batch):
         raise ConfigError(

@@ -122,7 +122,7 @@ def check_run(scene: Scene, params: Params, *, allow_unstable: bool = False) -> 
         raise RefusedValue(
             f"alpha={p['alpha']}{who}: artificial viscosity needs α > 0", "alpha", p["alpha"]
         )
-    if scene.sway:
+    if scene.sway and not scene.motion_samples:
         for k in ("amplitude", "omega"):
             if np.any(p[k] <= 0):
                 raise RefusedValue(
@@ -131,3 +131,45 @@ def check_run(scene: Scene, params: Params, *, allow_unstable: bool = False) -> 
                     p[k],
                     " (set sway=False for a tank at rest)",
                 )
+    _check_motion(scene, params, who)
+
+
+def _check_motion(scene: Scene, params: Params, who: str) -> None:
+    """Heave and roll a run can take: a heave whose acceleration stays below gravity's (else
+    the liquid leaves the floor), a roll whose tilted still surface stays inside the tank."""
+    if scene.motion_samples:  # a time series: its largest roll angle must fit the tank
+        _check_tilt(scene, np.max(np.abs(np.asarray(params.series)[..., 2, :])), who)
+        return
+    g = np.sqrt(np.sum(np.asarray(params.gravity) ** 2, axis=-1))
+    w = np.asarray(params.omega)
+    for name, on in (("heave", scene.heave), ("roll", scene.roll)):
+        if on and np.any(np.asarray(getattr(params, name)) <= 0):
+            v = np.asarray(getattr(params, name))
+            raise RefusedValue(f"{name}={v}{who}: a scene with {name} needs {name} > 0", name, v)
+    if scene.heave and np.any(np.asarray(params.heave) * w**2 >= g):
+        v = np.asarray(params.heave)
+        raise RefusedValue(
+            f"heave={v}{who}: its acceleration A_y ω² = {np.max(v * w**2):.3g} m/s² reaches "
+            f"gravity's {np.min(g):.3g} m/s², and the liquid would leave the floor",
+            "heave",
+            v,
+            f"; give A_y < {np.min(g / np.maximum(w, 1e-30) ** 2):.3g} m",
+        )
+    if scene.roll:
+        _check_tilt(scene, np.asarray(params.roll), who)
+
+
+def _check_tilt(scene: Scene, v, who: str) -> None:
+    """Refuse a roll angle v [rad] whose tilted still surface would rise above the tank."""
+    top = max(b.y1 for b in scene.fluid)
+    half = 0.5 * max(b.x1 - b.x0 for b in scene.fluid)
+    rise = half * np.tan(np.minimum(v, 1.5))
+    if np.any(top + rise >= scene.height):
+        limit = np.degrees(np.arctan((scene.height - top) / half))
+        raise RefusedValue(
+            f"roll={np.degrees(v)}° {who}: the still surface tilted by it rises "
+            f"{np.max(rise):.3g} m at the walls, above the tank's height {scene.height} m",
+            "roll",
+            v,
+            f"; give a roll below {limit:.3g}° or a taller tank",
+        )

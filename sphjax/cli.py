@@ -21,7 +21,7 @@ from .animate import animate
 from .config import ConfigError, Start
 from .devices import xla_flags_problem
 from .fields import displacement_thickness, slips
-from .figures import run_figures
+from .figures import loads_figure, run_figures
 from .io import write_result
 from .progress import Progress
 from .run import SimulationError
@@ -29,6 +29,7 @@ from .sloshing import (
     CaseOptions,
     add_case_arguments,
     build_case,
+    load_summary,
     probe_summary,
     profile_heights,
     run_case,
@@ -147,6 +148,14 @@ def probe_lines(probes: dict) -> list[str]:
     return lines
 
 
+def _sway(scene, params, c):
+    """(A, ω, M) of a harmonic sway alone (:func:`load_summary`'s equivalent damping)."""
+    if not scene.sway or scene.roll or scene.heave or scene.motion_samples:
+        return None
+    mass = float(params.rho0) * c.length * c.depth
+    return float(params.amplitude), float(params.omega), mass
+
+
 def cmd_run(a) -> int:
     o = RunOptions.from_args(a)
     c = o.case
@@ -167,6 +176,7 @@ def cmd_run(a) -> int:
             checkpoint=ck,
             resume=ck if o.resume else None,
             allow_unstable=c.allow_unstable,
+            sensors=c.sensors,
         )
     except SimulationError as e:
         progress.close()
@@ -176,7 +186,7 @@ def cmd_run(a) -> int:
                 c.output,
                 scene,
                 params,
-                records={"t": r.t, "elevation": r.eta, "probe_x": np.asarray(probes)},
+                records=r.records(),
                 snapshots=r.snapshots,
                 meta={
                     "error": str(e),
@@ -222,6 +232,7 @@ def cmd_run(a) -> int:
         "resumed": bool(o.resume),
         "output": c.output,
         "probes": probe_summary(t, eta, case.period, probes),
+        "loads": load_summary(t, case.loads, case.period, _sway(scene, params, c)),
         "displacement_thickness_mid_tank": [
             None if not np.isfinite(d) else float(d) for d in snaps["displacement_thickness"]
         ],
@@ -232,14 +243,15 @@ def cmd_run(a) -> int:
         c.output,
         scene,
         params,
-        records={"t": t, "elevation": eta, "probe_x": np.asarray(probes)},
+        records=case.records(),
         snapshots=snaps,
-        meta={k: v for k, v in summary.items() if k != "probes"},
+        meta={k: v for k, v in summary.items() if k not in ("probes", "loads")},
     )
     os.remove(ck)
     if not c.no_figures:
-        run_figures(c.output, scene.length, c.depth, t, eta, probes, snaps,
-                    title=f"{c.liquid}, {c.wall}, ω/ω1 = {c.omega_ratio}")  # fmt: skip
+        title = f"{c.liquid}, {c.wall}, ω/ω1 = {c.omega_ratio}"
+        run_figures(c.output, scene.length, c.depth, t, eta, probes, snaps, title=title)
+        loads_figure(c.output, t, case.loads, title=title)
     if o.vtk:
         summary["vtk"] = export_result(c.output)[-1]
     if c.json:

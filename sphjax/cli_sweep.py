@@ -19,7 +19,7 @@ import jax
 from . import __version__
 from .config import ConfigError
 from .devices import cpu_devices, split_cpu
-from .figures import response_figure, run_figures
+from .figures import loads_figure, response_figure, run_figures
 from .io import read_result
 from .sloshing import CaseOptions, add_case_arguments, build_case, refuse
 from .sweep import (
@@ -353,7 +353,9 @@ def _plot_run(path, base):
     liquid = meta.get("liquid", "?")
     wall = meta.get("wall", scene.get("wall_condition", "?"))
     probes = tuple(float(x) for x in rec["probe_x"])
-    return run_figures(
-        base + ".h5", scene["length"], still_depth(scene), rec["t"], rec["elevation"],
-        probes, snaps, title=f"{liquid}, {wall}, ω/ω1 = {meta.get('omega_ratio', '?')}",
-    )  # fmt: skip
+    title = f"{liquid}, {wall}, ω/ω1 = {meta.get('omega_ratio', '?')}"
+    written = run_figures(base + ".h5", scene["length"], still_depth(scene), rec["t"],
+                          rec["elevation"], probes, snaps, title=title)  # fmt: skip
+    if "force" in rec:  # results written before the loads were recorded have none
+        written.append(loads_figure(base + ".h5", rec["t"], rec, title=title))
+    return written

@@ -134,7 +134,10 @@ class Scene:
     wall_condition: WallCondition = WallCondition.NO_SLIP
     viscosity: Viscosity = Viscosity.CLEARY
     ghost_pressure: GhostPressure = GhostPressure.HYDROSTATIC
-    sway: bool = False  # the tank-frame body force includes A ω² sin(ωt) in x
+    sway: bool = False  # the tank sways: x_p = A sin(ωt + φ_x) (sphjax.motion)
+    heave: bool = False  # the tank heaves: y_p = A_y sin(ωt + φ_y)
+    roll: bool = False  # the tank rolls about params.pivot: θ = Θ sin(ωt + φ_θ)
+    motion_samples: int = 0  # > 0: the motion is a time series of this many samples
     skin: float = 0.5  # neighbour-list skin, in units of dx (chosen by benchmarks/bench_engine.py)
     start: Start = Start.TANK_REST  # how a swaying run starts (needs ``sway`` unless TANK_REST)
     ramp_periods: float = 2.0  # with Start.RAMP: ramp duration in excitation periods 2π/ω
@@ -161,11 +164,17 @@ class Scene:
             )
         if self.skin < 0:
             raise ConfigError(f"skin={self.skin!r} must be ≥ 0 (in units of dx)")
-        if self.start is not Start.TANK_REST and not self.sway:
+        if self.start is not Start.TANK_REST and not self.moving:
             raise ConfigError(
-                f"start={self.start.value!r} describes a swaying tank: it needs sway=True "
-                "(without sway the tank and laboratory frames coincide)"
+                f"start={self.start.value!r} describes a moving tank: it needs sway, heave or "
+                "roll (without motion the tank and laboratory frames coincide)"
             )
+        if self.roll and self.periodic_x:
+            raise ConfigError("a domain periodic in x cannot roll: use walls on all sides")
+        if not (isinstance(self.motion_samples, int) and self.motion_samples >= 0):
+            raise ConfigError(f"motion_samples={self.motion_samples!r} must be a whole number ≥ 0")
+        if self.motion_samples == 1:
+            raise ConfigError("motion_samples=1: a motion series needs at least 2 samples")
         rp = self.ramp_periods
         if not (isinstance(rp, int | float) and math.isfinite(rp) and rp > 0):
             raise ConfigError(f"ramp_periods={rp!r} must be a finite number > 0 (periods)")
@@ -194,6 +203,11 @@ class Scene:
                     )
 
     # ---- derived, never stored -------------------------------------------------------
+    @property
+    def moving(self) -> bool:
+        """Whether the tank moves at all (sway, heave or roll)."""
+        return self.sway or self.heave or self.roll
+
     @property
     def h(self) -> float:
         """Smoothing length h = h_factor · dx [m]."""
@@ -257,7 +271,17 @@ class Params(eqx.Module):
       alpha: Monaghan artificial-viscosity factor α [-] (used by ``Viscosity.ARTIFICIAL``)
       c_s: numerical sound speed [m/s]
       gravity: constant body force [2] [m/s²], e.g. (0, −9.81)
-      amplitude, omega: sway x_T = A sin(ωt) [m], [rad/s] (used when ``scene.sway``)
+      amplitude, omega: sway x_p = A sin(ωt + φ_x) [m], [rad/s]; ω is also the frequency of
+        heave and roll (used when ``scene.moving``)
+      heave: heave amplitude A_y [m] of y_p = A_y sin(ωt + φ_y) (used when ``scene.heave``)
+      roll: roll amplitude Θ [rad] of θ = Θ sin(ωt + φ_θ), counter-clockwise positive (used
+        when ``scene.roll``)
+      phase: (φ_x, φ_y, φ_θ) [3] [rad], the phases of sway, heave and roll
+      pivot: the point the tank rolls about [2] [m], in tank coordinates (used when
+        ``scene.roll``); sway and heave move it
+      series, series_t0, series_dt: a motion given as a time series (``scene.motion_samples``
+        > 0, :mod:`sphjax.series`): the cubic B-spline coefficients [3, S + 2] of
+        (x_p [m], y_p [m], θ [rad]) on samples from t0 [s] every dt [s]
       wall_velocity: tangential velocity of each wall [4] [m/s] (LEFT, RIGHT, BOTTOM, TOP)
       eps: the ε of eq. 2 that keeps 1/(r² + ε h²) finite [-]
       diffusion: the δ of δ-SPH density diffusion [-] (used when ``scene.density_diffusion``)
@@ -271,6 +295,13 @@ class Params(eqx.Module):
     gravity: jax.Array
     amplitude: jax.Array
     omega: jax.Array
+    heave: jax.Array
+    roll: jax.Array
+    phase: jax.Array
+    pivot: jax.Array
+    series: jax.Array
+    series_t0: jax.Array
+    series_dt: jax.Array
     wall_velocity: jax.Array
     eps: jax.Array
     diffusion: jax.Array
@@ -287,6 +318,13 @@ class Params(eqx.Module):
         gravity=(0.0, -9.81),
         amplitude=0.0,
         omega=0.0,
+        heave=0.0,
+        roll=0.0,
+        phase=(0.0, 0.0, 0.0),
+        pivot=(0.0, 0.0),
+        series=((0.0, 0.0),) * 3,
+        series_t0=0.0,
+        series_dt=1.0,
         wall_velocity=(0.0, 0.0, 0.0, 0.0),
         eps=0.01,
         diffusion=0.1,
@@ -305,6 +343,13 @@ class Params(eqx.Module):
             gravity=a(gravity),
             amplitude=a(amplitude),
             omega=a(omega),
+            heave=a(heave),
+            roll=a(roll),
+            phase=a(phase),
+            pivot=a(pivot),
+            series=a(series),
+            series_t0=a(series_t0),
+            series_dt=a(series_dt),
             wall_velocity=a(wall_velocity),
             eps=a(eps),
             diffusion=a(diffusion),
@@ -320,6 +365,12 @@ class Params(eqx.Module):
             ("eps", lambda v: v > 0, "> 0"),
             ("amplitude", lambda v: v >= 0, "≥ 0 [m]"),
             ("omega", lambda v: v >= 0, "≥ 0 [rad/s]"),
+            ("heave", lambda v: v >= 0, "≥ 0 [m]"),
+            ("roll", lambda v: (v >= 0) & (v < math.pi / 2), "in [0, π/2) [rad]"),
+            ("phase", lambda v: v == v, "[rad]"),
+            ("pivot", lambda v: v == v, "[m]"),
+            ("series", lambda v: v == v, ""),
+            ("series_dt", lambda v: v > 0, "> 0 [s]"),
             ("diffusion", lambda v: v >= 0, "≥ 0"),
             ("shift", lambda v: v >= 0, "≥ 0"),
         )
@@ -329,7 +380,8 @@ class Params(eqx.Module):
                 arr = np.asarray(v)
                 if not np.all(np.isfinite(arr)) or not np.all(ok(arr)):
                     raise ConfigError(f"{name}={_fmt(arr)} must be finite and {what}")
-        for name, shape in (("gravity", (2,)), ("wall_velocity", (4,))):
+        for name, shape in (("gravity", (2,)), ("wall_velocity", (4,)), ("phase", (3,)),
+                            ("pivot", (2,))):  # fmt: skip
             v = getattr(self, name)
             if _is_concrete(v) and np.shape(v)[-1:] != shape:
                 raise ConfigError(f"{name} must have trailing shape {shape}, got {np.shape(v)}")

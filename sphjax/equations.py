@@ -23,7 +23,9 @@ Notation: δ = ρ/ρ0 − 1, V0 = dx² the particle volume (mass m = ρ0 V0), p�
   body force f stays at rest:
                        dδ_a/dt += 2 δ h c_s V0 Σ_b F [(δ_a − δ_b) − f·r_ab / c_s²],
   the Laplacian 2 Σ_b (g_a − g_b) F V0 of the dynamic density (δ minus its hydrostatic
-  part, whose difference between a and b is f·r_ab / c_s² to first order in δ).
+  part, whose difference between a and b is f·r_ab / c_s² to first order in δ). In a
+  rolling tank f·r_ab is the head of the body force's affine part along r_ab,
+  f_a(midpoint)·r_ab (:func:`body_head`).
 - Tait EOS (eq. 6) in :mod:`sphjax.eos`; x' = v (eq. 5) in :mod:`sphjax.integrate`.
 
 The functions take target fields shaped [M, 1] and neighbour fields shaped [M, K] and return
@@ -39,7 +41,7 @@ import jax.numpy as jnp
 from .config import Params, Scene, Viscosity
 from .kernels import kernel_f
 
-__all__ = ["Fields", "pair_sums"]
+__all__ = ["Fields", "pair_sums", "body_head"]
 
 
 class Fields(NamedTuple):
@@ -64,9 +66,25 @@ def _row_dot(x, y):
     return jnp.einsum("...k,...k->...", x, y)
 
 
+def body_head(f_body, xm, ym, rx, ry):
+    """∫ f_a · dl over the segment r = (rx, ry) with midpoint (xm, ym): the head of the
+    body force's affine part f_a between the segment's ends [m²/s²].
+
+    ``f_body`` is f [2] for a uniform force (then f·r), or (f_p, p, θ'², θ'') [6] for the
+    affine field of a rolling tank, f_a(x) = f_p + θ'² (x − p) − θ'' J (x − p)
+    (:func:`sphjax.motion.affine_field`), for which f_a(midpoint)·r is exact."""
+    head = f_body[0] * rx + f_body[1] * ry
+    if f_body.shape[-1] > 2:
+        px, py, w2, wd = f_body[2], f_body[3], f_body[4], f_body[5]
+        dx, dy = xm - px, ym - py
+        head = head + w2 * (dx * rx + dy * ry) + wd * (dy * rx - dx * ry)
+    return head
+
+
 def pair_sums(scene: Scene, params: Params, a: Fields, b: Fields, f_body=None):
     """Σ_b of the momentum and continuity terms: returns (dv_x/dt, dv_y/dt, dδ/dt), each [M].
-    ``f_body`` [2] (the body force) is needed with density diffusion."""
+    ``f_body`` (the body force, as :func:`body_head` reads it) is needed with density
+    diffusion."""
     rx = a.x - b.x
     if scene.periodic_x:
         rx = rx - scene.length * jnp.round(rx / scene.length)
@@ -95,7 +113,8 @@ def pair_sums(scene: Scene, params: Params, a: Fields, b: Fields, f_body=None):
         ay = ay + (2.0 * nu * v0) * _row_dot(k, a.v - b.v)
     dd = v0 * _row_dot(f, vr)  # (eq. 3)
     if scene.density_diffusion:  # δ-SPH, hydrostatic part removed
-        dyn = (a.delta - b.delta) - (f_body[0] * rx + f_body[1] * ry) / params.c_s**2
+        head = body_head(f_body, a.x - 0.5 * rx, a.y - 0.5 * ry, rx, ry)
+        dyn = (a.delta - b.delta) - head / params.c_s**2
         coef = 2.0 * params.diffusion * scene.h * params.c_s * v0
         dd = dd + coef * _row_dot(f, dyn)
     return ax, ay, dd

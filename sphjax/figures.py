@@ -14,7 +14,7 @@ import numpy as np
 
 from .tank import period_maxima
 
-__all__ = ["run_figures", "response_figure", "fit_figure"]
+__all__ = ["run_figures", "loads_figure", "response_figure", "fit_figure"]
 
 
 def Figure(**kw):
@@ -54,6 +54,33 @@ def run_figures(out, length, depth, t, eta, probes, snaps, title="") -> list[str
     fig.tight_layout()
     fig.savefig(base + "-vorticity.png", dpi=120)
     return [base + "-probes.png", base + "-vorticity.png"]
+
+
+def loads_figure(out, t, loads: dict, title="") -> str:
+    """Write ``STEM-loads.png`` beside ``out``: the liquid's force on the tank [N/m] (both
+    laboratory axes) and its moment about the pivot [N m/m] against ``t`` [s], and the wall
+    pressure [Pa] at each sensor when ``loads`` has ``pressure`` (with ``sensor_xy``)."""
+    base = os.path.splitext(out)[0]
+    has_p = "pressure" in loads
+    fig = Figure(figsize=(8, 6 if has_p else 4.5))
+    axes = fig.subplots(3 if has_p else 2, 1, sharex=True)
+    f = np.asarray(loads["force"])
+    axes[0].plot(t, f[:, 0], label="F_x (base shear)")
+    axes[0].plot(t, f[:, 1] - np.mean(f[:, 1]), label="F_y − its mean (the weight)")
+    axes[0].set_ylabel("force [N/m]")
+    axes[0].legend(fontsize=8)
+    axes[0].set_title(title)
+    axes[1].plot(t, loads["moment"])
+    axes[1].set_ylabel("moment [N m/m]")
+    if has_p:
+        for j, (x, y) in enumerate(np.asarray(loads["sensor_xy"])):
+            axes[2].plot(t, np.asarray(loads["pressure"])[:, j], label=f"({x:g}, {y:g}) m")
+        axes[2].set_ylabel("pressure [Pa]")
+        axes[2].legend(fontsize=8)
+    axes[-1].set_xlabel("t [s]")
+    fig.tight_layout()
+    fig.savefig(base + "-loads.png", dpi=120)
+    return base + "-loads.png"
 
 
 def response_figure(data: dict, path, title: str | None = None) -> None:

@@ -54,7 +54,7 @@ import numpy as np
 
 from .blocks import in_blocks
 from .config import GhostPressure, Scene, Viscosity
-from .equations import Fields, pair_sums
+from .equations import Fields, body_head, pair_sums
 from .kernels import Kernel
 from .walls import band_geometry, band_mask, image_map, images
 
@@ -101,9 +101,11 @@ class Coefficients(NamedTuple):
 
 
 def scalars(scene: Scene, params, f_body, dtype):
-    """The kernel's scalar row [11]: h, V0, ν, α, c_s, ε, δ, f_x, f_y, length, and the
-    bands' radius (the support). A coefficient of a term the scene lacks is 0, not read
-    from ``params``, so that it is not traced."""
+    """The kernel's scalar row [15]: h, V0, ν, α, c_s, ε, δ, f_x, f_y, length, the bands'
+    radius (the support), and the rolling tank's pivot p_x, p_y, θ'² and θ'' (0 when it
+    does not roll). ``f_body`` is the body force's affine part as
+    :func:`sphjax.equations.body_head` reads it. A coefficient of a term the scene lacks is 0,
+    not read from ``params``, so that it is not traced."""
     viscous = scene.viscosity in (Viscosity.CLEARY, Viscosity.MORRIS)
     vals = [
         scene.h,
@@ -117,6 +119,7 @@ def scalars(scene: Scene, params, f_body, dtype):
         f_body[1],
         scene.length,
         scene.support,
+        *(f_body[2:6] if scene.roll else (0.0,) * 4),
     ]
     return jnp.stack([jnp.asarray(v, dtype) for v in vals])
 
@@ -155,8 +158,13 @@ def _library_path() -> Path:
     import jaxlib
 
     key = hashlib.sha256()
-    for part in (_SOURCE.read_bytes(), " ".join(_FLAGS).encode(), jaxlib.__version__.encode(),
-                 platform.machine().encode(), _cpu_model().encode()):
+    for part in (
+        _SOURCE.read_bytes(),
+        " ".join(_FLAGS).encode(),
+        jaxlib.__version__.encode(),
+        platform.machine().encode(),
+        _cpu_model().encode(),
+    ):
         key.update(part)
     return _cache_dir() / f"pairs-{key.hexdigest()[:16]}.so"
 
@@ -192,8 +200,10 @@ def _load():
             return _state.get("lib")
         try:
             lib = ctypes.CDLL(str(build()))
-            for name, sym in (("sphjax_pairs_f32", "SphjaxPairsF32"),
-                              ("sphjax_pairs_f64", "SphjaxPairsF64")):
+            for name, sym in (
+                ("sphjax_pairs_f32", "SphjaxPairsF32"),
+                ("sphjax_pairs_f64", "SphjaxPairsF64"),
+            ):
                 jax.ffi.register_ffi_target(
                     name, jax.ffi.pycapsule(getattr(lib, sym)), platform="cpu"
                 )
@@ -251,13 +261,15 @@ def bands(scene: Scene, x, capacity):
     return jnp.concatenate(rows), jnp.concatenate(fams), jnp.stack(need)
 
 
-def pair_forces_reference(scene: Scene, capacity, fields, idx, fams, scal):
+def pair_forces_reference(scene: Scene, capacity, fields, idx, fams, scal, walls_only=False):
     """The sums of :func:`pair_forces` on the XLA path: gathers and :func:`pair_sums`, in
     blocks of targets (:func:`sphjax.blocks.in_blocks`), the ghost bands with ``capacity``."""
     n = idx.shape[0]
     one = lambda ghost: lambda tg, nr, mp: reference_rows(scene, ghost, fields, tg, nr, mp.T, scal)
-    maps0 = jnp.zeros((n, 1), fields.dtype)
-    ax, ay, dd = in_blocks(one(False), jnp.arange(n), idx, maps0)
+    if walls_only:
+        ax = ay = dd = jnp.zeros((n,), fields.dtype)
+    else:
+        ax, ay, dd = in_blocks(one(False), jnp.arange(n), idx, jnp.zeros((n, 1), fields.dtype))
     if fams.shape[0]:
         x = fields[:n, :2]
         band, fam, _ = bands(scene, x, capacity)
@@ -274,7 +286,7 @@ def reference_rows(scene: Scene, ghost: bool, fields, targets, nbrs, maps, scal)
     fluid pairs, or (``ghost``) of the ghost pairs, the images under each row's map
     ``maps`` [8, M] of its neighbours and of itself."""
     coef = Coefficients(scal[2], 1.0, scal[3], scal[4], scal[5], scal[6])
-    f_body = scal[7:9]
+    f_body = jnp.concatenate([scal[7:9], scal[11:15]]) if scene.roll else scal[7:9]
     a = Fields(*(f[:, None] for f in _gathered(fields, targets)))
     if not ghost:
         return pair_sums(scene, coef, a, _gathered(fields, nbrs), f_body)
@@ -285,7 +297,7 @@ def reference_rows(scene: Scene, ghost: bool, fields, targets, nbrs, maps, scal)
     gu, gv = cu + su * b.u, cv + sv * b.v
     if scene.ghost_pressure is GhostPressure.HYDROSTATIC:
         # P_g = P_b + ρ_b f·(x_g − x_b): the wall's Neumann condition ∂P/∂n = ρ f·n.
-        head = f_body[0] * (gx - b.x) + f_body[1] * (gy - b.y)
+        head = body_head(f_body, 0.5 * (gx + b.x), 0.5 * (gy + b.y), gx - b.x, gy - b.y)
         g_pterm = (fields[:, 7][cand] + (1.0 + b.delta) * head) * b.inv * b.inv
         # The ghost's density carries the same head (first order), so that density
         # diffusion sees the hydrostatic state across the wall.
@@ -295,7 +307,7 @@ def reference_rows(scene: Scene, ghost: bool, fields, targets, nbrs, maps, scal)
     return pair_sums(scene, coef, a, Fields(gx, gy, gu, gv, g_pterm, b.inv, g_delta), f_body)
 
 
-def _kernel_call(scene: Scene, fields, idx, fams, scal):
+def _kernel_call(scene: Scene, fields, idx, fams, scal, walls_only=False):
     name = {np.dtype("float32"): "sphjax_pairs_f32", np.dtype("float64"): "sphjax_pairs_f64"}
     dtype = np.dtype(fields.dtype)
     if dtype not in name:
@@ -318,27 +330,31 @@ def _kernel_call(scene: Scene, fields, idx, fams, scal):
         hydrostatic=scene.ghost_pressure is GhostPressure.HYDROSTATIC,
         diffusion=bool(scene.density_diffusion),
         periodic=bool(scene.periodic_x),
+        rolling=bool(scene.roll),
+        walls_only=bool(walls_only),
         threads=np.int64(max(1, THREADS)),
     )
     return out[..., 0, :], out[..., 1, :], out[..., 2, :]
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
-def _kernel_forces(scene, capacity, fields, idx, fams, scal):
-    return _kernel_call(scene, fields, idx, fams, scal)
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 6))
+def _kernel_forces(scene, capacity, fields, idx, fams, scal, walls_only=False):
+    return _kernel_call(scene, fields, idx, fams, scal, walls_only)
 
 
 @_kernel_forces.defjvp
-def _kernel_forces_jvp(scene, capacity, primals, tangents):
+def _kernel_forces_jvp(scene, capacity, walls_only, primals, tangents):
     """The kernel's value, with the reference's tangent."""
-    out = _kernel_forces(scene, capacity, *primals)
-    ref = lambda *p: pair_forces_reference(scene, capacity, *p)
+    out = _kernel_forces(scene, capacity, *primals, walls_only)
+    ref = lambda *p: pair_forces_reference(scene, capacity, *p, walls_only)
     return out, jax.jvp(ref, tuple(primals), tuple(tangents))[1]
 
 
-def pair_forces(scene: Scene, capacity, fields, idx, fams, scal, *, kernel=None):
+def pair_forces(scene: Scene, capacity, fields, idx, fams, scal, *, kernel=None,
+                walls_only=False):  # fmt: skip
     """(dv_x/dt, dv_y/dt, dδ/dt) [n] from every pair: the fluid neighbours of each particle
-    and the ghosts of the walls and corners whose bands hold it (the body force not added).
+    and the ghosts of the walls and corners whose bands hold it (the body force not added);
+    with ``walls_only``, from the ghost pairs alone (what the walls do to the liquid).
 
     ``capacity``: the ghost bands' capacities (the XLA path's; static). ``fields``
     [n + 1, 8] (:data:`FIELDS`, the pad particle last), ``idx`` [n, K] padded with n,
@@ -348,5 +364,5 @@ def pair_forces(scene: Scene, capacity, fields, idx, fams, scal, *, kernel=None)
     if kernel is None:
         kernel = use_kernel()
     if kernel:
-        return _kernel_forces(scene, tuple(capacity), fields, idx, fams, scal)
-    return pair_forces_reference(scene, tuple(capacity), fields, idx, fams, scal)
+        return _kernel_forces(scene, tuple(capacity), fields, idx, fams, scal, walls_only)
+    return pair_forces_reference(scene, tuple(capacity), fields, idx, fams, scal, walls_only)

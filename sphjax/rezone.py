@@ -28,8 +28,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from .config import ConfigError, Params, Scene
+from .equations import body_head
 from .kernels import kernel_w
-from .motion import body_force
+from .motion import affine_field, frame
 from .walls import image_map, images
 
 __all__ = ["rezone", "lattice_shape", "with_rezoning"]
@@ -54,13 +55,13 @@ def _sources(scene: Scene, params: Params, x, v, delta, t):
     """Particles and their wall images (for Shepard sums): positions [S, 2], velocities
     [S, 2], δ [S]."""
     xs, vs, ds = [x], [v], [delta]
-    f = body_force(scene, params, t)
+    f = affine_field(frame(scene, params, t))
     for im in images(scene):
         m = image_map(scene, params, im)
         gx, gy = m.ox + m.sx * x[:, 0], m.oy + m.sy * x[:, 1]
         xs.append(jnp.stack([gx, gy], axis=-1))
         vs.append(jnp.stack([m.cu + m.su * v[:, 0], m.cv + m.sv * v[:, 1]], axis=-1))
-        head = f[0] * (gx - x[:, 0]) + f[1] * (gy - x[:, 1])
+        head = body_head(f, 0.5 * (gx + x[:, 0]), 0.5 * (gy + x[:, 1]), gx - x[:, 0], gy - x[:, 1])
         ds.append(delta + head / params.c_s**2)
     return jnp.concatenate(xs), jnp.concatenate(vs), jnp.concatenate(ds)
 

@@ -267,6 +267,18 @@ def run(
     return driver.result()
 
 
+def _check_series_covers(scene: Scene, params: Params, duration: float) -> None:
+    """Refuse a run longer than its motion's time series (the motion would stop)."""
+    if not scene.motion_samples:
+        return
+    end = np.asarray(params.series_t0) + np.asarray(params.series_dt) * (scene.motion_samples - 1)
+    if np.any(duration > end * (1 + 1e-9)):
+        raise ConfigError(
+            f"the run lasts {duration:.6g} s but its motion series ends at t = {np.min(end):.6g}"
+            " s: give a longer series, or a shorter run"
+        )
+
+
 @dataclasses.dataclass(frozen=True)
 class RunPlan:
     """How :func:`run` advances: ``n_steps`` steps of ``dt`` [s] (one per member of a batch
@@ -305,6 +317,7 @@ class RunPlan:
         n_steps, dt = choose_dt(scene, params, t_end, n_steps, dt, dt_factor, allow_unstable_dt)
         if n_steps <= 0:
             raise ConfigError(f"n_steps={n_steps} must be > 0")
+        _check_series_covers(scene, params, n_steps * np.max(np.asarray(dt)))
         # Without observables, record only t once per chunk so that the run is still chunked
         # (overflow re-runs, blow-up checks and checkpoints happen between chunks).
         record_every = min(n_steps, chunk_steps) if record_every is None else int(record_every)

@@ -36,6 +36,8 @@ __all__ = [
 ]
 
 Observe = Callable[[Scene, Params, State], Any]
+# An observable with a true ``needs_neighbours`` attribute is called as
+# ``observe(scene, params, state, neighbours)`` (the loads on the tank: sphjax.loads).
 
 
 def stack_params(params_list) -> Params:
@@ -113,16 +115,18 @@ def simulate(
     carry_bytes = sum(leaf.size * leaf.dtype.itemsize for leaf in jax.tree.leaves((state, nb)))
     levels = remat_levels(remat, n_steps, carry_bytes)
 
-    def observe_one(p, s):
+    with_nb = getattr(observe, "needs_neighbours", False)
+
+    def observe_one(p, s, nb):
         out = {"t": s.t}
         if observe is not None:
-            out.update(observe(scene, p, s))
+            out.update(observe(scene, p, s, nb) if with_nb else observe(scene, p, s))
         return out
 
     one_step = _step_fn(scene, params, dt, batched)
 
-    def record(s):
-        return jax.vmap(observe_one)(params, s) if batched else observe_one(params, s)
+    def record(s, nb):
+        return jax.vmap(observe_one)(params, s, nb) if batched else observe_one(params, s, nb)
 
     if levels >= 1:  # keep a step's carry, not its intermediates: recompute the step
         one_step = jax.checkpoint(one_step, prevent_cse=False)
@@ -135,7 +139,7 @@ def simulate(
 
     def one_record(carry, _):
         carry, _ = nested_scan(one_step, carry, record_every, inner)
-        out = record(carry[0])
+        out = record(carry[0], carry[1])
         if between_records is not None:
             s, n, count = carry
             s = (

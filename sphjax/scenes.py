@@ -194,10 +194,18 @@ def sloshing_tank(
     kernel: Kernel = Kernel.GAUSSIAN,
     start: Start = Start.TANK_REST,
     ramp_periods: float = 2.0,
+    heave: float = 0.0,
+    roll: float = 0.0,
+    phase=(0.0, 0.0, 0.0),
+    pivot=None,
     dtype=None,
 ):
     """The paper's swaying tank (§II): liquid of depth H in a tank L long, swayed as
     x_T = A sin(ωt); defaults are glycerine (Table I) at ω/ω1 = 1.2, no-slip walls.
+
+    ``heave`` A_y [m] and ``roll`` Θ [rad] add heave and roll at the same ω
+    (:mod:`sphjax.motion`), with ``phase`` (φ_x, φ_y, φ_θ) [rad], about ``pivot`` (x, y) [m]
+    in tank coordinates (default: the tank's centre). ``amplitude = 0`` leaves the sway out.
 
     ω1 follows the depth: ω1 = √(g k tanh(kH)), k = π/L (eq. 1). c_s = 10 · 2√(gH).
 
@@ -219,7 +227,9 @@ def sloshing_tank(
         kernel=kernel,
         viscosity=Viscosity.CLEARY,
         wall_condition=wall_condition,
-        sway=True,
+        sway=amplitude > 0 or not (heave > 0 or roll > 0),
+        heave=heave > 0,
+        roll=roll > 0,
         start=start,
         ramp_periods=ramp_periods,
     )
@@ -229,6 +239,10 @@ def sloshing_tank(
         c_s=20.0 * math.sqrt(G * depth),
         amplitude=amplitude,
         omega=omega,
+        heave=heave,
+        roll=roll,
+        phase=phase,
+        pivot=(0.5 * length, 0.5 * height) if pivot is None else pivot,
         dtype=dtype,
     )
     return scene, params

@@ -19,12 +19,15 @@ import numpy as np
 from . import scenes
 from .checks import RefusedValue, UnstableResolution, below_eq7, check_run
 from .config import ConfigError, Params, Scene, Start, Viscosity
+from .energy import budget_closure
 from .fields import bottom_profile, vorticity
 from .kernels import Kernel
+from .loads import check_sensors
 from .probes import check_probes
 from .rezone import with_rezoning
 from .run import SimulationError, batch_size, chunk_bound, run
-from .tank import ProbeDepths, excitation_period, period_maxima, plan_case, still_depth
+from .series import read_motion_csv
+from .tank import TankLoads, excitation_period, period_maxima, plan_case, still_depth
 from .theory import LIQUIDS, liquid
 
 __all__ = [
@@ -81,39 +84,32 @@ PRESETS = {
 }
 
 
-def add_case_arguments(
-    p,
-    *,
-    omega_ratio: bool = True,
-    output: str = "sphjax-out/run.h5",
-    preset: str | None = "balanced",
-):
-    """The tank-case options shared by the commands (``--omega-ratio`` unless a command
-    brings its own frequencies; ``preset``: the command's default resolution, None for a
-    command that picks its own)."""
-    p.add_argument("--liquid", choices=sorted(LIQUIDS), default="glycerine")
-    p.add_argument("--wall", choices=["free-slip", "no-slip", "no-slip-takeda"], default="no-slip")
-    if omega_ratio:
-        p.add_argument("--omega-ratio", type=float, default=1.2, help="ω/ω1 (ω1 from the depth)")
-    p.add_argument("--depth", type=float, default=0.06, help="still depth H [m]")
-    p.add_argument("--length", type=float, default=1.0, help="tank length L [m]")
-    p.add_argument("--tank-height", type=float, default=0.3, help="tank height [m]")
-    p.add_argument("--amplitude", type=float, default=0.03, help="sway amplitude A [m]")
+def add_motion_arguments(p):
+    """The tank's motion (sphjax.motion): sway, heave and roll at the excitation ω."""
     p.add_argument(
-        "--preset",
-        choices=sorted(PRESETS),
-        default=preset,
-        help="resolution, kernel and sound speed by their measured speed/accuracy trade "
-        "(docs/speed-accuracy.md" + (f"; default: {preset}" if preset else "") + "); explicit "
-        "--rows/--kernel/--sound-speed-factor/--dt-factor win",
-    )
+        "--amplitude", type=float, default=0.03,
+        help="sway amplitude A [m] (0: no sway, with --roll-deg or --heave-amplitude)",
+    )  # fmt: skip
     p.add_argument(
-        "--rows",
-        type=int,
-        default=None,
-        help="particle rows in the depth, H/dx (L/dx must be whole; default: the preset's)",
-    )
-    p.add_argument("--dx", type=float, default=None, help="particle spacing [m] (overrides --rows)")
+        "--motion-file", default=None, metavar="CSV",
+        help="the tank's motion as a time series instead of the harmonic sway: columns t [s] "
+        "and any of x, y [m], roll_deg (or the accelerations ax, ay [m/s²], roll_acc_deg); "
+        "rolled about --pivot",
+    )  # fmt: skip
+    p.add_argument("--heave-amplitude", type=float, default=0.0, help="heave amplitude [m]")
+    p.add_argument(
+        "--roll-deg", type=float, default=0.0,
+        help="roll amplitude [degrees], counter-clockwise positive, about --pivot",
+    )  # fmt: skip
+    p.add_argument(
+        "--pivot", type=str, default=None, metavar="X,Y",
+        help="the roll's pivot [m] from the floor's left end (default: the tank's centre; a "
+        "ship's tank: a point below the floor, y < 0)",
+    )  # fmt: skip
+    p.add_argument(
+        "--phase-deg", type=str, default="0,0,0", metavar="SWAY,HEAVE,ROLL",
+        help="phases [degrees] of sway, heave and roll, each q = Q sin(ωt + φ)",
+    )  # fmt: skip
     p.add_argument("--periods", type=float, default=3.0, help="duration in excitation periods")
     p.add_argument(
         "--start",
@@ -129,6 +125,24 @@ def add_case_arguments(
         default=2.0,
         help="with --start ramp: ramp duration in excitation periods",
     )
+
+
+def parse_pair(text: str | None, option: str, n: int, example: str):
+    """``n`` comma-separated finite numbers of ``option``, or None for None."""
+    if text is None:
+        return None
+    try:
+        vals = tuple(float(s) for s in text.split(","))
+    except ValueError:
+        vals = ()
+    if len(vals) != n or not all(math.isfinite(v) for v in vals):
+        raise ConfigError(f"{option} {text!r}: give {n} numbers, comma-separated (e.g. "
+                          f"{option} {example})")  # fmt: skip
+    return vals
+
+
+def _add_model_arguments(p):
+    """The model's options: kernel, sound speed, time step, viscosity and stabilisers."""
     p.add_argument("--kernel", choices=[k.value for k in Kernel], default=None)
     p.add_argument(
         "--sound-speed-factor",
@@ -174,11 +188,23 @@ def add_case_arguments(
         f"(default): every {PAPER_REZONE_INTERVAL:g} s, the paper's method, when the viscosity "
         "is below eq. 7's bound (oil at the paper's dx), else never",
     )
+
+
+def _add_output_arguments(p, output: str):
+    """What a run records and writes: probes, sensors, the output file and the display."""
     p.add_argument(
         "--probes",
         type=str,
         default=",".join(map(str, DEFAULT_PROBES)),
         help="probe distances from the left wall [m], comma-separated",
+    )
+    p.add_argument(
+        "--sensors",
+        nargs="*",
+        default=(),
+        metavar="X,Y",
+        help="wall pressure sensors [m] in the tank's frame, e.g. 0,0.01 (left wall, 1 cm up) "
+        "0.5,0 (mid floor); recorded with the loads",
     )
     p.add_argument(
         "--allow-unstable",
@@ -202,6 +228,43 @@ def add_case_arguments(
         action="store_true",
         help="no progress display (it is drawn on stderr, on a terminal only)",
     )
+
+
+def add_case_arguments(
+    p,
+    *,
+    omega_ratio: bool = True,
+    output: str = "sphjax-out/run.h5",
+    preset: str | None = "balanced",
+):
+    """The tank-case options shared by the commands (``--omega-ratio`` unless a command
+    brings its own frequencies; ``preset``: the command's default resolution, None for a
+    command that picks its own)."""
+    p.add_argument("--liquid", choices=sorted(LIQUIDS), default="glycerine")
+    p.add_argument("--wall", choices=["free-slip", "no-slip", "no-slip-takeda"], default="no-slip")
+    if omega_ratio:
+        p.add_argument("--omega-ratio", type=float, default=1.2, help="ω/ω1 (ω1 from the depth)")
+    p.add_argument("--depth", type=float, default=0.06, help="still depth H [m]")
+    p.add_argument("--length", type=float, default=1.0, help="tank length L [m]")
+    p.add_argument("--tank-height", type=float, default=0.3, help="tank height [m]")
+    add_motion_arguments(p)
+    p.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        default=preset,
+        help="resolution, kernel and sound speed by their measured speed/accuracy trade "
+        "(docs/speed-accuracy.md" + (f"; default: {preset}" if preset else "") + "); explicit "
+        "--rows/--kernel/--sound-speed-factor/--dt-factor win",
+    )
+    p.add_argument(
+        "--rows",
+        type=int,
+        default=None,
+        help="particle rows in the depth, H/dx (L/dx must be whole; default: the preset's)",
+    )
+    p.add_argument("--dx", type=float, default=None, help="particle spacing [m] (overrides --rows)")
+    _add_model_arguments(p)
+    _add_output_arguments(p, output)
 
 
 def resolve_output(path: str, name: str = "run.h5") -> str:
@@ -247,6 +310,11 @@ class CaseOptions:
     length: float = 1.0
     tank_height: float = 0.3
     amplitude: float = 0.03
+    heave_amplitude: float = 0.0
+    roll_deg: float = 0.0
+    pivot: str | None = None
+    phase_deg: str = "0,0,0"
+    motion_file: str | None = None
     rows: int | None = None
     dx: float | None = None
     periods: float | None = 3.0
@@ -260,6 +328,7 @@ class CaseOptions:
     shifting: float | None = None
     rezone_interval: float | str | None = "auto"
     probes: tuple[float, ...] | None = DEFAULT_PROBES
+    sensors: tuple = ()
     allow_unstable: bool = False
     output: str | None = None
     no_figures: bool = False
@@ -281,6 +350,10 @@ class CaseOptions:
                 raw[key] = value
         if isinstance(raw.get("probes"), str):
             raw["probes"] = parse_probes(raw["probes"])
+        raw["sensors"] = tuple(
+            s if isinstance(s, tuple) else parse_pair(s, "--sensors", 2, "0,0.01")
+            for s in raw.get("sensors") or ()
+        )
         if raw.get("output") is not None:
             raw["output"] = resolve_output(raw["output"], getattr(a, "output_name", "run.h5"))
         return cls(**raw)
@@ -322,13 +395,9 @@ def _finite(v) -> bool:
     return isinstance(v, (int, float)) and math.isfinite(v)
 
 
-def build_case(o: CaseOptions) -> TankCase:
-    """The tank case of the options; refuses, before any compute, every option that cannot
-    give a run (naming the option, its value and one that works) and a resolution that
-    cannot be stable for the liquid (:func:`refuse`) unless ``allow_unstable``. Resolves
-    ``rezone_interval``/``delta_sph`` "auto" to the paper's 0.1 s rezoning and δ-SPH 0.1
-    below eq. 7's bound, else off."""
-    liq = liquid(o.liquid)
+def _checked_spacing(o: CaseOptions) -> float:
+    """dx [m] of the options, refused unless it divides the depth whole and the depth leaves
+    room in the tank."""
     if o.dx is None:
         rows = PRESETS["balanced"]["rows"]
         _must(o.rows >= 1, "--rows", o.rows, "≥ 1 (particle rows in the depth)", rows)
@@ -352,11 +421,48 @@ def build_case(o: CaseOptions) -> TankCase:
             f"--depth {o.depth} m fills the tank (--tank-height {o.tank_height} m): give "
             f"--tank-height ≥ {2 * o.depth:g}"
         )
+    return dx
+
+
+def _check_motion_options(o: CaseOptions) -> None:
+    """The excitation's options: frequency, amplitudes and the roll angle."""
     _must(
         _finite(o.omega_ratio) and o.omega_ratio > 0, "--omega-ratio", o.omega_ratio,
         "finite and > 0", 1.2,
     )  # fmt: skip
-    _must(_finite(o.amplitude), "--amplitude", o.amplitude, "finite [m]", 0.03)
+    _must(_finite(o.amplitude) and o.amplitude >= 0, "--amplitude", o.amplitude, "≥ 0 [m]", 0.03)
+    _must(_finite(o.heave_amplitude) and o.heave_amplitude >= 0, "--heave-amplitude",
+          o.heave_amplitude, "≥ 0 [m]", 0.005)  # fmt: skip
+    _must(_finite(o.roll_deg) and 0 <= o.roll_deg < 90, "--roll-deg", o.roll_deg,
+          "in [0, 90) degrees", 4)  # fmt: skip
+
+
+def _with_motion_file(scene: Scene, params: Params, o: CaseOptions):
+    """The case driven by ``--motion-file`` (:func:`sphjax.series.read_motion_csv`) instead of
+    the harmonic motion: the DOFs the file gives, its spline coefficients."""
+    if o.roll_deg or o.heave_amplitude:
+        raise ConfigError(
+            "--motion-file replaces the harmonic motion: leave out --roll-deg and "
+            "--heave-amplitude (give the roll and heave as columns of the file)"
+        )
+    series = read_motion_csv(o.motion_file)
+    flags = {d: d in series.dofs for d in ("sway", "heave", "roll")}
+    scene = scene.replace(motion_samples=series.values.shape[1], **flags)
+    params = params.replace(series=series.coefficients(), series_t0=series.t0, series_dt=series.dt)
+    return scene, params
+
+
+def build_case(o: CaseOptions) -> TankCase:
+    """The tank case of the options; refuses, before any compute, every option that cannot
+    give a run (naming the option, its value and one that works) and a resolution that
+    cannot be stable for the liquid (:func:`refuse`) unless ``allow_unstable``. Resolves
+    ``rezone_interval``/``delta_sph`` "auto" to the paper's 0.1 s rezoning and δ-SPH 0.1
+    below eq. 7's bound, else off."""
+    liq = liquid(o.liquid)
+    dx = _checked_spacing(o)
+    _check_motion_options(o)
+    pivot = parse_pair(o.pivot, "--pivot", 2, "0.5,0.15")
+    phase = np.radians(parse_pair(o.phase_deg, "--phase-deg", 3, "0,0,90"))
     if o.periods is not None:
         _must(_finite(o.periods) and o.periods > 0, "--periods", o.periods, "finite and > 0", 3)
     _must(_finite(o.ramp_periods) and o.ramp_periods > 0, "--ramp-periods", o.ramp_periods,
@@ -379,7 +485,13 @@ def build_case(o: CaseOptions) -> TankCase:
         kernel=Kernel(o.kernel),
         start=Start(o.start),
         ramp_periods=o.ramp_periods,
+        heave=o.heave_amplitude,
+        roll=math.radians(o.roll_deg),
+        phase=tuple(phase),
+        pivot=pivot,
     )
+    if o.motion_file is not None:
+        scene, params = _with_motion_file(scene, params, o)
     params = params.replace(
         c_s=o.sound_speed_factor * math.sqrt(float(-params.gravity[1]) * o.depth)
     )
@@ -414,6 +526,8 @@ _OPTION_OF = {
     "alpha": ("--alpha", 0.1),
     "amplitude": ("--amplitude", 0.03),
     "omega": ("--omega-ratio", 1.2),
+    "heave": ("--heave-amplitude", 0.005),
+    "roll": ("--roll-deg", 4),
     "mu": ("--mu", 0.934),
 }
 
@@ -442,6 +556,8 @@ def refuse(scene: Scene, params: Params, o: CaseOptions) -> None:
         if e.field == "omega":  # ω is --omega where the command has it, else from ω/ω1
             option, example = ("--omega", 2.0) if o.omega is not None else (option, example)
             value = o.omega if o.omega is not None else o.omega_ratio
+        if e.field == "roll":
+            value = o.roll_deg
         raise ConfigError(f"{option} {value:g}: {e.reason}; give e.g. {option} {example}") from None
 
 
@@ -459,7 +575,9 @@ class CaseRun:
     """What :func:`run_case` returns (numpy; a batch has a leading member axis).
 
     t [(B,) T] record times [s]; eta [(B,) T, P] elevation above the still level [m] at
-    ``probes`` [P] (distance from the left wall [m]); period [(B,)] excitation period [s];
+    ``probes`` [P] (distance from the left wall [m]); loads: the series of
+    :class:`sphjax.tank.TankLoads` (force [(B,) T, 2], moment, pressure [(B,) T, S],
+    pressure_norm, and the sensors' points sensor_xy [S, 2]); period [(B,)] excitation period [s];
     snapshots: dict of t [S(, B)], x, v, delta, vort [S, (B,) n, ...]; steps, dt [(B,)],
     wall_time [s]; result: the :class:`sphjax.RunResult`.
     """
@@ -473,6 +591,13 @@ class CaseRun:
     dt: np.ndarray
     wall_time: float
     result: object
+    loads: dict = dataclasses.field(default_factory=dict)
+
+    def records(self) -> dict:
+        """The record series as ``sphjax run`` writes them: t, elevation, probe_x, and the
+        loads (force, moment, and with sensors pressure, pressure_norm, sensor_xy)."""
+        return {"t": self.t, "elevation": self.eta, "probe_x": np.asarray(self.probes),
+                **self.loads}  # fmt: skip
 
 
 def run_case(
@@ -489,12 +614,14 @@ def run_case(
     checkpoint=None,
     resume=None,
     allow_unstable: bool = False,
+    sensors=(),
 ) -> CaseRun:
     """Run the swaying tank for ``periods`` excitation periods (each member of a batch its own
     periods, in the same number of steps) recording the elevation at ``probes`` and
     ``snapshots`` state snapshots with vorticity; Δt is ``dt_factor`` (≤ 1) times the stable
     step (:func:`sphjax.integrate.stable_dt`). ``rezone_interval`` [s]: rezone onto the
-    lattice this often (:mod:`sphjax.rezone`). ``checkpoint``/``resume``: as
+    lattice this often (:mod:`sphjax.rezone`). ``sensors``: (x, y) points of the tank frame
+    [m] where the wall pressure is recorded, besides the loads. ``checkpoint``/``resume``: as
     :func:`sphjax.run` (a checkpoint after every snapshot). A blow-up raises
     :class:`sphjax.SimulationError` with ``.case``, the :class:`CaseRun` up to it."""
     probes = tuple(float(p) for p in probes)
@@ -506,7 +633,9 @@ def run_case(
     n_records = n_steps // record_every
     seg = math.ceil(n_records / snapshots) * record_every
     b = batch_size(params)
-    observe = ProbeDepths(probes)
+    sensors = tuple((float(x), float(y)) for x, y in sensors)
+    check_sensors(scene, sensors)
+    observe = TankLoads(probes, sensors)
     fields_fn = _fields_fn(scene, b is not None)
 
     def snapshot(s, nb):
@@ -527,9 +656,9 @@ def run_case(
         allow_unstable=allow_unstable,
     )
     try:
-        return _case(scene, params, probes, run(scene, params, **kw))
+        return _case(scene, params, probes, sensors, run(scene, params, **kw))
     except SimulationError as e:  # keep what was recorded before, as a CaseRun too
-        e.case = _case(scene, params, probes, e.result) if e.result is not None else None
+        e.case = None if e.result is None else _case(scene, params, probes, sensors, e.result)
         raise
 
 
@@ -552,9 +681,16 @@ def _fields_fn(scene: Scene, batched: bool):
     return jax.jit(jax.vmap(fields) if batched else fields)
 
 
-def _case(scene, params, probes, res) -> CaseRun:
+LOAD_RECORDS = ("force", "moment", "pressure", "pressure_norm")
+ENERGY_RECORDS = ("kinetic", "elastic", "body_power", "D_physical", "D_artificial", "tank_power")
+
+
+def _case(scene, params, probes, sensors, res) -> CaseRun:
     depth = still_depth(scene)
     records = res.records or {"t": np.zeros((0,)), "depth": np.zeros((0, len(probes)))}
+    loads = {k: records[k] for k in (*LOAD_RECORDS, *ENERGY_RECORDS) if k in records}
+    if sensors:
+        loads["sensor_xy"] = np.asarray(sensors)
     return CaseRun(
         t=records["t"],
         eta=records["depth"] - depth,
@@ -565,7 +701,44 @@ def _case(scene, params, probes, res) -> CaseRun:
         dt=res.dt,
         wall_time=res.wall_time,
         result=res,
+        loads=loads,
     )
+
+
+def load_summary(t, loads: dict, period: float, sway=None) -> dict:
+    """The loads' per-period maxima (mean ± std over whole periods, as the probes'; None when
+    the record is shorter than a period) of |F_x| [N/m] (the base shear), |M| [N m/m] and,
+    per sensor, the pressure [Pa]; the mean F_y (the liquid's weight, −ρ0 g L H at rest); and
+    the energy budget of each whole period (:func:`sphjax.energy.budget_closure`: the
+    dissipated energy, the tank's work E_d, the closure error). ``sway``: (A [m], ω
+    [rad/s], the liquid's mass M [kg/m]) of a harmonic sway, for which each period also
+    gets the equivalent viscous damping c_eq = E_d / (π ω A²) [N s/m²] (the dashpot that
+    would dissipate E_d at this motion) and ζ_eq = c_eq / (2 M ω), relative to the whole
+    liquid's mass."""
+
+    def stats(series):
+        maxima, mean, std = period_maxima(t, np.asarray(series), float(period))
+        whole = len(maxima) > 0
+        return {"per_period_max": [float(m) for m in maxima],
+                "mean": float(mean) if whole else None, "std": float(std) if whole else None,
+                "max": float(np.max(series)) if len(series) else None}  # fmt: skip
+
+    if "force" not in loads:
+        return {}
+    f = np.asarray(loads["force"])
+    out = {"force_x_abs": stats(np.abs(f[:, 0])), "moment_abs": stats(np.abs(loads["moment"])),
+           "force_y_mean": float(np.mean(f[:, 1])) if len(f) else None}  # fmt: skip
+    if "pressure" in loads:
+        out["pressure"] = {f"{x:g},{y:g}": stats(np.asarray(loads["pressure"])[:, j])
+                           for j, (x, y) in enumerate(loads["sensor_xy"])}  # fmt: skip
+    if "tank_power" in loads:
+        out["energy"] = budget_closure(t, loads, float(period))
+        if sway is not None:
+            amp, w, mass = sway
+            for row in out["energy"]:
+                row["c_eq"] = row["tank_work"] / (math.pi * w * amp * amp)
+                row["zeta_eq"] = row["c_eq"] / (2.0 * mass * w)
+    return out
 
 
 def probe_summary(t, eta, period: float, probes) -> dict:

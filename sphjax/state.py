@@ -8,7 +8,7 @@ import jax.numpy as jnp
 
 from .config import Params, Scene, Start
 from .eos import delta_from_pressure
-from .motion import tank_velocity
+from .motion import body_force, lab_rest_velocity
 
 __all__ = ["State", "initial_state"]
 
@@ -50,9 +50,11 @@ def initial_state(scene: Scene, params: Params, velocity=(0.0, 0.0)) -> State:
 
     ``scene.start`` sets the tank-frame velocity of a swaying tank (added to ``velocity``):
     ``TANK_REST`` and ``RAMP`` none (the ramped tank starts at rest, x_T'(0) = 0);
-    ``LAB_REST`` the liquid at rest in the laboratory, −x_T'(0) = (−Aω, 0) in the tank frame.
-    The body force at t = 0 is gravity alone for every start (sin 0 = 0; r(0) = r''(0) = 0),
-    so the hydrostatic density is the equilibrium one for all three.
+    ``LAB_REST`` the liquid at rest in the laboratory (:func:`sphjax.motion.lab_rest_velocity`:
+    (−Aω, 0) for the paper's sway). The density is hydrostatic under the vertical component of
+    the tank-frame body force at t = 0 (:func:`sphjax.motion.body_force`): gravity alone for
+    the paper's sway at every start (sin 0 = 0; r(0) = r''(0) = 0), −g cos Θ for a tank held
+    at a roll angle Θ (whose flat start then sloshes towards the tilted surface).
     """
     dtype = params.dtype
     x = jnp.asarray(scene.lattice(), dtype=dtype)
@@ -62,13 +64,12 @@ def initial_state(scene: Scene, params: Params, velocity=(0.0, 0.0)) -> State:
         nx, ny = scene.block_shape(b)
         tops.append(jnp.full((nx * ny,), b.y1, dtype=dtype))
     top = jnp.concatenate(tops)
-    p = -params.gravity[1] * (top - x[:, 1])  # P/ρ0 = g (y_top − y)
+    g_y = body_force(scene, params, jnp.zeros((), dtype))[1] if scene.moving else params.gravity[1]
+    p = -g_y * (top - x[:, 1])  # P/ρ0 = g (y_top − y)
     delta = delta_from_pressure(p, params.c_s)
-    v0 = jnp.asarray(velocity, dtype=dtype)
+    v = jnp.broadcast_to(jnp.asarray(velocity, dtype=dtype), x.shape)
     if scene.start is Start.LAB_REST:
-        u_tank = tank_velocity(scene, params, jnp.zeros((), dtype))
-        v0 = v0 - jnp.stack([u_tank, jnp.zeros_like(u_tank)]).astype(dtype)
-    v = jnp.broadcast_to(v0, x.shape)
+        v = v + lab_rest_velocity(scene, params, x)
     zero = jnp.zeros((), dtype)
     return State(
         x=x,

@@ -15,6 +15,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .config import ConfigError, Params, Scene
+from .energy import energy_terms
+from .loads import tank_loads, wall_pressure
 from .probes import depth_at
 from .run import choose_dt, chunk_bound
 
@@ -25,6 +27,7 @@ __all__ = [
     "plan_batch",
     "plan_fit",
     "ProbeDepths",
+    "TankLoads",
     "WINDOW_TOLERANCE",
     "period_windows",
     "period_maxima",
@@ -157,6 +160,32 @@ class ProbeDepths:
 
     def __call__(self, scene, params, s):
         return {"depth": depth_at(scene, s.x, jnp.asarray(self.probes, s.x.dtype))}
+
+
+@dataclasses.dataclass(frozen=True)
+class TankLoads:
+    """The observable of ``sphjax run``: the probes' depths (as :class:`ProbeDepths`), the
+    liquid's load on the tank (``force`` [2] [N/m] in the laboratory's axes, ``moment``
+    [N m/m] about the pivot: :func:`sphjax.loads.tank_loads`), the energy budget's terms
+    (:func:`sphjax.energy.energy_terms`: ``kinetic``, ``elastic``, ``body_power``, the
+    dissipation ``D_physical`` or ``D_artificial``, ``tank_power``) and, with ``sensors``
+    ((x, y) points of the tank frame [m]), ``pressure`` [S] [Pa] and its normalisation
+    ``pressure_norm`` [S] (:func:`sphjax.loads.wall_pressure`)."""
+
+    probes: tuple[float, ...]
+    sensors: tuple[tuple[float, float], ...] = ()
+    needs_neighbours = True  # called with the neighbour list (sphjax.scan.Observe)
+
+    def __call__(self, scene, params, s, nb):
+        out = ProbeDepths(self.probes)(scene, params, s)
+        out.update(tank_loads(scene, params, s.x, s.v, s.delta, s.t, nb))
+        out.update(energy_terms(scene, params, s.x, s.v, s.delta, s.t, nb))
+        if self.sensors:
+            xy = jnp.asarray(self.sensors, s.x.dtype)
+            out["pressure"], out["pressure_norm"] = wall_pressure(
+                scene, params, s.x, s.delta, s.t, xy
+            )
+        return out
 
 
 # ---- per-period windows ----------------------------------------------------------------------

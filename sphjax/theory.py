@@ -1,4 +1,5 @@
-"""Closed forms of the paper (§II, §IV): liquids, ω1, Re, We, stability and Blasius.
+"""Closed forms of the paper (§II, §IV): liquids, ω1, Re, We, stability and Blasius; and the
+linear sloshing force on a swayed tank.
 
 Table I liquids (SI): ρ [kg/m³], μ [Pa s], σ [N/m]. Characteristic length H (the still
 depth) and velocity √(gH) (paper §II-B).
@@ -21,6 +22,7 @@ __all__ = [
     "max_stable_dx",
     "min_particles",
     "blasius_thickness",
+    "sway_force_factor",
 ]
 
 
@@ -98,3 +100,25 @@ def min_particles(length: float, depth: float, re: float, **kw) -> float:
 def blasius_thickness(x: float, depth: float, re: float) -> float:
     """Laminar boundary-layer thickness δ ≈ √(2 x H / Re) at distance x [m] (eq. 9)."""
     return math.sqrt(2.0 * x * depth / re)
+
+
+def sway_force_factor(length: float, depth: float, omega: float, g: float = G, modes=200):
+    """The liquid's horizontal force on a tank swayed as x_T = A sin(ωt), in linear potential
+    theory at steady state, as a multiple of the rigid-mass force: F_x = κ(ω) M A ω² sin(ωt),
+    M = ρ L H per metre of span, with
+
+        κ(ω) = 1 + Σ_{m odd} 8 tanh(k_m H) ω² / (m² π² k_m H (ω_m² − ω²)),
+        k_m = m π / L,   ω_m² = g k_m tanh(k_m H)
+
+    (the tank frame's potential expanded in the antisymmetric modes, and the force as the
+    rate of change of the liquid's momentum; Faltinsen & Timokha, *Sloshing*, 2009, §5).
+    κ → 1 as ω → 0, the liquid moving as a rigid mass; it changes sign through each odd
+    mode's resonance. The first ``modes`` odd modes are summed (their terms fall as m⁻³)."""
+    total = 1.0
+    for j in range(modes):
+        m = 2 * j + 1
+        k = m * math.pi / length
+        th = math.tanh(k * depth)
+        wm2 = g * k * th
+        total += 8.0 * th * omega**2 / (m * m * math.pi**2 * k * depth * (wm2 - omega**2))
+    return total

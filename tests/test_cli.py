@@ -60,6 +60,44 @@ def test_run_writes_hdf5_json_and_figures(tmp_path, capsys):
     assert (tmp_path / "r-vorticity.png").stat().st_size > 0
 
 
+def test_a_rolling_tank_writes_its_loads_and_wall_pressures(tmp_path, capsys):
+    """``--roll-deg 4 --amplitude 0 --sensors ...``: the run records the liquid's force and
+    moment on the tank and the pressure at each sensor, in the HDF5 and the summary, and
+    draws them; at the start the force's vertical part is the liquid's weight."""
+    out = tmp_path / "r.h5"
+    argv = [
+        "run",
+        "--rows",
+        "3",
+        "--periods",
+        "0.25",
+        "--snapshots",
+        "2",
+        "--roll-deg",
+        "4",
+        "--amplitude",
+        "0",
+        "--sensors",
+        "0,0.01",
+        "0.5,0",
+        "--output",
+        str(out),
+        "--json",
+    ]
+    assert main(argv) == 0  # fmt: skip
+    summary = json.loads(capsys.readouterr().out)
+    assert set(summary["loads"]["pressure"]) == {"0,0.01", "0.5,0"}
+    rec = read_result(out)["records"]
+    t = rec["t"].shape[0]
+    assert rec["force"].shape == (t, 2) and rec["moment"].shape == (t,)
+    assert rec["pressure"].shape == (t, 2) and rec["sensor_xy"].shape == (2, 2)
+    weight = 1261.0 * 9.81 * 1.0 * 0.06
+    assert abs(rec["force"][0, 1] + weight) <= 0.05 * weight, rec["force"][0]
+    assert (tmp_path / "r-loads.png").stat().st_size > 0
+    assert main(["run", "--rows", "3", "--sensors", "0,0.5", "--output", str(out)]) == 2
+    assert "pressure sensor at (0, 0.5) m lies outside the tank" in capsys.readouterr().err
+
+
 def test_unstable_resolution_is_refused_with_a_spacing_the_command_accepts(capsys):
     """Oil at H/dx = 3 is refused (eq. 7 by more than its margin) naming --rows N, and
     --rows N is accepted: the smallest whole number of rows that also divides the length."""

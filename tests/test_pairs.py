@@ -96,6 +96,9 @@ CASES = [
                                         wall_condition=WallCondition.NO_SLIP_TAKEDA)),
     ("none-mirror-diffusion", dict(viscosity=Viscosity.NONE, density_diffusion=True,
                                    ghost_pressure=GhostPressure.MIRROR)),
+    ("cleary-gauss-rolling-diffusion", dict(roll=True, heave=True, density_diffusion=True)),
+    ("morris-wendland-rolling", dict(roll=True, viscosity=Viscosity.MORRIS,
+                                     kernel=Kernel.WENDLAND_C2)),
 ]  # fmt: skip
 
 
@@ -105,11 +108,14 @@ def test_one_evaluation_matches_reference(name, changes, dtype):
     with jax.enable_x64(dtype == "float64"):
         scene, params = _tank(dtype, **changes)
         params = params.replace(alpha=0.1, diffusion=0.1, wall_velocity=jnp.array(
-            [0.0, 0.0, 0.01, -0.02], params.dtype))  # fmt: skip
-        (ak, dk, nk), (ax, dx_, nx) = _both(scene, params, *_disordered(scene, params))
+            [0.0, 0.0, 0.01, -0.02], params.dtype), roll=0.2, heave=0.002,
+            phase=[0.0, 0.3, 0.5], pivot=[0.12, -0.03])  # fmt: skip
+        x, v, d = _disordered(scene, params)
+        (ak, dk, nk), (ax, dx_, nx) = _both(scene, params, x, v, d)
         assert ak.dtype == jnp.dtype(dtype)
         # Subtract the body force so that the pairs' part itself is compared.
-        f = sphjax.motion.body_force(scene, params, 0.3)[None, :]
+        fr = sphjax.motion.frame(scene, params, 0.3)
+        f = sphjax.motion.body_force_field(fr, x, v)
         _assert_close(ak - f, ax - f, TOL[dtype], f"{name} dv/dt")
         _assert_close(dk, dx_, TOL[dtype], f"{name} dδ/dt")
         np.testing.assert_array_equal(nk, nx)
