@@ -19,7 +19,7 @@ import jax
 from . import __version__
 from .config import ConfigError
 from .devices import cpu_devices, split_cpu
-from .figures import loads_figure, response_figure, run_figures
+from .figures import loads_figure, loads_response_figure, response_figure, run_figures
 from .io import read_result
 from .sloshing import CaseOptions, add_case_arguments, build_case, refuse
 from .sweep import (
@@ -88,6 +88,18 @@ def register(sub) -> None:
         "--alphas",
         default=None,
         help="Monaghan α per member (one, or one per ω/ω1): artificial viscosity instead of μ",
+    )
+    p.add_argument(
+        "--roll-degs",
+        default=None,
+        help="roll amplitude [degrees] per member (one, or one per ω/ω1; a repeated ω/ω1 "
+        "sweeps the roll alone), about --pivot",
+    )
+    p.add_argument("--heave-amplitudes", default=None, help="heave amplitude [m] per member")
+    p.add_argument(
+        "--pivot-heights",
+        default=None,
+        help="the roll pivot's height above the floor [m] per member (x from --pivot)",
     )
     p.add_argument(
         "--duration",
@@ -177,6 +189,7 @@ class SweepOptions:
     amplitudes: tuple[float, ...] | None
     mus: tuple[float, ...] | None
     alphas: tuple[float, ...] | None
+    motion: dict  # rolls [rad], heaves [m], pivot_heights [m]: tuples or None
     duration: str
     member_steps: str
     records_per_period: int
@@ -213,13 +226,21 @@ class SweepOptions:
                 f"--periods {a.periods} must be ≥ 1 and finite (the statistic is per period; "
                 "e.g. --periods 10)"
             )
+        motion = {"rolls": floats(a.roll_degs, "--roll-degs"),
+                  "heaves": floats(a.heave_amplitudes, "--heave-amplitudes"),
+                  "pivot_heights": floats(a.pivot_heights, "--pivot-heights")}  # fmt: skip
         given = {"omega_ratio": ratios[0]}
+        if motion["rolls"] is not None:  # the case rolls: as its first member
+            given["roll_deg"] = motion["rolls"][0]
+            motion["rolls"] = tuple(math.radians(v) for v in motion["rolls"])
+        if motion["heaves"] is not None:
+            given["heave_amplitude"] = motion["heaves"][0]
         if a.preset is None and a.rows is None and a.dx is None:
             given["rows"] = QUICK_ROWS
         if alphas is not None and a.alpha is None:
             given["alpha"] = alphas[0]  # artificial viscosity; each member's α is set later
         return cls(
-            CaseOptions.from_args(a, **given), ratios, amps, mus, alphas, a.duration,
+            CaseOptions.from_args(a, **given), ratios, amps, mus, alphas, motion, a.duration,
             a.member_steps, a.records_per_period, a.devices, _member_block(a.member_block),
             a.distributed, a.coordinator, a.num_processes, a.process_id,
         )  # fmt: skip
@@ -254,8 +275,9 @@ def cmd_sweep(a) -> int:
     tc = build_case(dataclasses.replace(c, allow_unstable=True) if o.mus else c)
     scene, params = tc.scene, tc.params
     batch = sweep_params(
-        scene, params, o.omega_ratios, amplitudes=o.amplitudes, mus=o.mus, alphas=o.alphas
-    )
+        scene, params, o.omega_ratios, amplitudes=o.amplitudes, mus=o.mus, alphas=o.alphas,
+        **o.motion,
+    )  # fmt: skip
     refuse(scene, batch, c)
     devices = jax.devices()
     if o.devices is not None:
@@ -298,10 +320,12 @@ def cmd_sweep(a) -> int:
     write_sweep(c.output, scene, sw, meta=meta)
     fig = os.path.splitext(c.output)[0] + "-response.png"
     if not c.no_figures:
-        response_figure(read_sweep(c.output), fig)
+        data = read_sweep(c.output)
+        response_figure(data, fig)
+        loads_fig = loads_response_figure(data, fig.replace("-response.png", "-loads.png"))
     out = {**meta, **summary(sw)}
     if not c.no_figures:
-        out["figure"] = fig
+        out["figure"], out["loads_figure"] = fig, loads_fig
     if c.json:
         print(json.dumps(out, indent=2))
         return 0
@@ -311,15 +335,16 @@ def cmd_sweep(a) -> int:
         f"rebuilds, {sw.n_retries} chunk re-runs after overflow) → {c.output}"
     )
     head = "  ω/ω1   " + "".join(f"{xp * 100:>5g} cm [mm]   " for xp in sw.probes)
-    print(head)
+    print(head + "|F_x| [N/m]  E_d [J/m]")
     for i, r in enumerate(sw.omega_ratio):
         cells = "".join(
             f"{sw.mean[i, j] * 1e3:7.2f} ± {sw.std[i, j] * 1e3:5.2f}  "
             for j in range(len(sw.probes))
         )
-        print(f"  {r:5.3g}  {cells}")
+        loads = f"{sw.loads['force_x'][i]:10.3g}  {sw.loads['tank_work'][i]:9.3g}"
+        print(f"  {r:5.3g}  {cells}{loads}")
     if not c.no_figures:
-        print(f"  figure: {fig}")
+        print(f"  figures: {fig}, {loads_fig}")
     return 0
 
 
@@ -334,8 +359,10 @@ def cmd_plot(a) -> int:
     try:
         if sweep:
             path = base + "-response.png"
-            response_figure(read_sweep(a.result), path)
-            written = [path]
+            data = read_sweep(a.result)
+            response_figure(data, path)
+            written = [path, loads_response_figure(data, base + "-loads.png")]
+            written = [w for w in written if w]
         else:
             written = _plot_run(a.result, base)
     except ValueError as e:  # another format version, or not a sphjax file

@@ -40,7 +40,11 @@ from .loads import wall_loads
 from .motion import body_force_field, frame, lab_velocity_of_pivot, tank_pose
 from .neighbours import Neighbours
 
-__all__ = ["elastic_energy", "viscous_accelerations", "energy_terms", "tank_power"]
+__all__ = ["TERMS", "elastic_energy", "viscous_accelerations", "energy_terms", "tank_power",
+           "budget_closure"]  # fmt: skip
+
+# The records of :func:`energy_terms` (one of the two dissipations, by the scene's viscosity).
+TERMS = ("kinetic", "elastic", "body_power", "D_physical", "D_artificial", "tank_power")
 
 
 def elastic_energy(params: Params, delta):

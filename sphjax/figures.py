@@ -14,7 +14,8 @@ import numpy as np
 
 from .tank import period_maxima
 
-__all__ = ["run_figures", "loads_figure", "response_figure", "fit_figure"]
+__all__ = ["run_figures", "loads_figure", "response_figure", "loads_response_figure",
+           "fit_figure"]  # fmt: skip
 
 
 def Figure(**kw):
@@ -114,6 +115,39 @@ def response_figure(data: dict, path, title: str | None = None) -> None:
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
+
+
+def loads_response_figure(data: dict, path) -> str | None:
+    """The loads of a sweep's members (``stats/force_x``, ``stats/tank_work`` [B] of
+    :func:`sphjax.sweep.read_sweep`): the mean per-period maximum base shear |F_x| [N/m] and
+    the energy the tank puts in per cycle E_d [J/m], against ω/ω1, or against the roll or
+    heave amplitude or the pivot's height when ω is the same for all. Returns ``path``, or
+    None for a sweep written before the loads were recorded."""
+    st = data["stats"]
+    if "force_x" not in st:
+        return None
+    ratio = np.asarray(data["members"]["omega_ratio"])
+    x, label = ratio, "ω/ω1"
+    if np.ptp(ratio) == 0:
+        p = data["params"]
+        for key, name, scale in (("roll", "roll amplitude [°]", 180 / np.pi),
+                                 ("heave", "heave amplitude [m]", 1.0)):  # fmt: skip
+            if np.ptp(np.asarray(p[key])) > 0:
+                x, label = np.asarray(p[key]) * scale, name
+        if np.ptp(np.asarray(p["pivot"])[:, 1]) > 0:
+            x, label = np.asarray(p["pivot"])[:, 1], "pivot height [m]"
+    order = np.argsort(x)
+    fig = Figure(figsize=(8.0, 3.4))
+    axes = fig.subplots(1, 2)
+    for ax, key, name in ((axes[0], "force_x", "base shear |F_x|, per-period max [N/m]"),
+                          (axes[1], "tank_work", "tank's work per cycle E_d [J/m]")):  # fmt: skip
+        ax.plot(x[order], np.asarray(st[key])[order], "o-")
+        ax.set_xlabel(label)
+        ax.set_ylabel(name)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    return path
 
 
 def fit_figure(

@@ -19,6 +19,7 @@ import numpy as np
 from . import scenes
 from .checks import RefusedValue, UnstableResolution, below_eq7, check_run
 from .config import ConfigError, Params, Scene, Start, Viscosity
+from .energy import TERMS as ENERGY_TERMS
 from .energy import budget_closure
 from .fields import bottom_profile, vorticity
 from .kernels import Kernel
@@ -682,13 +683,12 @@ def _fields_fn(scene: Scene, batched: bool):
 
 
 LOAD_RECORDS = ("force", "moment", "pressure", "pressure_norm")
-ENERGY_RECORDS = ("kinetic", "elastic", "body_power", "D_physical", "D_artificial", "tank_power")
 
 
 def _case(scene, params, probes, sensors, res) -> CaseRun:
     depth = still_depth(scene)
     records = res.records or {"t": np.zeros((0,)), "depth": np.zeros((0, len(probes)))}
-    loads = {k: records[k] for k in (*LOAD_RECORDS, *ENERGY_RECORDS) if k in records}
+    loads = {k: records[k] for k in (*LOAD_RECORDS, *ENERGY_TERMS) if k in records}
     if sensors:
         loads["sensor_xy"] = np.asarray(sensors)
     return CaseRun(

@@ -48,6 +48,8 @@ import numpy as np
 from .checks import check_run
 from .config import ConfigError, Params, Scene, Viscosity
 from .devices import device_mesh
+from .energy import TERMS as ENERGY_KEYS
+from .energy import budget_closure
 from .figures import response_figure
 from .io import FORMAT_VERSION, atomic_h5, read_group, read_header, scene_to_dict
 from .probes import check_probes
@@ -56,7 +58,7 @@ from .rezone import with_rezoning
 from .run import batch_size, run, stack_params
 from .scan import resolve_member_block
 from .tank import (
-    ProbeDepths,
+    TankLoads,
     excitation_period,
     period_windows,
     plan_batch,
@@ -100,7 +102,10 @@ class SweepResult:
     member_steps [B] (each member's; its records after them are NaN); dt [B] [s]; duration
     ("own" or "common"); n_devices; member_block; wall_time [s] (compile included); run_time
     [s] (after the first chunk, i.e. without compile); n_rebuilds; n_retries (chunks re-run
-    after a neighbour overflow).
+    after a neighbour overflow). loads: per member [B], over the same k periods, the mean
+    per-period maximum of the liquid's base shear |F_x| [N/m] (``force_x``) and of its
+    moment |M| [N m/m] (``moment``), and the mean energy the tank puts in per cycle, E_d
+    [J/m] (``tank_work``, the energy the liquid dissipates once steady; :mod:`sphjax.energy`).
     """
 
     params: Params
@@ -123,6 +128,7 @@ class SweepResult:
     run_time: float
     n_rebuilds: int
     n_retries: int
+    loads: dict = dataclasses.field(default_factory=dict)
 
 
 def _as_list(name, values, n, *, positive):
@@ -139,9 +145,11 @@ def _as_list(name, values, n, *, positive):
             f"{name} has {len(vals)} values but there are {n} frequencies: give one value "
             f"(for all members) or {n}"
         )
-    for v in vals:
-        if not math.isfinite(v) or (v <= 0 if positive else v < 0):
-            raise ConfigError(f"{name}: {v} must be finite and {'> 0' if positive else '≥ 0'}")
+    for v in vals:  # positive: > 0; False: ≥ 0; None: any finite value
+        bad = {True: v <= 0, False: v < 0, None: False}[positive]
+        if not math.isfinite(v) or bad:
+            need = {True: " and > 0", False: " and ≥ 0", None: ""}[positive]
+            raise ConfigError(f"{name}: {v} must be finite{need}")
     return vals
 
 
@@ -153,11 +161,16 @@ def sweep_params(
     amplitudes=None,
     mus=None,
     alphas=None,
+    rolls=None,
+    heaves=None,
+    pivot_heights=None,
     omega1: float | None = None,
 ) -> Params:
     """The batch of a sweep: ``params`` with ω = ω/ω1 · ω1 for each of ``omega_ratios`` and,
     member by member, the sway amplitude A [m], viscosity μ [Pa s] or artificial-viscosity α
-    from the lists given (one value for all members, or one per frequency).
+    from the lists given (one value for all members, or one per frequency); likewise the roll
+    amplitude Θ [rad], the heave amplitude [m] and the pivot's height above the floor [m] of
+    a scene that rolls or heaves (a frequency repeated sweeps one of these alone).
 
     ω1 defaults to the first mode of the scene's tank (eq. 1, from its length and still
     depth). ``mus`` needs a scene with a physical viscosity, ``alphas`` one with artificial
@@ -182,18 +195,37 @@ def sweep_params(
             f"alphas: the scene's viscosity is {scene.viscosity.value}, which does not use α "
             "(use artificial viscosity: --alpha, or viscosity=Viscosity.ARTIFICIAL)"
         )
+    motion = _motion_lists(scene, n, rolls, heaves, pivot_heights)
     w1 = first_mode(scene.length, still_depth(scene)) if omega1 is None else float(omega1)
     members = []
     for i, r in enumerate(ratios):
         ch = {"omega": r * w1}
-        if amps is not None:
-            ch["amplitude"] = amps[i]
-        if mu_l is not None:
-            ch["mu"] = mu_l[i]
-        if al_l is not None:
-            ch["alpha"] = al_l[i]
+        for name, vals in (("amplitude", amps), ("mu", mu_l), ("alpha", al_l), *motion):
+            if vals is not None:
+                ch[name] = vals[i]
+        if "pivot" in ch:
+            ch["pivot"] = (float(params.pivot[0]), ch["pivot"])
         members.append(params.replace(**ch))
     return stack_params(members)
+
+
+def _motion_lists(scene: Scene, n: int, rolls, heaves, pivot_heights):
+    """(field, values) of the motion lists of :func:`sweep_params`, checked against the
+    scene (a list for a motion the scene lacks is refused)."""
+    lists = (("roll", "rolls", rolls, scene.roll, True),
+             ("heave", "heaves", heaves, scene.heave, True),
+             ("pivot", "pivot heights", pivot_heights, scene.roll, None))  # fmt: skip
+    out = []
+    for field, name, values, present, positive in lists:
+        vals = _as_list(name, values, n, positive=positive)
+        if vals is not None and not present:
+            what = "roll" if field != "heave" else "heave"
+            raise ConfigError(
+                f"{name}: the scene does not {what} (give it {what}=True, or --roll-deg / "
+                "--heave-amplitude)"
+            )
+        out.append((field, vals))
+    return out
 
 
 def pad_batch(params: Params, multiple: int) -> tuple[Params, int]:
@@ -310,7 +342,7 @@ def run_sweep(
         order = np.arange(len(dt))
     scene = with_rezoning(scene, rezone_interval, dt)
     ordered = jax.tree.map(lambda a: a[order], padded)
-    observe = ProbeDepths(probes)
+    observe = TankLoads(probes)
     calls = []
 
     def on_chunk(done, total):
@@ -339,13 +371,12 @@ def run_sweep(
     taken = np.full(b, n_steps) if counts is None else counts[:b]
     period = excitation_period(params)
     k = int(math.floor(periods + 1e-9))
+    n_rec = taken // record_every
     maxima = np.stack(
-        [
-            _period_maxima(t[i, : taken[i] // record_every], eta[i, : taken[i] // record_every],
-                           period[i], k)
-            for i in range(b)
-        ]
-    )  # fmt: skip
+        [_period_maxima(t[i, : n_rec[i]], eta[i, : n_rec[i]], period[i], k) for i in range(b)]
+    )
+    loads = _member_loads({key: np.asarray(v)[back] for key, v in res.records.items()},
+                          t, n_rec, period, k)  # fmt: skip
     w1 = first_mode(scene.length, depth) if omega1 is None else float(omega1)
     run_time = calls[-1][0] - calls[0][0] if len(calls) > 1 else float("nan")
     run_steps = calls[-1][1] - calls[0][1] if len(calls) > 1 else 0
@@ -370,7 +401,23 @@ def run_sweep(
         run_time=run_time * n_steps / run_steps if run_steps else float("nan"),
         n_rebuilds=res.n_rebuilds,
         n_retries=res.n_retries,
+        loads=loads,
     )
+
+
+def _member_loads(records: dict, t, n_rec, period, k: int) -> dict:
+    """The loads' statistics of :class:`SweepResult` per member, over its last k periods."""
+    out = {name: np.zeros(len(n_rec)) for name in ("force_x", "moment", "tank_work")}
+    for i, n in enumerate(n_rec):
+        ti = t[i, :n]
+        fx = np.abs(np.asarray(records["force"])[i, :n, 0])
+        out["force_x"][i] = np.mean(_period_maxima(ti, fx[:, None], period[i], k))
+        mom = np.abs(np.asarray(records["moment"])[i, :n])
+        out["moment"][i] = np.mean(_period_maxima(ti, mom[:, None], period[i], k))
+        terms = {key: np.asarray(records[key])[i, :n] for key in ENERGY_KEYS if key in records}
+        rows = budget_closure(ti, terms, float(period[i]))[-k:]
+        out["tank_work"][i] = np.mean([r["tank_work"] for r in rows]) if rows else np.nan
+    return out
 
 
 def summary(sw: SweepResult) -> dict:
@@ -388,6 +435,10 @@ def summary(sw: SweepResult) -> dict:
             "period": float(sw.period[i]),
             "dt": float(sw.dt[i]),
             "steps": int(sw.member_steps[i]),
+            "roll": float(np.asarray(p.roll)[i]),
+            "heave": float(np.asarray(p.heave)[i]),
+            "pivot": [float(v) for v in np.asarray(p.pivot)[i]],
+            "loads": {key: float(v[i]) for key, v in sw.loads.items()},
             "probes": {
                 f"{xp:g}": {
                     "per_period_max": [float(v) for v in sw.maxima[i, :, j]],
@@ -438,6 +489,8 @@ def write_sweep(path, scene: Scene, sw: SweepResult, meta: dict | None = None) -
         st = f.create_group("stats")
         for k in ("maxima", "mean", "std"):
             st.create_dataset(k, data=np.asarray(getattr(sw, k)))
+        for k, v in sw.loads.items():  # force_x, moment, tank_work [B]
+            st.create_dataset(k, data=np.asarray(v))
 
 
 def is_sweep_file(path) -> bool:

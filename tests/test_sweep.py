@@ -293,6 +293,33 @@ def test_cli_sweep_writes_hdf5_json_and_figure_and_plot_redraws(tiny, tmp_path, 
     assert fig.stat().st_size > 0
 
 
+def test_a_sweep_over_the_roll_amplitude_reports_the_loads(tmp_path, capsys):
+    """``--omega-ratios 1.8,1.8 --roll-degs 1,3 --amplitude 0``: two members of one ω rolled
+    by 1° and 3°; each reports its base shear and the energy the tank puts in per cycle,
+    both larger for the larger roll (in the summary, the HDF5 and the loads figure); the
+    batch's members match a roll list given to the library."""
+    out = tmp_path / "r.h5"
+    argv = ["sweep", *CLI_TANK[:-2], "--amplitude", "0", "--omega-ratios", "1.8,1.8",
+            "--roll-degs", "1,3", "--periods", "1", "--records-per-period", "20",
+            "--probes", "0.01,0.09", "--devices", "1", "--output", str(out), "--json"]  # fmt: skip
+    assert main(argv) == 0
+    members = json.loads(capsys.readouterr().out)["members"]
+    assert [m["roll"] for m in members] == pytest.approx([np.radians(1), np.radians(3)])
+    small, large = (m["loads"] for m in members)
+    assert 0 < small["tank_work"] < large["tank_work"]
+    assert 0 < small["force_x"] < large["force_x"]
+    data = read_sweep(out)
+    np.testing.assert_allclose(data["stats"]["tank_work"], [small["tank_work"],
+                                                            large["tank_work"]])  # fmt: skip
+    assert (tmp_path / "r-loads.png").stat().st_size > 0
+    scene, params = scenes.sloshing_tank(**{**TANK, "amplitude": 0.0, "roll": 0.02})
+    batch = sweep_params(scene, params, (1.8, 1.8), rolls=(0.01, 0.03), pivot_heights=(0.0, -0.1))
+    np.testing.assert_allclose(np.asarray(batch.roll), [0.01, 0.03])
+    np.testing.assert_allclose(np.asarray(batch.pivot), [[0.06, 0.0], [0.06, -0.1]])
+    with pytest.raises(sj.ConfigError, match="heaves: the scene does not heave"):
+        sweep_params(scene, params, (1.8,), heaves=(0.001,))
+
+
 def test_plot_redraws_a_run_result(tmp_path, capsys):
     """`sphjax plot` on a `sphjax run` file (written here without compute)."""
     scene, params = scenes.sloshing_tank(**TANK)
