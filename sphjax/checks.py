@@ -137,8 +137,7 @@ def check_run(scene: Scene, params: Params, *, allow_unstable: bool = False) -> 
 def _check_motion(scene: Scene, params: Params, who: str) -> None:
     """Heave and roll a run can take: a heave whose acceleration stays below gravity's (else
     the liquid leaves the floor), a roll whose tilted still surface stays inside the tank."""
-    if scene.motion_samples:  # a time series: its largest roll angle must fit the tank
-        _check_tilt(scene, np.max(np.abs(np.asarray(params.series)[..., 2, :])), who)
+    if scene.motion_samples:  # a time series may spin the tank: no still surface to check
         return
     g = np.sqrt(np.sum(np.asarray(params.gravity) ** 2, axis=-1))
     w = np.asarray(params.omega)

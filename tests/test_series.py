@@ -7,6 +7,7 @@ refusals, the spline, and runs driven by a file.
 - a still tank driven by a file of zeros is exactly the tank at rest;
 - a tank accelerated uniformly (x = a t²/2 from a file of accelerations) settles to the
   tilted still surface of slope −a/g;
+- a closed tank spun steadily (θ = Ω t from a file) holds the rigid-rotation pressure;
 - bad files and a run longer than its series are refused before compute.
 """
 
@@ -137,3 +138,40 @@ def test_a_run_longer_than_its_series_is_refused(tmp_path):
         build_case(CaseOptions(motion_file=path, rows=3, roll_deg=4.0))
     with pytest.raises(ConfigError, match="cannot be read"):
         build_case(CaseOptions(motion_file=str(tmp_path / "none.csv"), rows=3))
+
+
+def test_steady_rotation_gives_the_rigid_rotation_pressure(tmp_path):
+    """A closed tank (0.1 m × 0.1 m, full, 20 rows) spun about its centre at Ω = 6 rad/s
+    (θ = Ω t from a file, so θ'' = 0), without gravity, the liquid co-rotating from the
+    start: after 0.3 s it stays at rest in the tank (|v| below 10⁻³ Ω R; measured 1.3e-6)
+    and its pressure is ρ Ω² |r − p|² / 2 plus a constant, within 0.5 % of that field's
+    range (RMS; measured 0.05 %, and 3.1 % with the centrifugal force 10 % short)."""
+    from sphjax.config import Block, Params, Scene, Viscosity
+    from sphjax.eos import pressure_over_rho0
+
+    omega = 6.0
+    t = np.arange(0.0, 0.4 + 1e-9, 0.01)
+    path = _csv(tmp_path / "spin.csv", ["t", "roll_deg"], zip(t, np.degrees(omega * t)))
+    series = read_motion_csv(path)
+    scene = Scene(
+        length=0.1,
+        height=0.1,
+        fluid=(Block(0.0, 0.0, 0.1, 0.1),),
+        dx=0.005,
+        viscosity=Viscosity.CLEARY,
+        roll=True,
+        motion_samples=series.values.shape[1],
+    )
+    params = Params.make(rho0=1000.0, mu=5.0, c_s=8.0, gravity=(0.0, 0.0), pivot=(0.05, 0.05),
+                         series=series.coefficients(), series_t0=series.t0,
+                         series_dt=series.dt)  # fmt: skip
+    s = run(scene, params, t_end=0.3).state
+    r2 = np.sum((np.asarray(s.x) - 0.05) ** 2, axis=1)
+    p = 1000.0 * np.asarray(pressure_over_rho0(s.delta, params.c_s))
+    want = 0.5 * 1000.0 * omega**2 * r2
+    err = (p - p.mean()) - (want - want.mean())
+    assert np.sqrt(np.mean(err**2)) <= 0.005 * np.ptp(want), (
+        np.sqrt(np.mean(err**2)),
+        np.ptp(want),
+    )
+    assert float(jnp.max(jnp.abs(s.v))) <= 1e-3 * omega * 0.07
