@@ -9,7 +9,11 @@
    κ → 1.
 2. **Hydrostatic wall pressure at rest.** Sensors on the floor and the side walls of the still
    tank, against ρ g (H − y).
-3. **The energy budget** of the paper's glycerine case (A = 0.03 m, ω/ω1 = 1.2, no-slip, from
+3. **Roll moment at low frequency.** Rolled by Θ = 2° at ω/ω1 = 0.1 about a pivot on the
+   floor's centre and 0.1 m below it: the moment's component in phase with θ against the
+   static moment of the weight, W (L²/(12H) + H/2 − p_y) Θ (the surface level in the
+   laboratory).
+4. **The energy budget** of the paper's glycerine case (A = 0.03 m, ω/ω1 = 1.2, no-slip, from
    tank rest, 3 periods) with each kernel: per period the closure error
    Δ(K + E) − ∫ (P_f − D) dt against the drive's work, the dissipated energy and the tank's
    work E_d with the equivalent damping ζ_eq (:mod:`sphjax.energy`).
@@ -95,6 +99,27 @@ def sway_case(ratio: float, rows: int) -> dict:
     )  # fmt: skip
 
 
+def roll_case(pivot_y: float, rows: int, ratio: float = 0.1) -> dict:
+    w1 = omega1(LENGTH, DEPTH)
+    omega, theta = ratio * w1, math.radians(2.0)
+    scene, params = scenes.sloshing_tank(
+        length=LENGTH, depth=DEPTH, rows=rows, rho0=RHO, mu=MU, amplitude=0.0, roll=theta,
+        omega=omega, pivot=(LENGTH / 2, pivot_y), wall_condition=WallCondition.FREE_SLIP,
+        start="ramp", ramp_periods=0.5,
+    )  # fmt: skip
+    n, dt, every = plan_case(scene, params, 1.5, RECORDS_PER_PERIOD, 1.0)
+    t0 = time.perf_counter()
+    res = run(scene, params, n_steps=n, dt=dt, record_every=every, observe=TankLoads((0.5,)))
+    wall = time.perf_counter() - t0
+    t = np.asarray(res.records["t"], np.float64)
+    m = np.asarray(res.records["moment"], np.float64)
+    a, b = fit_component(t[t > math.pi / omega], m[t > math.pi / omega], omega, w1)
+    want = RHO * G * LENGTH * DEPTH * (LENGTH**2 / (12 * DEPTH) + DEPTH / 2 - pivot_y) * theta
+    return dict(omega_ratio=ratio, pivot_y=pivot_y, rows=rows, moment_theory=want,
+                moment_sph=a, quadrature=b, error=a / want - 1.0, steps=int(res.n_steps),
+                wall_s=wall)  # fmt: skip
+
+
 def energy_case(rows: int, kernel: str) -> dict:
     from sphjax.energy import budget_closure
 
@@ -153,6 +178,18 @@ def hydrostatic_table(h) -> str:
     return markdown_table(f"Wall pressure of the still tank at H/dx = {h['rows']}:", cols, rows)
 
 
+def roll_table(cases) -> str:
+    rows = [
+        [f"{c['omega_ratio']:g}", f"{c['pivot_y']:g}", f"{c['moment_theory']:.4g}",
+         f"{c['moment_sph']:.4g}", f"{100 * c['error']:+.1f} %", c["rows"], c["steps"],
+         f"{c['wall_s']:.0f}"]
+        for c in cases
+    ]  # fmt: skip
+    cols = ["ω/ω1", "pivot y [m]", "static M [N m/m]", "sphjax [N m/m]", "error", "H/dx",
+            "steps", "wall [s]"]  # fmt: skip
+    return markdown_table("The roll moment's amplitude at Θ = 2°:", cols, rows)
+
+
 def energy_table(cases) -> str:
     rows = [
         [c["kernel"], c["rows"], p["period"], f"{p['dissipated']:.3f}", f"{p['tank_work']:.3f}",
@@ -164,7 +201,8 @@ def energy_table(cases) -> str:
     return markdown_table("The energy budget of the paper's glycerine case:", cols, rows)
 
 
-RENDER = {"sway": sway_table, "hydrostatic": hydrostatic_table, "energy": energy_table}
+RENDER = {"sway": sway_table, "hydrostatic": hydrostatic_table, "roll": roll_table,
+          "energy": energy_table}  # fmt: skip
 
 
 def main(argv=None):
@@ -183,11 +221,13 @@ def main(argv=None):
         sway.append(sway_case(r, rows))
         print(json.dumps(sway[-1]), flush=True)
     hydro = hydrostatic_case(rows)
+    roll = [roll_case(py, rows) for py in (0.0, -0.1)]
+    print(roll_table(roll), flush=True)
     energy = [energy_case(rows, k) for k in ("gaussian", "wendland-c2")]
     print(sway_table(sway), hydrostatic_table(hydro), energy_table(energy), sep="\n", flush=True)
     if a.json:
         write_json(a.json, dict(meta("loads_validation", argv, **vars(a)), sway=sway,
-                                hydrostatic=hydro, energy=energy))  # fmt: skip
+                                hydrostatic=hydro, roll=roll, energy=energy))  # fmt: skip
     return 0
 
 

@@ -175,3 +175,30 @@ def test_sway_force_against_linear_theory():
     kappa = coef[0] / (float(params.rho0) * length * depth * 0.004 * w**2)
     want = sway_force_factor(length, depth, w)
     assert abs(kappa - want) <= 0.02 * want, (kappa, want)
+
+
+def test_roll_moment_at_low_frequency_is_the_static_one():
+    """Rolled slowly (ω/ω1 = 0.1, Θ = 2° about the floor's centre, ramped over half a
+    period), the liquid keeps its surface level in the laboratory, and its moment on the
+    tank is the static moment of its weight, whose centroid moves by the wedge's L²θ/(12H)
+    and the rotation's (H/2 − p_y)θ: M = W (L²/(12 H) + H/2 − p_y) θ, W = ρ g L H. The
+    moment's component in phase with θ over the next period within 3 % (measured −1.4 %; the
+    slosh's own (ω/ω1)² response adds about +1 % to the wedge's part)."""
+    length, depth = 0.2, 0.02
+    w1 = omega1(length, depth)
+    w, theta = 0.1 * w1, np.radians(2.0)
+    scene, params = scenes.sloshing_tank(
+        length=length, depth=depth, height=0.06, rows=5, amplitude=0.0, roll=theta, omega=w,
+        pivot=(0.1, 0.0), wall_condition=WallCondition.FREE_SLIP, start="ramp",
+        ramp_periods=0.5,
+    )  # fmt: skip
+    n, dt, every = plan_case(scene, params, 1.5, 400, 1.0)
+    res = run(scene, params, n_steps=n, dt=dt, record_every=every, observe=TankLoads((0.1,)))
+    t = np.asarray(res.records["t"], np.float64)
+    m = np.asarray(res.records["moment"], np.float64)
+    keep = t > np.pi / w
+    cols = [np.sin(w * t), np.cos(w * t), np.ones_like(t), np.sin(w1 * t), np.cos(w1 * t)]
+    coef, *_ = np.linalg.lstsq(np.stack(cols, axis=1)[keep], m[keep], rcond=None)
+    weight = float(params.rho0) * G * length * depth
+    want = weight * (length**2 / (12 * depth) + depth / 2) * theta
+    assert abs(coef[0] - want) <= 0.03 * want, (coef[0], want)
