@@ -156,6 +156,39 @@ def _sway(scene, params, c):
     return float(params.amplitude), float(params.omega), mass
 
 
+def _run_summary(c, o, scene, params, case, snaps) -> dict:
+    """The summary of ``sphjax run`` (printed by --json; its meta in the HDF5)."""
+    t, eta, probes = case.t, case.eta, c.probes
+    return {
+        "sphjax_version": __version__,
+        "liquid": c.liquid,
+        "wall": c.wall,
+        "omega_ratio": c.omega_ratio,
+        "start": scene.start.value,
+        "omega1": omega1(c.length, c.depth),
+        "dx": scene.dx,
+        "kernel": scene.kernel.value,
+        "c_s": float(params.c_s),
+        "particles": scene.n_particles,
+        "steps": case.steps,
+        "dt": float(case.dt),
+        "wall_time_s": case.wall_time,
+        "compile_time_s": case.result.compile_time,
+        # work repeated by overflow re-runs and blow-up location, and the chunk bound
+        "rerun_steps": case.result.rerun_steps,
+        "rerun_share": case.result.rerun_share,
+        "longest_chunk_steps": case.result.longest_chunk,
+        "t_end": float(t[-1]),
+        "resumed": bool(o.resume),
+        "output": c.output,
+        "probes": probe_summary(t, eta, case.period, probes),
+        "loads": load_summary(t, case.loads, case.period, _sway(scene, params, c)),
+        "displacement_thickness_mid_tank": [
+            None if not np.isfinite(d) else float(d) for d in snaps["displacement_thickness"]
+        ],
+    }
+
+
 def cmd_run(a) -> int:
     o = RunOptions.from_args(a)
     c = o.case
@@ -209,34 +242,7 @@ def cmd_run(a) -> int:
     snaps["displacement_thickness"] = np.asarray(
         [displacement_thickness(snaps["profile_y"], u, slip=slip) for u in snaps["profile_u"]]
     )
-    summary = {
-        "sphjax_version": __version__,
-        "liquid": c.liquid,
-        "wall": c.wall,
-        "omega_ratio": c.omega_ratio,
-        "start": scene.start.value,
-        "omega1": omega1(c.length, c.depth),
-        "dx": scene.dx,
-        "kernel": scene.kernel.value,
-        "c_s": float(params.c_s),
-        "particles": scene.n_particles,
-        "steps": case.steps,
-        "dt": float(case.dt),
-        "wall_time_s": case.wall_time,
-        "compile_time_s": case.result.compile_time,
-        # work repeated by overflow re-runs and blow-up location, and the chunk bound
-        "rerun_steps": case.result.rerun_steps,
-        "rerun_share": case.result.rerun_share,
-        "longest_chunk_steps": case.result.longest_chunk,
-        "t_end": float(t[-1]),
-        "resumed": bool(o.resume),
-        "output": c.output,
-        "probes": probe_summary(t, eta, case.period, probes),
-        "loads": load_summary(t, case.loads, case.period, _sway(scene, params, c)),
-        "displacement_thickness_mid_tank": [
-            None if not np.isfinite(d) else float(d) for d in snaps["displacement_thickness"]
-        ],
-    }
+    summary = _run_summary(c, o, scene, params, case, snaps)
     if scene.start is Start.RAMP:
         summary["ramp_periods"] = scene.ramp_periods
     write_result(

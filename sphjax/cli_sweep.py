@@ -56,17 +56,9 @@ def parse_floats(text: str | None, option: str):
     return vals
 
 
-def register(sub) -> None:
-    p = sub.add_parser(
-        "sweep",
-        help="a frequency sweep (paper Fig. 4) as one vmapped program over all devices",
-        description="Run the swaying tank for a batch of excitation frequencies (and "
-        "optionally amplitudes, μ or α per member) in one compiled, vmapped program, sharded "
-        "over all visible devices; write one HDF5 file and the Fig. 4 response curves.",
-    )
-    # The default is H/dx = QUICK_ROWS unless --preset, --rows or --dx say otherwise.
-    add_case_arguments(p, omega_ratio=False, output="sphjax-out/sweep.h5", preset=None)
-    p.set_defaults(periods=10.0)
+def _add_member_lists(p) -> None:
+    """The members' lists: the frequencies, and per member the amplitudes, viscosities and
+    motion (one value for all, or one per ω/ω1)."""
     p.add_argument(
         "--omega-ratios",
         default=",".join(f"{r:g}" for r in DEFAULT_RATIOS),
@@ -101,6 +93,20 @@ def register(sub) -> None:
         default=None,
         help="the roll pivot's height above the floor [m] per member (x from --pivot)",
     )
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "sweep",
+        help="a frequency sweep (paper Fig. 4) as one vmapped program over all devices",
+        description="Run the swaying tank for a batch of excitation frequencies (and "
+        "optionally amplitudes, μ or α per member) in one compiled, vmapped program, sharded "
+        "over all visible devices; write one HDF5 file and the Fig. 4 response curves.",
+    )
+    # The default is H/dx = QUICK_ROWS unless --preset, --rows or --dx say otherwise.
+    add_case_arguments(p, omega_ratio=False, output="sphjax-out/sweep.h5", preset=None)
+    p.set_defaults(periods=10.0)
+    _add_member_lists(p)
     p.add_argument(
         "--duration",
         choices=DURATIONS,
