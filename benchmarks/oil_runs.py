@@ -11,6 +11,7 @@ default. Four runs (paper §VI-B/C, Figs. 7-9):
 
     python benchmarks/oil_runs.py run --cases no-slip-1.2      # hours of one core each
     python benchmarks/oil_runs.py report                        # table + figures into docs/
+    python benchmarks/oil_runs.py cost                          # the step's cost, sloshing
 
 ``run`` starts each case as ``sphjax run`` with one XLA thread (16 snapshots per period,
 checkpointed after every chunk) and continues it with ``--resume`` when its checkpoint is
@@ -412,7 +413,10 @@ reaches along the tank (its longest run of adjacent overhanging columns, 2 dx ea
 longest and the median over those snapshots, and the number of snapshots where it reaches
 H/2 = 30 mm or more. Wall / CPU: "over N steps" when the run was
 resumed by a later, faster version of sphjax: only the steps that version advanced are
-timed, and the whole run is priced at their cost per step.
+timed, and the whole run is priced at their cost per step. The first four runs summed their
+pairs on the XLA path, on a core shared with other jobs (on a quiet core that path takes
+10.3 min a period, 1.7 h for 10 periods); no-slip-1.2-kernel is the first case again with
+the compiled pair kernel, the default since, on one core beside other work.
 
 """
 FOOTER = """
@@ -506,6 +510,24 @@ def _earlier(docs: str) -> dict:
         return {r["case"]: r for r in json.load(f)["runs"]}
 
 
+def _cost_text(docs: str) -> str:
+    """The step's cost in the sloshing state, from ``docs/oil-cost.json`` (``cost``)."""
+    path = os.path.join(docs, "oil-cost.json")
+    if not os.path.exists(path):
+        return ""
+    with open(path) as f:
+        c = json.load(f)
+    k, x = c["median_ms"]["kernel"], c["median_ms"]["xla"]
+    return (
+        f"\nThe step's cost in the sloshing state (`{c['command']}`: {c['steps']} steps from "
+        f"t = {c['t_start']:.1f} s of the no-slip-1.2-kernel run, each path {c['rounds']} "
+        f"times, interleaved, one XLA thread, compilation left out): {k:.1f} ms with the pair "
+        f"kernel, {x:.1f} ms on the XLA path, {c['speedup']:.2f}×; 10 periods (504 504 steps) "
+        f"at that cost take {c['ten_periods_h']['kernel']:.2f} h and "
+        f"{c['ten_periods_h']['xla']:.2f} h of one core.\n"
+    )
+
+
 def report(out: str, docs: str) -> None:
     earlier = _earlier(docs)
     results = [r for c in CASES if (r := analyse(c, out) or earlier.get(c)) is not None]
@@ -528,6 +550,7 @@ def report(out: str, docs: str) -> None:
     text = (
         HEADER
         + table
+        + _cost_text(docs)
         + FOOTER
         + _profiles_markdown(results)
         + _layer_text(results)
@@ -543,9 +566,56 @@ def report(out: str, docs: str) -> None:
         print(f"figure: {os.path.join(docs, 'oil-vorticity.png')}")
 
 
+def cost(out: str, docs: str, steps: int = 3000, rounds: int = 2) -> dict:
+    """The step's cost in the sloshing state, the pair kernel beside the XLA path: from the
+    last snapshot of the finished no-slip-1.2-kernel run (t ≈ 10 T), ``steps`` steps per
+    backend and round, interleaved, one XLA thread (set by the caller); compilation left
+    out. Writes ``docs/oil-cost.json`` and returns it."""
+    import jax
+
+    from sphjax import initial_state, pairs
+    from sphjax.integrate import stable_dt
+    from sphjax.io import read_result
+    from sphjax.rezone import with_rezoning
+    from sphjax.run import run
+    from sphjax.sloshing import CaseOptions, build_case
+
+    case = build_case(CaseOptions(liquid="oil", dx=DX, wall="no-slip", omega_ratio=1.2))
+    dt = float(stable_dt(case.scene, case.params))
+    scene = with_rezoning(case.scene, case.rezone_interval, dt)
+    snaps = read_result(os.path.join(out, "no-slip-1.2-kernel.h5"))["snapshots"]
+    s0 = initial_state(scene, case.params)
+    state = s0.__class__(**{**{f: getattr(s0, f) for f in ("t_err", "step", "dvdt", "ddelta")},
+                            "x": snaps["x"][-1], "v": snaps["v"][-1],
+                            "delta": snaps["delta"][-1], "t": snaps["t"][-1]})  # fmt: skip
+    times = {"kernel": [], "xla": []}
+    for _ in range(rounds):
+        for backend in times:
+            old, pairs.BACKEND = pairs.BACKEND, backend
+            jax.clear_caches()  # the backend is read when a step is traced
+            try:
+                res = run(scene, case.params, n_steps=steps, dt=dt, state=state,
+                          chunk_steps=steps)  # fmt: skip
+            finally:
+                pairs.BACKEND = old
+            times[backend].append((res.wall_time - res.compile_time) / steps)
+            print(backend, f"{times[backend][-1] * 1e3:.2f} ms a step", flush=True)
+    med = {k: float(np.median(v)) for k, v in times.items()}
+    data = dict(command="python benchmarks/oil_runs.py cost", xla_flags=ONE_THREAD,
+                steps=steps, rounds=rounds, t_start=float(snaps["t"][-1]),
+                ms_per_step={k: [1e3 * x for x in v] for k, v in times.items()},
+                median_ms=({k: 1e3 * v for k, v in med.items()}),
+                speedup=med["xla"] / med["kernel"],
+                ten_periods_h={k: v * 504504 / 3600 for k, v in med.items()})  # fmt: skip
+    with open(os.path.join(docs, "oil-cost.json.tmp"), "w") as f:
+        json.dump(data, f, indent=1)
+    os.replace(os.path.join(docs, "oil-cost.json.tmp"), os.path.join(docs, "oil-cost.json"))
+    return data
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("what", choices=["run", "report"])
+    ap.add_argument("what", choices=["run", "report", "cost"])
     ap.add_argument(
         "--cases", default=",".join(CASES), help="comma-separated, of " + ", ".join(CASES)
     )
@@ -558,6 +628,9 @@ def main(argv=None):
             ap.error(f"--cases: {c!r} is not one of {', '.join(CASES)}")
     if a.what == "run":
         return max(run_case(c, a.out) for c in cases)
+    if a.what == "cost":
+        print(json.dumps(cost(a.out, a.docs), indent=1))
+        return 0
     report(a.out, a.docs)
     return 0
 
