@@ -12,6 +12,7 @@ default. Four runs (paper §VI-B/C, Figs. 7-9):
     python benchmarks/oil_runs.py run --cases no-slip-1.2      # hours of one core each
     python benchmarks/oil_runs.py report                        # table + figures into docs/
     python benchmarks/oil_runs.py cost                          # the step's cost, sloshing
+    python benchmarks/oil_runs.py threads                       # one run on 1 and 2 threads
 
 ``run`` starts each case as ``sphjax run`` with one XLA thread (16 snapshots per period,
 checkpointed after every chunk) and continues it with ``--resume`` when its checkpoint is
@@ -566,18 +567,13 @@ def report(out: str, docs: str) -> None:
         print(f"figure: {os.path.join(docs, 'oil-vorticity.png')}")
 
 
-def cost(out: str, docs: str, steps: int = 3000, rounds: int = 2) -> dict:
-    """The step's cost in the sloshing state, the pair kernel beside the XLA path: from the
-    last snapshot of the finished no-slip-1.2-kernel run (t ≈ 10 T), ``steps`` steps per
-    backend and round, interleaved, one XLA thread (set by the caller); compilation left
-    out. Writes ``docs/oil-cost.json`` and returns it."""
-    import jax
-
-    from sphjax import initial_state, pairs
+def _sloshing_state(out: str):
+    """(scene, params, dt, state) of the oil case at the last snapshot of the finished
+    no-slip-1.2-kernel run."""
+    from sphjax import initial_state
     from sphjax.integrate import stable_dt
     from sphjax.io import read_result
     from sphjax.rezone import with_rezoning
-    from sphjax.run import run
     from sphjax.sloshing import CaseOptions, build_case
 
     case = build_case(CaseOptions(liquid="oil", dx=DX, wall="no-slip", omega_ratio=1.2))
@@ -588,21 +584,63 @@ def cost(out: str, docs: str, steps: int = 3000, rounds: int = 2) -> dict:
     state = s0.__class__(**{**{f: getattr(s0, f) for f in ("t_err", "step", "dvdt", "ddelta")},
                             "x": snaps["x"][-1], "v": snaps["v"][-1],
                             "delta": snaps["delta"][-1], "t": snaps["t"][-1]})  # fmt: skip
+    return scene, case.params, dt, state
+
+
+def _timed(scene, params, dt, state, steps: int, backend: str, threads: int = 1) -> float:
+    """Seconds a step of ``steps`` steps from ``state``, compilation left out."""
+    import jax
+
+    from sphjax import pairs
+    from sphjax.run import run
+
+    old = pairs.BACKEND, pairs.THREADS
+    pairs.BACKEND, pairs.THREADS = backend, threads
+    jax.clear_caches()  # the backend and threads are read when a step is traced
+    try:
+        res = run(scene, params, n_steps=steps, dt=dt, state=state, chunk_steps=steps)
+    finally:
+        pairs.BACKEND, pairs.THREADS = old
+    return (res.wall_time - res.compile_time) / steps
+
+
+def threads_cost(out: str, docs: str, steps: int = 3000, rounds: int = 2) -> dict:
+    """One run of the oil case on both cores: the pair kernel's rows split over 2 threads of
+    XLA's pool against 1, interleaved (XLA_FLAGS as the caller leaves them: XLA's default
+    threading). Writes ``docs/oil-threads.json``."""
+    scene, params, dt, state = _sloshing_state(out)
+    times = {1: [], 2: []}
+    for _ in range(rounds):
+        for n in times:
+            times[n].append(_timed(scene, params, dt, state, steps, "kernel", n))
+            print(f"{n} thread(s): {times[n][-1] * 1e3:.2f} ms a step", flush=True)
+    med = {n: float(np.median(v)) for n, v in times.items()}
+    data = dict(command="python benchmarks/oil_runs.py threads",
+                xla_flags=os.environ.get("XLA_FLAGS", ""), cores=len(os.sched_getaffinity(0)),
+                steps=steps, ms_per_step={str(n): [1e3 * x for x in v] for n, v in times.items()},
+                median_ms={str(n): 1e3 * v for n, v in med.items()},
+                speedup=med[1] / med[2])  # fmt: skip
+    with open(os.path.join(docs, "oil-threads.json.tmp"), "w") as f:
+        json.dump(data, f, indent=1)
+    os.replace(os.path.join(docs, "oil-threads.json.tmp"), os.path.join(docs, "oil-threads.json"))
+    return data
+
+
+def cost(out: str, docs: str, steps: int = 3000, rounds: int = 2) -> dict:
+    """The step's cost in the sloshing state, the pair kernel beside the XLA path: from the
+    last snapshot of the finished no-slip-1.2-kernel run (t ≈ 10 T), ``steps`` steps per
+    backend and round, interleaved, one XLA thread (set by the caller); compilation left
+    out. Writes ``docs/oil-cost.json`` and returns it."""
+    scene, params, dt, state = _sloshing_state(out)
     times = {"kernel": [], "xla": []}
     for _ in range(rounds):
         for backend in times:
-            old, pairs.BACKEND = pairs.BACKEND, backend
-            jax.clear_caches()  # the backend is read when a step is traced
-            try:
-                res = run(scene, case.params, n_steps=steps, dt=dt, state=state,
-                          chunk_steps=steps)  # fmt: skip
-            finally:
-                pairs.BACKEND = old
-            times[backend].append((res.wall_time - res.compile_time) / steps)
+            times[backend].append(_timed(scene, params, dt, state, steps, backend))
             print(backend, f"{times[backend][-1] * 1e3:.2f} ms a step", flush=True)
     med = {k: float(np.median(v)) for k, v in times.items()}
-    data = dict(command="python benchmarks/oil_runs.py cost", xla_flags=ONE_THREAD,
-                steps=steps, rounds=rounds, t_start=float(snaps["t"][-1]),
+    flags = os.environ.get("XLA_FLAGS", "")
+    data = dict(command="python benchmarks/oil_runs.py cost", xla_flags=flags, steps=steps,
+                rounds=rounds, t_start=float(state.t),
                 ms_per_step={k: [1e3 * x for x in v] for k, v in times.items()},
                 median_ms=({k: 1e3 * v for k, v in med.items()}),
                 speedup=med["xla"] / med["kernel"],
@@ -615,7 +653,7 @@ def cost(out: str, docs: str, steps: int = 3000, rounds: int = 2) -> dict:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("what", choices=["run", "report", "cost"])
+    ap.add_argument("what", choices=["run", "report", "cost", "threads"])
     ap.add_argument(
         "--cases", default=",".join(CASES), help="comma-separated, of " + ", ".join(CASES)
     )
@@ -628,8 +666,9 @@ def main(argv=None):
             ap.error(f"--cases: {c!r} is not one of {', '.join(CASES)}")
     if a.what == "run":
         return max(run_case(c, a.out) for c in cases)
-    if a.what == "cost":
-        print(json.dumps(cost(a.out, a.docs), indent=1))
+    if a.what in ("cost", "threads"):
+        fn = cost if a.what == "cost" else threads_cost
+        print(json.dumps(fn(a.out, a.docs), indent=1))
         return 0
     report(a.out, a.docs)
     return 0

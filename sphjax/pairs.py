@@ -77,7 +77,11 @@ __all__ = [
 BACKEND = os.environ.get("SPHJAX_PAIRS", "auto")
 # Shares of the rows the kernel may split over XLA's intra-op thread pool (1: the calling
 # thread alone). Read when a step is traced.
-THREADS = int(os.environ.get("SPHJAX_PAIR_THREADS", "1"))
+# Threads of XLA's intra-op pool that one kernel call splits its rows over; 0 (the default):
+# every core this process may use when it has one CPU device (a single run), else 1 (a batch
+# split into a device per core already uses them). Measured on the oil case's sloshing
+# state (2 cores): 10.2 ms a step on 1 thread, 7.5 ms on 2 (benchmarks/oil_runs.py threads).
+THREADS = int(os.environ.get("SPHJAX_PAIR_THREADS", "0"))
 FIELDS = ("x", "y", "u", "v", "pterm", "inv", "delta", "p")  # columns of the fields array
 _SOURCE = Path(__file__).with_name("_pairs.cc")
 _FLAGS = ["-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno"]
@@ -307,6 +311,16 @@ def reference_rows(scene: Scene, ghost: bool, fields, targets, nbrs, maps, scal)
     return pair_sums(scene, coef, a, Fields(gx, gy, gu, gv, g_pterm, b.inv, g_delta), f_body)
 
 
+def _threads() -> int:
+    """The ``threads`` of a kernel call (:data:`THREADS`; the kernel also caps it at the pool's
+    size and at one share per 256 rows)."""
+    if THREADS >= 1:
+        return THREADS
+    if len(jax.local_devices(backend="cpu")) > 1:
+        return 1
+    return max(1, len(os.sched_getaffinity(0)))
+
+
 def _kernel_call(scene: Scene, fields, idx, fams, scal, walls_only=False):
     name = {np.dtype("float32"): "sphjax_pairs_f32", np.dtype("float64"): "sphjax_pairs_f64"}
     dtype = np.dtype(fields.dtype)
@@ -332,7 +346,7 @@ def _kernel_call(scene: Scene, fields, idx, fams, scal, walls_only=False):
         periodic=bool(scene.periodic_x),
         rolling=bool(scene.roll),
         walls_only=bool(walls_only),
-        threads=np.int64(max(1, THREADS)),
+        threads=np.int64(_threads()),
     )
     return out[..., 0, :], out[..., 1, :], out[..., 2, :]
 

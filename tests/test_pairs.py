@@ -19,6 +19,9 @@ each output's largest magnitude; measured 2-5·10⁻⁷ and ~10⁻¹⁵.
 from __future__ import annotations
 
 import dataclasses
+import os
+import subprocess
+import sys
 import warnings
 
 import jax
@@ -40,12 +43,12 @@ pytestmark = pytest.mark.skipif(not pairs.kernel_available(), reason="no C++ com
 TOL = {"float32": 3e-5, "float64": 1e-12}
 
 
-def _tank(dtype="float32", **changes):
+def _tank(dtype="float32", rows=8, height=0.045, **changes):
     """A tank 0.2 m × 0.045 m holding 0.04 m of glycerine (8 rows), ghosts on all four walls
     (the top one within a support of the surface), with ``changes`` to its scene."""
     with jax.enable_x64(dtype == "float64"):
         scene, params = scenes.sloshing_tank(
-            length=0.2, depth=0.04, height=0.045, rows=8, amplitude=0.003, dtype=dtype
+            length=0.2, depth=0.04, height=height, rows=rows, amplitude=0.003, dtype=dtype
         )
     return scene.replace(walls=frozenset(Wall), **changes), params
 
@@ -245,3 +248,34 @@ def test_unknown_backend_is_refused(monkeypatch):
     monkeypatch.setattr(pairs, "BACKEND", "fast")
     with pytest.raises(ValueError, match="auto, kernel or xla"):
         pairs.use_kernel()
+
+
+_TWO_THREADS = """
+import jax, numpy as np
+from sphjax import pairs
+from sphjax.forces import rates_and_bands
+from sphjax.neighbours import allocate
+import test_pairs as tp
+scene, params = tp._tank(rows=12, height=0.065)
+x, v, d = tp._disordered(scene, params)
+nb = allocate(scene, x)
+out = {}
+for n in (1, 2):
+    pairs.THREADS = n
+    jax.clear_caches()
+    f = jax.jit(lambda x, v, d, nb: rates_and_bands(scene, params, x, v, d, 0.3, nb))
+    out[n] = [np.asarray(a, np.float64) for a in f(x, v, d, nb)[:2]]
+print(max(float(np.max(np.abs(a - b)) / np.max(np.abs(b))) for a, b in zip(out[2], out[1])))
+"""
+
+
+def test_rows_split_over_two_threads_sum_the_same():
+    """720 particles (two shares of rows): the kernel on 2 threads of XLA's pool against 1,
+    to the rounding of a different summation order (1e-5 of the largest value, float32).
+    In a process of its own with XLA's default pool (the test workers run one thread)."""
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["PYTHONPATH"] = os.path.dirname(__file__) + os.pathsep + env.get("PYTHONPATH", "")
+    res = subprocess.run([sys.executable, "-c", _TWO_THREADS], env=env, capture_output=True,
+                         text=True, timeout=300)  # fmt: skip
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert float(res.stdout.split()[-1]) <= 1e-5, res.stdout
