@@ -13,7 +13,7 @@ import os
 import jax
 import numpy as np
 
-__all__ = ["cpu_devices", "split_cpu", "device_mesh", "xla_flags_problem"]
+__all__ = ["cpu_devices", "split_cpu", "device_mesh", "xla_flags_problem", "RENDEZVOUS_FLAGS"]
 
 
 def xla_flags_problem(flags: str | None = None) -> str | None:
@@ -59,10 +59,23 @@ def cpu_devices(runs: int, devices: int | None) -> int:
     return max(1, min(cores, runs))
 
 
+# XLA's CPU devices meet at every collective. A device whose members cost less waits there
+# for the others: by XLA's defaults it prints "may be stuck" after 20 s and ends the process
+# after 40 s more. The chunks of a run are 20-60 s of a core, and members of unequal cost or
+# a loaded machine make such waits normal, so the devices sphjax splits warn after 10
+# minutes, and end a truly stuck run after 2 hours (a flag the user sets is kept).
+RENDEZVOUS_FLAGS = {
+    "xla_cpu_collective_call_warn_stuck_timeout_seconds": 600,
+    "xla_cpu_collective_call_terminate_timeout_seconds": 7200,
+}
+
+
 def split_cpu(n: int) -> None:
     """Make the CPU backend ``n`` devices, unless the user chose (XLA_FLAGS'
     xla_force_host_platform_device_count, JAX_NUM_CPU_DEVICES) or JAX has started already
-    (a command called from Python, where the devices are the caller's)."""
+    (a command called from Python, where the devices are the caller's); with the rendezvous
+    timeouts of :data:`RENDEZVOUS_FLAGS` added to XLA_FLAGS (XLA reads them when its CPU
+    backend starts)."""
     if n <= 1 or "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
         return
     if jax.config.jax_num_cpu_devices != -1:
@@ -70,7 +83,10 @@ def split_cpu(n: int) -> None:
     try:
         jax.config.update("jax_num_cpu_devices", n)
     except RuntimeError:  # backends already initialised: keep their devices
-        pass
+        return
+    flags = os.environ.get("XLA_FLAGS", "")
+    extra = [f"--{k}={v}" for k, v in RENDEZVOUS_FLAGS.items() if k not in flags]
+    os.environ["XLA_FLAGS"] = " ".join([flags, *extra]).strip()
 
 
 def device_mesh(devices=None) -> jax.sharding.Mesh:

@@ -228,6 +228,42 @@ def test_the_sweep_command_splits_a_cpu_host_into_a_device_per_core():
         assert proc.stdout.split()[-1] == want, (flags, proc.stdout)
 
 
+_WAIT_AT_A_COLLECTIVE = """
+import sys, time
+import sphjax.devices as dv
+dv.RENDEZVOUS_FLAGS["xla_cpu_collective_call_warn_stuck_timeout_seconds"] = int(sys.argv[1])
+dv.split_cpu(2)
+import jax, jax.numpy as jnp, numpy as np
+from jax.sharding import Mesh, PartitionSpec as P
+def nap(i):  # device 0 reaches the all-reduce 3 s after device 1
+    if int(i) == 0:
+        time.sleep(3.0)
+    return np.float32(0)
+def f(x):
+    z = jax.pure_callback(nap, jax.ShapeDtypeStruct((), jnp.float32), jax.lax.axis_index("m"))
+    return jax.lax.psum(x + z, "m")
+mesh = Mesh(np.array(jax.devices()[:2]), ("m",))
+print(jax.jit(jax.shard_map(f, mesh=mesh, in_specs=P("m"), out_specs=P()))(jnp.ones(2)))
+"""
+
+
+def test_split_devices_do_not_warn_of_an_ordinary_wait():
+    """The devices sphjax splits meet at collectives with XLA's stuck warning moved to
+    :data:`sphjax.devices.RENDEZVOUS_FLAGS` (10 minutes): a device 3 s late is reported with
+    the warning set to 1 s, and not with the default."""
+    from sphjax.devices import RENDEZVOUS_FLAGS
+
+    assert RENDEZVOUS_FLAGS["xla_cpu_collective_call_warn_stuck_timeout_seconds"] >= 600
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES")}
+    said = {}
+    for warn in (1, 600):
+        proc = subprocess.run([sys.executable, "-c", _WAIT_AT_A_COLLECTIVE, str(warn)],
+                              capture_output=True, text=True, env=env, timeout=120)  # fmt: skip
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        said[warn] = "may be stuck" in proc.stderr
+    assert said == {1: True, 600: False}, said
+
+
 def test_sweep_over_two_processes_equals_unsharded(tiny, tmp_path):
     """Several hosts, as two processes on this one (``sphjax sweep --distributed``: CPU
     collectives over gloo, one device each): the mesh spans both processes, every process
