@@ -35,9 +35,9 @@ import numpy as np
 from . import pairs
 from .config import GhostPressure, Params, Scene, Viscosity
 from .eos import GAMMA
-from .forces import _pair_inputs
-from .loads import wall_loads
-from .motion import body_force_field, frame, lab_velocity_of_pivot, tank_pose
+from .forces import pair_inputs
+from .loads import tank_loads
+from .motion import body_force_field, frame, lab_velocity_of_pivot
 from .neighbours import Neighbours
 
 __all__ = ["TERMS", "elastic_energy", "viscous_accelerations", "energy_terms", "tank_power",
@@ -60,27 +60,29 @@ def viscous_accelerations(scene: Scene, params: Params, x, v, delta, t, nb: Neig
     (and the ghosts' hydrostatic head) set to zero."""
     if scene.viscosity is Viscosity.NONE:
         return jnp.zeros_like(x)
-    fields, fams, scal, _ = _pair_inputs(scene, params, x, v, delta, t)
+    fields, fams, scal, _ = pair_inputs(scene, params, x, v, delta, t)
     fields = fields.at[:, 4].set(0.0).at[:, 7].set(0.0)
     mirror = dataclasses.replace(scene, ghost_pressure=GhostPressure.MIRROR)
     ax, ay, _ = pairs.pair_forces(mirror, nb.band_capacity, fields, nb.idx, fams, scal)
     return jnp.stack([ax, ay], axis=-1)
 
 
-def tank_power(scene: Scene, params: Params, x, v, delta, t, nb: Neighbours):
+def tank_power(scene: Scene, params: Params, t, loads: dict):
     """P_tank [W/m]: the power of the walls' force and moment on the liquid, with the
-    walls' laboratory velocity (module docstring)."""
-    f, m = wall_loads(scene, params, x, v, delta, t, nb)
-    _, th = tank_pose(scene, params, t)
-    c, s = jnp.cos(th), jnp.sin(th)
-    f_lab = jnp.stack([c * f[0] - s * f[1], s * f[0] + c * f[1]])
+    walls' laboratory velocity (module docstring); ``loads`` the liquid's load on the tank
+    (:func:`sphjax.loads.lab_loads`), the opposite of the walls' on the liquid."""
     vp, rate = lab_velocity_of_pivot(scene, params, t)
-    return jnp.sum(f_lab * vp) + rate * m
+    return -(jnp.sum(loads["force"] * vp) + rate * loads["moment"])
 
 
-def energy_terms(scene: Scene, params: Params, x, v, delta, t, nb: Neighbours) -> dict:
+def energy_terms(scene: Scene, params: Params, x, v, delta, t, nb: Neighbours,
+                 loads: dict | None = None) -> dict:  # fmt: skip
     """The budget's terms at one time [J/m, W/m]: ``kinetic``, ``elastic``, ``body_power``
-    (P_f), ``dissipation`` (D, under ``D_physical`` or ``D_artificial``) and ``tank_power``."""
+    (P_f), ``dissipation`` (D, under ``D_physical`` or ``D_artificial``) and ``tank_power``.
+    ``loads``: the tank's loads at this time (:func:`sphjax.loads.tank_loads`), when the
+    caller has them already."""
+    if loads is None:
+        loads = tank_loads(scene, params, x, v, delta, t, nb)
     mass = params.rho0 * scene.volume
     f = body_force_field(frame(scene, params, t), x, v)
     a_nu = viscous_accelerations(scene, params, x, v, delta, t, nb)
@@ -90,7 +92,7 @@ def energy_terms(scene: Scene, params: Params, x, v, delta, t, nb: Neighbours) -
         "elastic": mass * elastic_energy(params, delta),
         "body_power": mass * jnp.sum(v * f),
         name: -mass * jnp.sum(v * a_nu),
-        "tank_power": tank_power(scene, params, x, v, delta, t, nb),
+        "tank_power": tank_power(scene, params, t, loads),
     }
 
 

@@ -13,7 +13,7 @@ from .motion import affine_field, body_force_field, frame
 from .neighbours import Neighbours
 from .walls import ImageMap, band_mask, images
 
-__all__ = ["rates", "rates_and_bands", "wall_accelerations", "concentration"]
+__all__ = ["rates", "rates_and_bands", "wall_accelerations", "pair_inputs", "concentration"]
 
 _FAR = 1.0e4  # [m] the padding particle sits here: outside every support, in every scene
 
@@ -85,7 +85,7 @@ def rates(scene: Scene, params: Params, x, v, delta, t, nb: Neighbours):
     return a, d, jnp.any(need > jnp.asarray(nb.band_capacity, jnp.int32))
 
 
-def _pair_inputs(scene: Scene, params: Params, x, v, delta, t):
+def pair_inputs(scene: Scene, params: Params, x, v, delta, t):
     """The pair kernel's inputs at (x, v, δ, t): (fields, families, scalars, frame)."""
     p = pressure_over_rho0(delta, params.c_s)
     inv = 1.0 / (1.0 + delta)
@@ -100,7 +100,7 @@ def rates_and_bands(scene: Scene, params: Params, x, v, delta, t, nb: Neighbours
     """:func:`rates` with the members of each ghost band [families] as its third value (what
     :attr:`Neighbours.band_need` records). The pair sums, fluid and ghost, run in the
     compiled kernel or on the XLA path (:func:`sphjax.pairs.pair_forces`)."""
-    fields, fams, scal, fr = _pair_inputs(scene, params, x, v, delta, t)
+    fields, fams, scal, fr = pair_inputs(scene, params, x, v, delta, t)
     ax, ay, dd = pairs.pair_forces(scene, nb.band_capacity, fields, nb.idx, fams, scal)
     need = jnp.stack(
         [jnp.sum(band_mask(scene, im, x[:, 0], x[:, 1]), dtype=jnp.int32) for im in images(scene)]
@@ -112,7 +112,7 @@ def rates_and_bands(scene: Scene, params: Params, x, v, delta, t, nb: Neighbours
 def wall_accelerations(scene: Scene, params: Params, x, v, delta, t, nb: Neighbours):
     """The acceleration the walls give each particle through its ghost pairs [n, 2] [m/s²]:
     the same kernel as :func:`rates_and_bands`, over the ghost pairs alone."""
-    fields, fams, scal, _ = _pair_inputs(scene, params, x, v, delta, t)
+    fields, fams, scal, _ = pair_inputs(scene, params, x, v, delta, t)
     cap = nb.band_capacity
     ax, ay, _ = pairs.pair_forces(scene, cap, fields, nb.idx, fams, scal, walls_only=True)
     return jnp.stack([ax, ay], axis=-1)

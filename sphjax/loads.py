@@ -36,7 +36,7 @@ from .motion import affine_field, frame, tank_pose
 from .neighbours import Neighbours
 from .walls import image_map, images
 
-__all__ = ["wall_loads", "tank_loads", "wall_pressure", "check_sensors", "WET"]
+__all__ = ["wall_loads", "tank_loads", "lab_loads", "wall_pressure", "check_sensors", "WET"]
 
 WET = 0.5  # the kernel weight Σ V W below which a sensor reads 0 (dry)
 
@@ -63,7 +63,12 @@ def wall_loads(scene: Scene, params: Params, x, v, delta, t, nb: Neighbours):
 def tank_loads(scene: Scene, params: Params, x, v, delta, t, nb: Neighbours) -> dict:
     """The liquid's load on the tank: ``force`` [2] [N/m] in the laboratory's axes and
     ``moment`` [N m/m] about the pivot (counter-clockwise positive)."""
-    f, m = wall_loads(scene, params, x, v, delta, t, nb)
+    return lab_loads(scene, params, t, *wall_loads(scene, params, x, v, delta, t, nb))
+
+
+def lab_loads(scene: Scene, params: Params, t, f, m) -> dict:
+    """:func:`tank_loads` from the walls' force ``f`` and moment ``m`` on the liquid
+    (:func:`wall_loads`)."""
     _, th = tank_pose(scene, params, t)
     c, s = jnp.cos(th), jnp.sin(th)
     return {"force": -jnp.stack([c * f[0] - s * f[1], s * f[0] + c * f[1]]), "moment": -m}

@@ -128,7 +128,7 @@ def add_motion_arguments(p):
     )
 
 
-def parse_pair(text: str | None, option: str, n: int, example: str):
+def parse_numbers(text: str | None, option: str, n: int, example: str):
     """``n`` comma-separated finite numbers of ``option``, or None for None."""
     if text is None:
         return None
@@ -352,7 +352,7 @@ class CaseOptions:
         if isinstance(raw.get("probes"), str):
             raw["probes"] = parse_probes(raw["probes"])
         raw["sensors"] = tuple(
-            s if isinstance(s, tuple) else parse_pair(s, "--sensors", 2, "0,0.01")
+            s if isinstance(s, tuple) else parse_numbers(s, "--sensors", 2, "0,0.01")
             for s in raw.get("sensors") or ()
         )
         if raw.get("output") is not None:
@@ -462,8 +462,8 @@ def build_case(o: CaseOptions) -> TankCase:
     liq = liquid(o.liquid)
     dx = _checked_spacing(o)
     _check_motion_options(o)
-    pivot = parse_pair(o.pivot, "--pivot", 2, "0.5,0.15")
-    phase = np.radians(parse_pair(o.phase_deg, "--phase-deg", 3, "0,0,90"))
+    pivot = parse_numbers(o.pivot, "--pivot", 2, "0.5,0.15")
+    phase = np.radians(parse_numbers(o.phase_deg, "--phase-deg", 3, "0,0,90"))
     if o.periods is not None:
         _must(_finite(o.periods) and o.periods > 0, "--periods", o.periods, "finite and > 0", 3)
     _must(_finite(o.ramp_periods) and o.ramp_periods > 0, "--ramp-periods", o.ramp_periods,

@@ -178,8 +178,9 @@ class TankLoads:
 
     def __call__(self, scene, params, s, nb):
         out = ProbeDepths(self.probes)(scene, params, s)
-        out.update(tank_loads(scene, params, s.x, s.v, s.delta, s.t, nb))
-        out.update(energy_terms(scene, params, s.x, s.v, s.delta, s.t, nb))
+        loads = tank_loads(scene, params, s.x, s.v, s.delta, s.t, nb)  # one walls-only call
+        out.update(loads)
+        out.update(energy_terms(scene, params, s.x, s.v, s.delta, s.t, nb, loads))
         if self.sensors:
             xy = jnp.asarray(self.sensors, s.x.dtype)
             out["pressure"], out["pressure_norm"] = wall_pressure(
