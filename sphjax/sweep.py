@@ -273,6 +273,31 @@ class ProgressBar(Progress):
         self.members = members
 
 
+def _check_sweep_options(duration, member_steps, periods, records_per_period) -> None:
+    """Refuse the options of :func:`run_sweep` that no sweep can take."""
+    if duration not in DURATIONS:
+        raise ConfigError(f"duration={duration!r}: choose one of {DURATIONS}")
+    if member_steps not in MEMBER_STEPS:
+        raise ConfigError(f"member_steps={member_steps!r}: choose one of {MEMBER_STEPS}")
+    if not (periods >= 1 and math.isfinite(periods)):
+        raise ConfigError(f"periods={periods} must be ≥ 1 (the statistic is per period)")
+    if records_per_period < 4:
+        raise ConfigError(f"records_per_period={records_per_period} must be ≥ 4")
+
+
+def _plan(scene, padded, b: int, n_dev: int, member_steps: str, plan):
+    """(n_steps, dt, record_every, chunk, counts, order) of a padded batch of ``b`` members:
+    each member's own step count (``counts``, the padding held) dealt to the devices so that
+    their totals balance, or one count for all (``counts`` None); ``plan`` the periods,
+    duration, records per period, dt factor and chunk count."""
+    if member_steps == "own":
+        n_steps, dt, record_every, chunk, counts = plan_members(scene, padded, *plan)
+        counts[b:] = 0  # the padding is held from the start
+        return n_steps, dt, record_every, chunk, counts, balanced_order(counts, n_dev)
+    n_steps, dt, record_every, chunk = plan_batch(scene, padded, *plan)
+    return n_steps, dt, record_every, chunk, None, np.arange(len(dt))
+
+
 def run_sweep(
     scene: Scene,
     params: Params,
@@ -310,14 +335,7 @@ def run_sweep(
     b = batch_size(params)
     if b is None:
         raise ConfigError("run_sweep takes a batch of parameters (sweep_params, stack_params)")
-    if duration not in DURATIONS:
-        raise ConfigError(f"duration={duration!r}: choose one of {DURATIONS}")
-    if member_steps not in MEMBER_STEPS:
-        raise ConfigError(f"member_steps={member_steps!r}: choose one of {MEMBER_STEPS}")
-    if not (periods >= 1 and math.isfinite(periods)):
-        raise ConfigError(f"periods={periods} must be ≥ 1 (the statistic is per period)")
-    if records_per_period < 4:
-        raise ConfigError(f"records_per_period={records_per_period} must be ≥ 4")
+    _check_sweep_options(duration, member_steps, periods, records_per_period)
     member_block = resolve_member_block(member_block)
     probes = tuple(float(p) for p in probes)
     if not probes:
@@ -328,21 +346,11 @@ def run_sweep(
         mesh = device_mesh() if len(jax.devices()) > 1 else None
     n_dev = 1 if mesh is None else mesh.size
     padded, b = pad_batch(params, n_dev * (member_block or 1))
-    counts = None
-    if member_steps == "own":
-        n_steps, dt, record_every, chunk, counts = plan_members(
-            scene, padded, periods, duration, records_per_period, dt_factor, n_chunks
-        )
-        counts[b:] = 0  # the padding is held from the start
-        order = balanced_order(counts, n_dev)
-    else:
-        n_steps, dt, record_every, chunk = plan_batch(
-            scene, padded, periods, duration, records_per_period, dt_factor, n_chunks
-        )
-        order = np.arange(len(dt))
+    plan = (periods, duration, records_per_period, dt_factor, n_chunks)
+    n_steps, dt, record_every, chunk, counts, order = _plan(scene, padded, b, n_dev,
+                                                            member_steps, plan)  # fmt: skip
     scene = with_rezoning(scene, rezone_interval, dt)
     ordered = jax.tree.map(lambda a: a[order], padded)
-    observe = TankLoads(probes)
     calls = []
 
     def on_chunk(done, total):
@@ -355,7 +363,7 @@ def run_sweep(
         ordered,
         n_steps=n_steps,
         dt=dt[order],
-        observe=observe,
+        observe=TankLoads(probes),
         record_every=record_every,
         chunk_steps=chunk,
         progress=on_chunk,
