@@ -25,6 +25,8 @@ from .forensics import diagnose as _diagnose
 from .forensics import locate as _locate
 from .integrate import stable_dt
 from .neighbours import Neighbours, allocate, enlarged
+from .retry import MAX_ENLARGEMENTS as MAX_ENLARGEMENTS
+from .retry import SimulationError, retry_overflow
 from .scan import RECORD_GROUPING as RECORD_GROUPING
 from .scan import (
     Observe,
@@ -50,7 +52,6 @@ __all__ = [
     "chunk_bound",
 ]
 
-MAX_ENLARGEMENTS = 8  # list enlargements (×1.5 each) within one chunk before giving up
 # The most particle-steps (particles × members × steps) one chunk of :func:`run` advances:
 # about 20-60 s of one core at 0.5-1.5M particle-steps per CPU-second. A chunk is the unit
 # that an overflow or a blow-up re-runs and after which a checkpoint is written, so this
@@ -76,14 +77,6 @@ def _on_duration(event: str, duration: float, **_) -> None:
 
 
 jax.monitoring.register_event_duration_secs_listener(_on_duration)
-
-
-class SimulationError(RuntimeError):
-    """A run that blew up. ``result`` holds what was recorded before."""
-
-    def __init__(self, message, result=None):
-        super().__init__(message)
-        self.result = result
 
 
 @dataclasses.dataclass
@@ -455,8 +448,8 @@ class _Driver:
         """(state, nb, records, rebuilds) ``k`` steps after the carry, recorded every
         ``record_every``. A chunk whose lists overflow is re-run from its start with lists
         enlarged to what it needed (the carry takes them, its rates re-evaluated), up to
-        :data:`MAX_ENLARGEMENTS` times; then :class:`SimulationError`."""
-        tries = 0
+        :data:`MAX_ENLARGEMENTS` times (:func:`sphjax.retry.retry_overflow`); then
+        :class:`sphjax.retry.ListOverflow`, a :class:`SimulationError`."""
         # A chunk of the run's record interval, whole or shorter (before a snapshot, at the
         # end), is advanced by the one program of a full chunk with its first k/record_every
         # records active; others (a tail shorter than a record) by a program of their own.
@@ -471,7 +464,8 @@ class _Driver:
                 left = (plan.member_steps - self.done) // record_every
                 active = np.clip(left, 0, active).astype(np.int32)
             extra = dict(active_records=active)
-        while True:
+
+        def attempt():
             out = self.advance(
                 self.scene,
                 self.params,
@@ -489,21 +483,24 @@ class _Driver:
                 m = k // record_every
                 cut = (slice(None), slice(0, m)) if plan.batched else slice(0, m)
                 rec = jax.tree.map(lambda a, cut=cut: np.asarray(a)[cut], rec)
-            if not bool(jnp.any(nb.overflowed)):
-                return state, nb, rec, count
-            tries += 1
-            self.rerun_steps += k
-            if tries > MAX_ENLARGEMENTS:
-                raise SimulationError(
-                    f"blow-up: neighbour overflow between steps {self.done} and "
-                    f"{self.done + k} not cured by {MAX_ENLARGEMENTS} enlargements of the lists "
-                    f"(particles clustering); the result holds the run up to step {self.done}",
-                    self.result(),
-                )
+            return state, nb, rec, count
+
+        def overflowed(out):
+            over = bool(jnp.any(out[1].overflowed))
+            self.rerun_steps += k if over else 0
+            return over
+
+        def enlarge(out):
             self.enlargements += 1
             # Sized from what the overflowed run needed (its lists' longest and fullest).
-            nb = self.broadcast(enlarged(self.scene, _first(self.state.x, self.plan.batch), nb))
+            nb = self.broadcast(enlarged(self.scene, _first(self.state.x, plan.batch), out[1]))
             self.state, self.nb = self.primed(self.state, nb)
+
+        out, _ = retry_overflow(
+            attempt, overflowed, enlarge, where=f"between steps {self.done} and {self.done + k}",
+            result=self.result, then=f"; the result holds the run up to step {self.done}",
+        )  # fmt: skip
+        return out
 
     def check(self, state: State, k: int) -> None:
         """Raise :class:`SimulationError` if ``state``, ``k`` steps after the carry, has blown
