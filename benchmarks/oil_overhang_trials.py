@@ -85,7 +85,7 @@ def trial(case, k, variant, out):
     x, v, d = (jnp.asarray(snaps[n][k], f32) for n in ("x", "v", "delta"))
     state = State(x=x, v=v, delta=d, t=jnp.asarray(t0, f32), t_err=jnp.asarray(0.0, f32),
                   step=jnp.asarray(round(t0 / float(dt)), jnp.int32), dvdt=jnp.zeros_like(v),
-                  ddelta=jnp.zeros_like(d))  # fmt: skip
+                  ddelta=jnp.zeros_like(d), structure=jnp.zeros((3,), f32))  # fmt: skip
     n = round((t1 - t0) / float(dt))
     w0 = time.process_time()
     res = sj.run(scene, params, n_steps=n, dt=dt, state=state, allow_unstable=True)

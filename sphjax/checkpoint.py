@@ -95,6 +95,9 @@ def load(path, scene: Scene, params: Params, n_steps, record_every, batch) -> Ch
         nbrs.pop("band_overflow", None)
         shape = nbrs["reference_position"].shape[:-2] + (len(meta["nbrs"]["band_capacity"]),)
         nbrs["band_need"] = np.zeros(shape, np.int32)  # clear: a checkpoint never overflowed
+    state = arrays["state"]
+    if "structure" not in state:  # written before the structure's state was carried
+        state["structure"] = np.zeros(np.shape(state["t"]) + (3,), state["x"].dtype)
     kinds = typing.get_type_hints(Checkpoint)
     fields = {}
     for f in dataclasses.fields(Checkpoint):

@@ -36,6 +36,12 @@ __all__ = [
     "ConfigError",
 ]
 
+# The largest liquid-to-structure mass ratio μ: the structure feels the liquid's force of the
+# step before (an explicit coupling), whose error is amplified by up to μ each step (the
+# liquid's added mass, at most its whole mass, over the structure's), so μ < 1 is needed
+# for stability; half of that keeps a margin. Dampers use 1-5 %.
+MASS_RATIO_MAX = 0.5
+
 
 class ConfigError(ValueError):
     """Raised before any compute when a scene or a parameter set is invalid."""
@@ -138,6 +144,7 @@ class Scene:
     heave: bool = False  # the tank heaves: y_p = A_y sin(ωt + φ_y)
     roll: bool = False  # the tank rolls about params.pivot: θ = Θ sin(ωt + φ_θ)
     motion_samples: int = 0  # > 0: the motion is a time series of this many samples
+    structure: bool = False  # the tank rides a 1-DOF structure (sphjax.structure); sway: the ground
     skin: float = 0.5  # neighbour-list skin, in units of dx (chosen by benchmarks/bench_engine.py)
     start: Start = Start.TANK_REST  # how a swaying run starts (needs ``sway`` unless TANK_REST)
     ramp_periods: float = 2.0  # with Start.RAMP: ramp duration in excitation periods 2π/ω
@@ -171,6 +178,13 @@ class Scene:
             )
         if self.roll and self.periodic_x:
             raise ConfigError("a domain periodic in x cannot roll: use walls on all sides")
+        if self.structure and (self.heave or self.roll):
+            raise ConfigError(
+                "a tank on a structure moves with it horizontally: drop heave and roll, or the "
+                "structure"
+            )
+        if self.structure and not {Wall.LEFT, Wall.RIGHT} <= self.walls:
+            raise ConfigError("a tank on a structure needs its LEFT and RIGHT walls")
         if not (isinstance(self.motion_samples, int) and self.motion_samples >= 0):
             raise ConfigError(f"motion_samples={self.motion_samples!r} must be a whole number ≥ 0")
         if self.motion_samples == 1:
@@ -205,8 +219,8 @@ class Scene:
     # ---- derived, never stored -------------------------------------------------------
     @property
     def moving(self) -> bool:
-        """Whether the tank moves at all (sway, heave or roll)."""
-        return self.sway or self.heave or self.roll
+        """Whether the tank moves at all (sway, heave, roll, or on a structure)."""
+        return self.sway or self.heave or self.roll or self.structure
 
     @property
     def h(self) -> float:
@@ -282,6 +296,14 @@ class Params(eqx.Module):
       series, series_t0, series_dt: a motion given as a time series (``scene.motion_samples``
         > 0, :mod:`sphjax.series`): the cubic B-spline coefficients [3, S + 2] of
         (x_p [m], y_p [m], θ [rad]) on samples from t0 [s] every dt [s]
+      structure_omega, structure_damping, mass_ratio, structure_force: the structure the tank
+        rides (``scene.structure``, :mod:`sphjax.structure`): its natural frequency ω_s =
+        √(k/M) [rad/s], damping ratio ζ_s = c / (2 M ω_s) [-], the liquid's mass over the
+        structure's μ = m_l / M [-], and the amplitude F0/M [m/s²] of a harmonic force
+        F0 sin(ωt + φ_x) on it (ramped as the sway)
+      structure_state: the structure's (X, X', X'') [3] [m, m/s, m/s²] relative to the ground
+        at the time a function is evaluated at: not an input, but written by the integrator
+        from :attr:`sphjax.state.State.structure` (:func:`sphjax.structure.bind`)
       wall_velocity: tangential velocity of each wall [4] [m/s] (LEFT, RIGHT, BOTTOM, TOP)
       eps: the ε of eq. 2 that keeps 1/(r² + ε h²) finite [-]
       diffusion: the δ of δ-SPH density diffusion [-] (used when ``scene.density_diffusion``)
@@ -302,6 +324,11 @@ class Params(eqx.Module):
     series: jax.Array
     series_t0: jax.Array
     series_dt: jax.Array
+    structure_omega: jax.Array
+    structure_damping: jax.Array
+    mass_ratio: jax.Array
+    structure_force: jax.Array
+    structure_state: jax.Array
     wall_velocity: jax.Array
     eps: jax.Array
     diffusion: jax.Array
@@ -325,6 +352,11 @@ class Params(eqx.Module):
         series=((0.0, 0.0),) * 3,
         series_t0=0.0,
         series_dt=1.0,
+        structure_omega=1.0,
+        structure_damping=0.0,
+        mass_ratio=0.0,
+        structure_force=0.0,
+        structure_state=(0.0, 0.0, 0.0),
         wall_velocity=(0.0, 0.0, 0.0, 0.0),
         eps=0.01,
         diffusion=0.1,
@@ -350,6 +382,11 @@ class Params(eqx.Module):
             series=a(series),
             series_t0=a(series_t0),
             series_dt=a(series_dt),
+            structure_omega=a(structure_omega),
+            structure_damping=a(structure_damping),
+            mass_ratio=a(mass_ratio),
+            structure_force=a(structure_force),
+            structure_state=a(structure_state),
             wall_velocity=a(wall_velocity),
             eps=a(eps),
             diffusion=a(diffusion),
@@ -371,6 +408,15 @@ class Params(eqx.Module):
             ("pivot", lambda v: v == v, "[m]"),
             ("series", lambda v: v == v, ""),
             ("series_dt", lambda v: v > 0, "> 0 [s]"),
+            ("structure_omega", lambda v: v > 0, "> 0 [rad/s]"),
+            ("structure_damping", lambda v: v >= 0, "≥ 0"),
+            (
+                "mass_ratio",
+                lambda v: (v >= 0) & (v < MASS_RATIO_MAX),
+                f"in [0, {MASS_RATIO_MAX:g}) (the explicit coupling's bound: sphjax.structure)",
+            ),
+            ("structure_force", lambda v: v == v, "[m/s²]"),
+            ("structure_state", lambda v: v == v, ""),
             ("diffusion", lambda v: v >= 0, "≥ 0"),
             ("shift", lambda v: v >= 0, "≥ 0"),
         )
@@ -381,7 +427,7 @@ class Params(eqx.Module):
                 if not np.all(np.isfinite(arr)) or not np.all(ok(arr)):
                     raise ConfigError(f"{name}={_fmt(arr)} must be finite and {what}")
         for name, shape in (("gravity", (2,)), ("wall_velocity", (4,)), ("phase", (3,)),
-                            ("pivot", (2,))):  # fmt: skip
+                            ("pivot", (2,)), ("structure_state", (3,))):  # fmt: skip
             v = getattr(self, name)
             if _is_concrete(v) and np.shape(v)[-1:] != shape:
                 raise ConfigError(f"{name} must have trailing shape {shape}, got {np.shape(v)}")

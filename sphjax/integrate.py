@@ -30,6 +30,7 @@ from .motion import max_body_force
 from .neighbours import Neighbours, needs_rebuild, rebuild
 from .rezone import rezone
 from .state import State
+from .structure import acceleration, bind
 
 __all__ = ["stable_dt", "dt_limits", "prime", "prime_checked", "drift", "kick", "step", "rezoned"]
 
@@ -96,9 +97,13 @@ def prime(scene: Scene, params: Params, state: State, nb: Neighbours) -> State:
 
 def prime_checked(scene: Scene, params: Params, state: State, nb: Neighbours):
     """(primed state, nb with the band populations of this evaluation recorded)."""
-    a, d, need = rates_and_bands(scene, params, state.x, state.v, state.delta, state.t, nb)
+    p = bind(scene, params, state.structure)
+    a, d, need = rates_and_bands(scene, p, state.x, state.v, state.delta, state.t, nb)
     nb = dataclasses.replace(nb, band_need=jnp.maximum(nb.band_need, need))
-    return dataclasses.replace(state, dvdt=a, ddelta=d), nb
+    s = state.structure
+    if scene.structure:
+        s = s.at[2].set(acceleration(scene, p, state.t, a))
+    return dataclasses.replace(state, dvdt=a, ddelta=d, structure=s), nb
 
 
 def drift(scene: Scene, state: State, dt):
@@ -137,7 +142,16 @@ def kick(scene: Scene, params: Params, state: State, x1, vh, dh, nb: Neighbours,
     vp = vh + (0.5 * dt) * state.dvdt
     dp = dh + (0.5 * dt) * state.ddelta
     t1, t_err = _add(state.t, state.t_err, dt)
+    if scene.structure:  # the same kick-drift-kick, the acceleration lagged (sphjax.structure)
+        xs, us, acc = state.structure[0], state.structure[1], state.structure[2]
+        uh = us + (0.5 * dt) * acc
+        xs = xs + dt * uh
+        params = bind(scene, params, jnp.stack([xs, uh + (0.5 * dt) * acc, acc]))
     a1, d1, need = rates_and_bands(scene, params, x1, vp, dp, t1, nb)
+    struct = state.structure
+    if scene.structure:
+        acc = acceleration(scene, params, t1, a1)
+        struct = jnp.stack([xs, uh + (0.5 * dt) * acc, acc])
     if scene.shifting:
         x1, vh = _wrap(scene, x1 + _shift(scene, params, x1, vh, nb, dt), vh)
     new = State(
@@ -149,6 +163,7 @@ def kick(scene: Scene, params: Params, state: State, x1, vh, dh, nb: Neighbours,
         step=state.step + 1,
         dvdt=a1,
         ddelta=d1,
+        structure=struct,
     )
     return new, dataclasses.replace(nb, band_need=jnp.maximum(nb.band_need, need))
 
@@ -188,7 +203,8 @@ def step(scene: Scene, params: Params, state: State, nb: Neighbours, dt, *, batc
 def rezoned(scene: Scene, params: Params, state, nb):
     """The state rezoned (:func:`sphjax.rezone.rezone`), with the neighbour list rebuilt for the new
     positions and the rates evaluated there: (state, nb)."""
-    x, v, d = rezone(scene, params, state.x, state.v, state.delta, state.t)
+    p = bind(scene, params, state.structure)
+    x, v, d = rezone(scene, p, state.x, state.v, state.delta, state.t)
     nb = rebuild(scene, x, nb)
     s = dataclasses.replace(state, x=x, v=v, delta=d)
     return prime_checked(scene, params, s, nb)

@@ -70,6 +70,8 @@ __all__ = [
     "tank_acceleration",
     "tank_pose",
     "lab_velocity_of_pivot",
+    "ground_acceleration",
+    "structure_force",
     "ramp",
 ]
 
@@ -163,7 +165,18 @@ def _tabulated(scene: Scene, params: Params, row: int, t, order: int):
 
 
 def _dof(scene: Scene, params: Params, name: str, t, order: int):
-    """A DOF's ``order``-th derivative at t, or None when the scene lacks it."""
+    """A DOF's ``order``-th derivative at t, or None when the scene lacks it. On a structure
+    the tank's sway is the ground's plus the structure's X (``params.structure_state``)."""
+    if name == "sway" and scene.structure:
+        x = params.structure_state[..., order]
+        ground = _prescribed(scene, params, name, t, order)
+        return x if ground is None else ground + x
+    return _prescribed(scene, params, name, t, order)
+
+
+def _prescribed(scene: Scene, params: Params, name: str, t, order: int):
+    """The prescribed part of a DOF (harmonic or a series; the ground's sway on a
+    structure), or None when the scene lacks it."""
     if not getattr(scene, name):
         return None
     row = _DOFS.index(name)
@@ -175,6 +188,18 @@ def _dof(scene: Scene, params: Params, name: str, t, order: int):
 
 def _or0(q, like):
     return jnp.zeros_like(like) if q is None else q
+
+
+def ground_acceleration(scene: Scene, params: Params, t):
+    """x_g''(t) [m/s²]: the prescribed sway's acceleration (on a structure, the ground's);
+    0 without sway."""
+    return _or0(_prescribed(scene, params, "sway", t, 2), params.amplitude * t)
+
+
+def structure_force(scene: Scene, params: Params, t):
+    """F(t)/M [m/s²]: the harmonic force on the structure per its mass, F0/M r(t) sin(ωt + φ_x)
+    (``params.structure_force``; ramped with ``Start.RAMP``)."""
+    return _harmonic(scene, params, params.structure_force, params.phase[..., 0], t, 0)
 
 
 def tank_pose(scene: Scene, params: Params, t):
@@ -287,6 +312,18 @@ def _bounds(scene: Scene, params: Params, name: str):
     return q[0], r1 * q[0] + q[1], r2 * q[0] + 2 * r1 * q[1] + q[2]
 
 
+def _structure_bound(scene: Scene, params: Params):
+    """A bound of the structure's |X''| for the time-step limit (not known before the run):
+    its drive, the ground's acceleration and the force per mass, amplified at resonance by
+    1 / (2ζ_s + 0.04), as a structure with a damper's damping of 2 % at least would be. The
+    acoustic limit is the smaller by a factor of about 50 in the paper's tanks (it governs
+    unless |f| exceeds some 10³ g), so the bound need not be sharp."""
+    drive = jnp.abs(params.structure_force)
+    if scene.sway:
+        drive = drive + _bounds(scene, params, "sway")[2]
+    return drive / (2.0 * params.structure_damping + 0.04)
+
+
 def max_body_force(scene: Scene, params: Params):
     """An upper bound of |f| over time and over the tank [m/s²] (for the time-step limit).
 
@@ -297,6 +334,8 @@ def max_body_force(scene: Scene, params: Params):
     for name in ("sway", "heave"):
         if getattr(scene, name):
             g = g + _bounds(scene, params, name)[2]
+    if scene.structure:
+        g = g + _structure_bound(scene, params)
     if scene.roll:
         px, py = params.pivot[..., 0], params.pivot[..., 1]
         far = jnp.sqrt(jnp.maximum(px**2, (scene.length - px) ** 2)

@@ -23,6 +23,7 @@ from .integrate import prime_checked, step
 from .neighbours import Neighbours
 from .remat import nested_scan, remat_levels
 from .state import State
+from .structure import bind
 
 __all__ = [
     "Observe",
@@ -119,6 +120,9 @@ def simulate(
 
     def observe_one(p, s, nb):
         out = {"t": s.t}
+        if scene.structure:  # the tank's sway follows the structure's state
+            p = bind(scene, p, s.structure)
+            out["structure"] = s.structure
         if observe is not None:
             out.update(observe(scene, p, s, nb) if with_nb else observe(scene, p, s))
         return out

@@ -198,6 +198,11 @@ def sloshing_tank(
     roll: float = 0.0,
     phase=(0.0, 0.0, 0.0),
     pivot=None,
+    structure: bool = False,
+    structure_omega: float | None = None,
+    structure_damping: float = 0.0,
+    mass_ratio: float = 0.0,
+    structure_force: float = 0.0,
     dtype=None,
 ):
     """The paper's swaying tank (§II): liquid of depth H in a tank L long, swayed as
@@ -206,6 +211,12 @@ def sloshing_tank(
     ``heave`` A_y [m] and ``roll`` Θ [rad] add heave and roll at the same ω
     (:mod:`sphjax.motion`), with ``phase`` (φ_x, φ_y, φ_θ) [rad], about ``pivot`` (x, y) [m]
     in tank coordinates (default: the tank's centre). ``amplitude = 0`` leaves the sway out.
+
+    ``structure``: the tank rides a 1-DOF structure (:mod:`sphjax.structure`) of natural
+    frequency ``structure_omega`` [rad/s] (default ω1: tuned to the first sloshing mode),
+    damping ratio ``structure_damping``, liquid-to-structure mass ratio ``mass_ratio``, pushed
+    by ``structure_force`` F0/M [m/s²] sin(ωt + φ_x); the sway, if ``amplitude > 0``, is then
+    the ground's.
 
     ω1 follows the depth: ω1 = √(g k tanh(kH)), k = π/L (eq. 1). c_s = 10 · 2√(gH).
 
@@ -216,9 +227,10 @@ def sloshing_tank(
     scene, so :func:`sphjax.initial_state` and :func:`sphjax.run` follow it.
     """
     dx = depth / rows if dx is None else dx
+    k = math.pi / length
+    w1 = math.sqrt(G * k * math.tanh(k * depth))
     if omega is None:
-        k = math.pi / length
-        omega = omega_ratio * math.sqrt(G * k * math.tanh(k * depth))
+        omega = omega_ratio * w1
     scene = Scene(
         length=length,
         height=height,
@@ -227,7 +239,8 @@ def sloshing_tank(
         kernel=kernel,
         viscosity=Viscosity.CLEARY,
         wall_condition=wall_condition,
-        sway=amplitude > 0 or not (heave > 0 or roll > 0),
+        sway=amplitude > 0 or not (heave > 0 or roll > 0 or structure),
+        structure=structure,
         heave=heave > 0,
         roll=roll > 0,
         start=start,
@@ -243,6 +256,10 @@ def sloshing_tank(
         roll=roll,
         phase=phase,
         pivot=(0.5 * length, 0.5 * height) if pivot is None else pivot,
+        structure_omega=w1 if structure_omega is None else structure_omega,
+        structure_damping=structure_damping,
+        mass_ratio=mass_ratio,
+        structure_force=structure_force,
         dtype=dtype,
     )
     return scene, params

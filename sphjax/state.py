@@ -22,7 +22,9 @@ class State(eqx.Module):
     steps, so that t stays exact to one rounding over 10⁶ float32 steps); step: number of
     steps taken (int32 scalar);
     dvdt [n, 2] and ddelta [n]: the rates at (x, v, delta, t), kept for the
-    kick-drift-kick integrator (one force evaluation per step).
+    kick-drift-kick integrator (one force evaluation per step);
+    structure: the structure's (X, X', X'') [3] [m, m/s, m/s²] relative to the ground, the
+    last its acceleration at t (:mod:`sphjax.structure`; zeros without a structure).
     """
 
     x: jax.Array
@@ -33,6 +35,7 @@ class State(eqx.Module):
     step: jax.Array
     dvdt: jax.Array
     ddelta: jax.Array
+    structure: jax.Array
 
     @property
     def n(self) -> int:
@@ -80,4 +83,5 @@ def initial_state(scene: Scene, params: Params, velocity=(0.0, 0.0)) -> State:
         step=jnp.zeros((), jnp.int32),
         dvdt=jnp.zeros_like(x),
         ddelta=jnp.zeros_like(delta),
+        structure=jnp.zeros((3,), dtype),
     )

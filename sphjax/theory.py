@@ -1,5 +1,6 @@
-"""Closed forms of the paper (§II, §IV): liquids, ω1, Re, We, stability and Blasius; and the
-linear sloshing force on a swayed tank.
+"""Closed forms of the paper (§II, §IV): liquids, ω1, Re, We, stability and Blasius; the
+linear sloshing force on a swayed tank; and the linear tank on a structure (a tuned liquid
+damper) with its equivalent tuned-mass damper and Den Hartog's optimum.
 
 Table I liquids (SI): ρ [kg/m³], μ [Pa s], σ [N/m]. Characteristic length H (the still
 depth) and velocity √(gH) (paper §II-B).
@@ -23,6 +24,10 @@ __all__ = [
     "min_particles",
     "blasius_thickness",
     "sway_force_factor",
+    "sloshing_mass",
+    "coupled_frequencies",
+    "structure_response",
+    "den_hartog",
 ]
 
 
@@ -122,3 +127,65 @@ def sway_force_factor(length: float, depth: float, omega: float, g: float = G, m
         wm2 = g * k * th
         total += 8.0 * th * omega**2 / (m * m * math.pi**2 * k * depth * (wm2 - omega**2))
     return total
+
+
+def sloshing_mass(length: float, depth: float, mode: int = 1) -> float:
+    """m_n / m_l: the share of the liquid's mass that sloshes in the odd mode ``mode`` (1, 3,
+    …) of a swayed tank, 8 tanh(k_n H) / (n² π² k_n H), k_n = nπ/L: the residues of
+    :func:`sway_force_factor`, which is κ = 1 + Σ_n (m_n/m_l) ω² / (ω_n² − ω²), a rigid
+    mass with a tuned mass m_n at ω_n per mode (Σ_n m_n = m_l). 8/π² ≈ 0.81 of a shallow
+    tank sloshes in its first mode."""
+    if mode < 1 or mode % 2 == 0:
+        raise ValueError(f"mode={mode!r}: the swayed tank's force modes are the odd ones")
+    k = mode * math.pi / length
+    return 8.0 * math.tanh(k * depth) / (mode * mode * math.pi**2 * k * depth)
+
+
+def _characteristic(length, depth, omega_s, mass_ratio, omega, modes, g=G):
+    """ω_s² − ω² (1 + μ κ(ω)): zero at the free vibrations of the linear tank on the
+    structure (:func:`coupled_frequencies`)."""
+    kappa = sway_force_factor(length, depth, omega, g, modes)
+    return omega_s**2 - omega**2 * (1.0 + mass_ratio * kappa)
+
+
+def coupled_frequencies(length: float, depth: float, omega_s: float, mass_ratio: float,
+                        modes: int = 200, g: float = G) -> tuple[float, float]:  # fmt: skip
+    """The two natural frequencies [rad/s] about the first sloshing mode of an undamped
+    structure (ω_s = √(k/M)) carrying the tank, liquid to structure mass ratio μ = m_l/M, in
+    linear potential theory: the roots of −M ω² X + k X = F_l = m_l κ(ω) ω² X
+    (:func:`sway_force_factor`), ω_s² = ω² (1 + μ κ(ω)), one below ω1 and one between ω1
+    and ω3. ``modes = 1`` is the equivalent tuned-mass damper: the first mode's sloshing mass
+    :func:`sloshing_mass` on a spring tuned to ω1, the rest of the liquid rigid. Found by
+    bisection on each side of ω1 (κ has its pole there)."""
+    k = math.pi / length
+    w1 = math.sqrt(g * k * math.tanh(k * depth))
+    w3 = math.sqrt(g * 3 * k * math.tanh(3 * k * depth))
+    f = lambda w: _characteristic(length, depth, omega_s, mass_ratio, w, modes, g)
+    roots = []
+    for lo, hi in ((1e-6 * w1, w1 * (1 - 1e-12)), (w1 * (1 + 1e-12), w3 * (1 - 1e-12))):
+        if f(lo) * f(hi) > 0:
+            raise ValueError(f"no natural frequency in ({lo:.4g}, {hi:.4g}) rad/s")
+        for _ in range(200):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if f(lo) * f(mid) > 0 else (lo, mid)
+        roots.append(0.5 * (lo + hi))
+    return roots[0], roots[1]
+
+
+def structure_response(length: float, depth: float, omega_s: float, zeta_s: float,
+                       mass_ratio: float, omega: float, modes: int = 200,
+                       g: float = G) -> float:  # fmt: skip
+    """|X| ω_s² / (F0/M): the dynamic amplification of a structure pushed by F0 sin(ωt),
+    carrying the tank with inviscid linear liquid: 1 / |ω_s² − ω² (1 + μ κ(ω)) + 2iζ_s ω_s ω|
+    times ω_s². Without liquid (μ = 0), the bare oscillator's."""
+    re = _characteristic(length, depth, omega_s, mass_ratio, omega, modes, g)
+    return omega_s**2 / math.hypot(re, 2.0 * zeta_s * omega_s * omega)
+
+
+def den_hartog(mass_ratio: float) -> tuple[float, float]:
+    """Den Hartog's optimal tuned-mass damper on an undamped structure pushed by a harmonic
+    force (*Mechanical Vibrations*, 1956): the tuning f = ω_d/ω_s = 1/(1 + μ) and the damping
+    ratio ζ_d = √(3μ / (8 (1 + μ)³)), μ the damper's mass over the structure's, for which the
+    structure's amplification at its two fixed points is equal and maximal there, √(1 + 2/μ)."""
+    mu = mass_ratio
+    return 1.0 / (1.0 + mu), math.sqrt(3.0 * mu / (8.0 * (1.0 + mu) ** 3))

@@ -1,0 +1,238 @@
+"""The tank on a 1-DOF structure (sphjax.structure): a tuned liquid damper.
+
+- with the liquid uncoupled (μ = 0), the bare oscillator's forced response from rest, against
+  its closed form;
+- a tank filled to its lid moves as a rigid mass: the structure's free vibration at
+  √(k / (M + m_l));
+- the liquid's load, read from the step's rates, is the walls' force on the liquid (the
+  ghost pairs' sum);
+- at small amplitude, the coupled free vibration's two frequencies against linear potential
+  theory and its equivalent tuned-mass damper;
+- the structure's parameters differentiate: the gradient against central differences;
+- the energy of structure and liquid together closes per period.
+
+Each coupling test was checked to fail with the liquid's load on the structure dropped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import curve_fit
+
+from sphjax import initial_state, scenes
+from sphjax.config import ConfigError, Kernel
+from sphjax.energy import energy_terms
+from sphjax.forces import rates_and_bands
+from sphjax.grad import Objective, central_difference
+from sphjax.loads import wall_loads
+from sphjax.motion import structure_force
+from sphjax.run import run
+from sphjax.structure import bind, liquid_force
+from sphjax.theory import coupled_frequencies, omega1
+
+G = 9.81
+
+
+def _displaced(scene, params, x0):
+    s = initial_state(scene, params)
+    return dataclasses.replace(s, structure=jnp.asarray([x0, 0.0, 0.0], s.x.dtype))
+
+
+def _crossing_frequency(t, x):
+    """The mean angular frequency of the upward zero crossings of x(t)."""
+    i = np.where((x[:-1] < 0) & (x[1:] >= 0))[0]
+    tc = t[i] - x[i] * (t[i + 1] - t[i]) / (x[i + 1] - x[i])
+    return 2 * math.pi / np.mean(np.diff(tc))
+
+
+def test_bare_structure_is_the_damped_oscillator():
+    """μ = 0: the structure ignores the liquid. Pushed by F0/M sin(ωt) from rest (ω = 0.8
+    ω_s, ζ_s = 5 %), its X(t) is the closed form, particular plus transient; velocity
+    Verlet's error at the run's Δt is 1e-7 of the peak (bound 1e-5)."""
+    ws, z, f0 = 2 * math.pi, 0.05, 0.2
+    w = 0.8 * ws
+    with jax.enable_x64(True):
+        scene, params = scenes.sloshing_tank(
+            length=0.2, depth=0.04, height=0.1, rows=6, amplitude=0.0, omega=w, structure=True,
+            structure_omega=ws, structure_damping=z, structure_force=f0, dtype=jnp.float64,
+        )  # fmt: skip
+        res = run(scene, params, t_end=1.0, record_every=50)
+    x, t = np.asarray(res.records["structure"])[:, 0], np.asarray(res.records["t"])
+    wd = ws * math.sqrt(1 - z * z)
+    den = (ws**2 - w**2) ** 2 + (2 * z * ws * w) ** 2
+    a, b = f0 * (ws**2 - w**2) / den, -f0 * 2 * z * ws * w / den  # a sin + b cos
+    c1, c2 = -b, (z * ws * (-b) - a * w) / wd  # X(0) = X'(0) = 0
+    exact = a * np.sin(w * t) + b * np.cos(w * t)
+    exact += np.exp(-z * ws * t) * (c1 * np.cos(wd * t) + c2 * np.sin(wd * t))
+    assert np.max(np.abs(exact)) > 5e-3
+    assert np.max(np.abs(x - exact)) <= 1e-5 * np.max(np.abs(exact))
+
+
+def test_liquid_filling_its_tank_moves_as_a_rigid_mass():
+    """A closed tank filled to its lid (no free surface) on a structure at 2 Hz, μ = 0.4,
+    released from X = 1 mm: it vibrates at ω_s / √(1 + μ) = 0.8452 ω_s (measured 0.8451;
+    bound 0.3 %). Without the liquid's load it would stay at ω_s."""
+    ws, mu = 2 * math.pi * 2.0, 0.4
+    with jax.enable_x64(True):
+        scene, params = scenes.sloshing_tank(
+            length=0.1, depth=0.04, height=0.04, rows=6, amplitude=0.0, omega=1.0,
+            structure=True, structure_omega=ws, mass_ratio=mu, dtype=jnp.float64,
+        )  # fmt: skip
+        res = run(scene, params, t_end=1.5, record_every=10,
+                  state=_displaced(scene, params, 1e-3))  # fmt: skip
+    x, t = np.asarray(res.records["structure"])[:, 0], np.asarray(res.records["t"])
+    ratio = _crossing_frequency(t, x) / ws
+    assert abs(ratio - 1 / math.sqrt(1 + mu)) <= 3e-3 * ratio, ratio
+
+
+def test_liquid_load_from_the_rates_is_the_walls_force():
+    """F_l / m_l = −⟨a_x − f_x⟩ over the particles (the fluid pairs cancel) equals the ghost
+    pairs' force on the liquid, −F_w,x / m_l (sphjax.loads.wall_loads), at the same state of
+    a sloshing tank on a moving structure, to round-off (float64: 1e-9 of the force)."""
+    with jax.enable_x64(True):
+        scene, params = scenes.sloshing_tank(
+            length=0.2, depth=0.04, height=0.1, rows=8, amplitude=0.005, omega_ratio=1.0,
+            structure=True, mass_ratio=0.05, structure_damping=0.02, dtype=jnp.float64,
+        )  # fmt: skip
+        res = run(scene, params, t_end=0.5, record_every=50)
+        s, nb = res.state, res.neighbours
+        p = bind(scene, params, s.structure)
+        a, _, _ = rates_and_bands(scene, p, s.x, s.v, s.delta, s.t, nb)
+        mine = float(liquid_force(scene, p, s.t, a))
+        f, _ = wall_loads(scene, p, s.x, s.v, s.delta, s.t, nb)
+        theirs = -float(f[0]) / (float(params.rho0) * scene.volume * s.n)
+    assert abs(theirs) > 0.01, theirs  # the liquid sloshes: a load of 0.01 m/s² at least
+    assert abs(mine - theirs) <= 1e-9 * max(1.0, abs(theirs)), (mine, theirs)
+
+
+def _fit_two_modes(t, x, guesses):
+    """(ω_a, ω_b, relative residual) of x(t) fitted by two decaying cosines."""
+
+    def model(t, a1, s1, w1, p1, a2, s2, w2, p2):
+        return a1 * np.exp(-s1 * t) * np.cos(w1 * t + p1) + a2 * np.exp(-s2 * t) * np.cos(
+            w2 * t + p2
+        )
+
+    amp = np.max(np.abs(x))
+    p0 = [amp / 2, 0.1, guesses[0], 0.0, amp / 2, 0.1, guesses[1], 0.0]
+    popt, _ = curve_fit(model, t, x, p0=p0, maxfev=20000)
+    resid = np.std(x - model(t, *popt)) / np.std(x)
+    return min(popt[2], popt[6]), max(popt[2], popt[6]), resid
+
+
+def test_coupled_frequencies_match_linear_theory():
+    """The tank (0.2 m × 0.04 m, 8 rows, ν = 6e-5 m²/s) on a structure tuned to its first
+    mode, μ = 5 %, released from X = 1 % of H: X(t) over 8 first-mode periods is two decaying
+    modes, fitted to 1 % of its spread. Their frequencies against linear potential theory
+    (ω_s² = ω² (1 + μ κ(ω)): 0.9067 and 1.0949 ω1) and the equivalent tuned-mass damper
+    (0.9068, 1.0951): measured 0.9015 and 1.0894 ω1 (−0.6 %, −0.5 %, the SPH tank's own
+    first-mode error at 8 rows); bound 1.5 %. With the liquid's load dropped X is one mode at
+    ω_s and the fit fails its residual."""
+    length, depth = 0.2, 0.04
+    w1 = omega1(length, depth)
+    scene, params = scenes.sloshing_tank(
+        length=length, depth=depth, height=0.1, rows=8, amplitude=0.0, omega=w1, mu=0.06,
+        rho0=1000.0, structure=True, mass_ratio=0.05,
+    )  # fmt: skip
+    res = run(scene, params, t_end=8 * 2 * math.pi / w1, record_every=20,
+              state=_displaced(scene, params, 0.01 * depth))  # fmt: skip
+    x, t = np.asarray(res.records["structure"])[:, 0], np.asarray(res.records["t"])
+    theory = coupled_frequencies(length, depth, w1, 0.05)
+    tmd = coupled_frequencies(length, depth, w1, 0.05, modes=1)
+    lo, hi, resid = _fit_two_modes(t, x, theory)
+    assert resid <= 0.03, resid
+    for got, want in ((lo, theory[0]), (hi, theory[1]), (lo, tmd[0]), (hi, tmd[1])):
+        assert abs(got - want) <= 0.015 * want, (got / w1, want / w1)
+
+
+def test_gradient_in_the_structure_parameters_matches_central_differences():
+    """d(loss)/dω_s and d(loss)/dμ of the structure's mean square displacement over 1000
+    steps of a forced tank (Wendland C2, float64) against 4-point central differences:
+    relative error ≤ 1e-5."""
+    with jax.enable_x64(True):
+        scene, params = scenes.sloshing_tank(
+            length=0.18, depth=0.03, height=0.1, rows=5, kernel=Kernel.WENDLAND_C2,
+            amplitude=0.0, omega_ratio=1.0, structure=True, mass_ratio=0.1,
+            structure_force=0.5, structure_damping=0.02, dtype=jnp.float64,
+        )  # fmt: skip
+
+        def observe(scene, params, state):
+            return {"x": state.structure[0] * 1e3}
+
+        names = ("structure_omega", "mass_ratio")
+        ob = Objective(
+            scene, params, lambda r: jnp.mean(r["x"] ** 2), names=names, n_steps=1000,
+            observe=observe, record_every=10,
+        )  # fmt: skip
+        _, g = ob.forward_grad()
+        at = {n: float(getattr(params, n)) for n in names}
+        for n in names:
+            fd = central_difference(lambda v, n=n: ob.value({**at, n: v}), at[n], 1e-4 * at[n])
+            assert abs(g[n]) * at[n] > 1e-3, (n, g)
+            assert abs(g[n] - fd) <= 1e-5 * abs(fd), (n, g[n], fd)
+
+
+@dataclasses.dataclass(frozen=True)
+class SystemEnergy:
+    """What the coupled system's energy budget needs: the liquid's budget terms, its momentum
+    Σ v_x and height Σ y (for its laboratory energy), and the structure's state."""
+
+    needs_neighbours = True
+
+    def __call__(self, scene, params, s, nb):
+        out = energy_terms(scene, params, s.x, s.v, s.delta, s.t, nb)
+        out["vx"], out["y"] = jnp.sum(s.v[:, 0]), jnp.sum(s.x[:, 1])
+        out["force"] = structure_force(scene, params, s.t)
+        return out
+
+
+def test_energy_of_structure_and_liquid_closes_per_period():
+    """A structure (ζ_s = 2 %, μ = 5 %) pushed at ω1 by F0/M sin(ωt) carries the sloshing
+    tank (8 rows, Wendland C2, ν = 5e-4 m²/s). Over each period the energy of structure and
+    liquid in the laboratory, ½ M X'² + ½ k X² + ½ m Σ |v + X'|² + m g Σ y + E_elastic,
+    changes by the force's work ∫ F X' less the structure's damping ∫ c X'² and the liquid's
+    dissipation ∫ D. Measured: 0.3, 0.8, 1.3 % of the force's work in periods 2-4 (the
+    liquid's own budget, against the tank's work on it, 1.3-2.0 %); bound 2 %. Dropping the
+    liquid's load on the structure leaves the liquid's energy unpaid: 30 % in period 2."""
+    length, depth = 0.2, 0.04
+    scene, params = scenes.sloshing_tank(
+        length=length, depth=depth, height=0.1, rows=8, amplitude=0.0, omega_ratio=1.0,
+        kernel=Kernel.WENDLAND_C2, mu=0.5, rho0=1000.0, structure=True, mass_ratio=0.05,
+        structure_damping=0.02, structure_force=0.05,
+    )  # fmt: skip
+    period = 2 * math.pi / float(params.omega)
+    res = run(scene, params, t_end=4 * period, record_every=10, observe=SystemEnergy())
+    r = {k: np.asarray(v, np.float64) for k, v in res.records.items()}
+    t = r["t"]
+    m = float(params.rho0) * scene.volume
+    m_l = m * res.state.n
+    big_m = m_l / float(params.mass_ratio)
+    ws, z = float(params.structure_omega), float(params.structure_damping)
+    x, u = r["structure"][:, 0], r["structure"][:, 1]
+    e_s = 0.5 * big_m * (u**2 + (ws * x) ** 2)
+    e_l = r["kinetic"] + r["elastic"] + m * u * r["vx"] + 0.5 * m_l * u**2 + m * G * r["y"]
+    power_in = big_m * r["force"] * u
+    loss = 2 * z * ws * big_m * u**2 + r["D_physical"]
+    trap = lambda f, i: np.trapezoid(f[i], t[i])
+    for k in range(1, 4):
+        i = (t >= k * period - 1e-9) & (t <= (k + 1) * period + 1e-9)
+        j = np.flatnonzero(i)
+        change = (e_s + e_l)[j[-1]] - (e_s + e_l)[j[0]]
+        work = trap(power_in, i)
+        closure = (change - work + trap(loss, i)) / abs(work)
+        assert abs(closure) <= 0.02, (k, closure, change, work)
+
+
+def test_structure_options_are_checked():
+    with pytest.raises(ConfigError, match="mass_ratio=0.6 must be finite and in"):
+        scenes.sloshing_tank(structure=True, mass_ratio=0.6)
+    with pytest.raises(ConfigError, match="structure_omega=0 must be finite and > 0"):
+        scenes.sloshing_tank(structure=True, structure_omega=0.0)
+    with pytest.raises(ConfigError, match="horizontally: drop heave and roll"):
+        scenes.sloshing_tank(structure=True, roll=0.05)
