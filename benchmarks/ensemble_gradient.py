@@ -67,7 +67,7 @@ def build(rows, ratio, periods, members, seed, records_per_period, neighbours=No
     import jax.numpy as jnp
 
     from sphjax import scenes
-    from sphjax.calibrate import _loss_fn
+    from sphjax.calibrate import loss_function
     from sphjax.ensemble import EnsembleObjective
     from sphjax.probes import depth_at
     from sphjax.run import choose_dt
@@ -85,7 +85,7 @@ def build(rows, ratio, periods, members, seed, records_per_period, neighbours=No
     depth = still_depth(scene)
     times = np.arange(1, n // rec + 1) * rec * dt
     temperature = 0.02 * float(np.max(np.abs(ref.values)))
-    loss, _, _ = _loss_fn(ref, times, depth, 0.0, period, temperature)
+    loss, _, _ = loss_function(ref, times, depth, 0.0, period, temperature)
 
     def observe(sc, p, s):
         return {"depth": depth_at(sc, s.x, probe_x)}

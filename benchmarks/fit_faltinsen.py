@@ -125,7 +125,7 @@ def grid_scan(scene, params, ref, a):
     is rough in α, so the gradient alone is not a reliable guide (see the report)."""
     import jax.numpy as jnp
 
-    from sphjax.calibrate import _loss_fn
+    from sphjax.calibrate import loss_function
     from sphjax.grad import Objective
     from sphjax.probes import depth_at
     from sphjax.tank import still_depth
@@ -134,7 +134,7 @@ def grid_scan(scene, params, ref, a):
     r = _record_every(scene, params)
     dt = a.t_end / n
     times = (np.arange(1, n // r + 1) * r) * dt
-    loss, _, _ = _loss_fn(ref, times, still_depth(scene), 0.0, PERIOD, 2e-3)
+    loss, _, _ = loss_function(ref, times, still_depth(scene), 0.0, PERIOD, 2e-3)
     px = jnp.asarray(ref.probe_x, params.dtype)
     ob = Objective(
         scene,

@@ -37,7 +37,7 @@ PAGE = os.path.join(docs_tables.DOCS, "gradients.md")
 def measure(rows: int, members: int, m_values, seeds, periods: float) -> dict:
     import jax.numpy as jnp
 
-    from sphjax.calibrate import _loss_fn
+    from sphjax.calibrate import loss_function
     from sphjax.ensemble import EnsembleObjective
     from sphjax.tank import ProbeDepths, plan_fit, still_depth
 
@@ -50,7 +50,7 @@ def measure(rows: int, members: int, m_values, seeds, periods: float) -> dict:
     scored = {}
     for s, ref in refs.items():
         temperature = 0.02 * float(np.max(np.abs(ref.values)))
-        _, misfit, scale = _loss_fn(ref, times, depth, 0.0, period, temperature)
+        _, misfit, scale = loss_function(ref, times, depth, 0.0, period, temperature)
         scored[s] = (misfit, scale)
     grid = []
     for m in m_values:

@@ -52,6 +52,8 @@ from .grad import _check_names, fixed_steps, parameter_vector, stable_ratio
 from .integrate import prime
 from .kernels import kernel_w
 from .neighbours import Neighbours, allocate, enlarged, list_sizes
+from .objective import Evaluation
+from .retry import retry_overflow
 from .run import chunk_bound, run, simulate
 from .scan import resolve_member_block, simulate_members
 from .state import State, initial_state
@@ -66,6 +68,9 @@ __all__ = [
     "tangent_filter",
     "ensemble_mesh",
     "EnsembleObjective",
+    "agreeing",
+    "standard_error",
+    "spread",
 ]
 
 FILTERS = ("none", "reset", "smooth")
@@ -214,11 +219,16 @@ class EnsembleObjective:
       "smooth" does not contain the chaotic growth and "reset" is biased towards zero by
       about the window over the record's memory; kept for short records and for study.
 
-    ``value_and_grad(v)`` returns (⟨L⟩, {name: d⟨L⟩/dname estimate}) and keeps the runs'
-    losses in ``last_losses``, their parameter rows in ``last_rows`` and the members'
-    gradient estimates in ``last_grads`` [M, len(names)]; ``agreeing()`` names the rows where
-    members from different starts gave one loss; ``values(v)`` the members' losses at ``v``
-    itself (forward only, M runs).
+    ``evaluate(v)`` (the :class:`sphjax.objective.FitObjective` protocol) returns all of one
+    evaluation as an :class:`sphjax.objective.Evaluation`: ⟨L⟩, the estimate of its
+    gradient, the runs' records, losses and parameter rows, the members' estimates [M,
+    len(names)], and what the call cost (re-runs after a list overflow, their steps, the
+    list rebuilds); ``evaluate(v, gradient=False)`` the members at ``v`` itself (forward
+    only, M runs). For interactive use, ``value_and_grad(v)`` returns (⟨L⟩, {name: d⟨L⟩/dname
+    estimate}), ``values(v)`` the members' losses at ``v`` and ``value(v)`` the objective
+    there, each keeping its evaluation in ``last`` (read as ``last_losses``, ``last_rows``,
+    ``last_grads``, ``last_records``, ``last_value``); ``agreeing()`` names the rows where
+    members from different starts gave one loss.
     The forward runs (``values``, and the gradients of "perturbation") advance in chunks of
     ``chunk_steps`` steps (default: :func:`sphjax.run.chunk_bound` of all the runs
     together) through :func:`sphjax.run.run`: a chunk whose lists overflow is re-run alone,
@@ -227,9 +237,9 @@ class EnsembleObjective:
     ``progress(done, total)`` is called after each chunk (steps of the call's runs, from 0
     again in each call: :class:`sphjax.progress.Progress` draws it). ``reruns``
     counts the list enlargements so far (each re-runs one chunk; with "tangent", whose runs
-    and tangents are one program, each re-runs the whole call), ``last_rerun_steps`` the
-    steps the last forward call advanced again; ``last_rebuilds`` holds the neighbour-list
-    rebuilds of the last call's runs, summed (runs vmapped together rebuild together and
+    and tangents are one program, each re-runs the whole call, up to
+    :data:`sphjax.retry.MAX_ENLARGEMENTS` times); an evaluation's ``rebuilds`` are the
+    neighbour-list rebuilds of its runs, summed (runs vmapped together rebuild together and
     count once). ``neighbours``: one member's list to start from (e.g. ``first_list()`` of
     an objective whose runs enlarged it), else one allocated for the start; the objective
     keeps the enlarged list for its later calls. ``mesh``: a one-axis :class:`jax.sharding.Mesh`
@@ -317,8 +327,7 @@ class EnsembleObjective:
         nb = self.neighbours  # one member's list to start from (a run's enlarged one), or new
         self._nb1 = allocate(self.scene, self.starts.x[0]) if nb is None else nb
         self.reruns = 0
-        self.last_rebuilds = None
-        self.last_rerun_steps = 0
+        self.last: Evaluation | None = None  # the last values / value / value_and_grad call's
         self._compile()
 
     @property
@@ -383,8 +392,20 @@ class EnsembleObjective:
             losses, value, records, ran = primal
             return losses, grads.T, value, records, ran  # grads [M, d]
 
-        xi = jnp.asarray(self.directions, base.dtype)
-        sigma = self.sigma
+        self._score = jax.jit(scored)  # of forward runs in chunks (_forward)
+        if self.estimator == "tangent":  # one program, the runs' tangents with them
+            self._grad = jax.jit(tangent)
+        else:  # forward runs in chunks, then the estimate from their records
+            rows, estimate = self._perturbations(scored, mean_square)
+            self._rows = jax.jit(rows)
+            self._estimate = jax.jit(estimate)
+
+    def _perturbations(self, scored, mean_square):
+        """(rows, estimate) of the perturbation estimator: ``rows(values)``, the parameter
+        rows [runs, d] of a gradient's runs, and ``estimate(values, records)``, (the runs'
+        losses, the members' estimates [M, d], the objective) from their records."""
+        names, m, sigma, misfit = self.names, self.members, self.sigma, self.misfit
+        xi = jnp.asarray(self.directions, self.params.dtype)
 
         def perturbation(values, records):
             losses, value = scored(records)
@@ -411,33 +432,35 @@ class EnsembleObjective:
             return losses, per / values[None], value
 
         def rows(values):
-            """The parameter rows [runs, d] of a gradient's runs, in ``last_records``' order."""
-            if not pooled:
+            """The parameter rows [runs, d] of a gradient's runs, in their records' order."""
+            if not self.pooled:
                 return jnp.concatenate([values[None] * jnp.exp(s * sigma * xi) for s in (1, -1)])
             d = len(names)
             ends = values[None] * jnp.exp(sigma * jnp.concatenate([jnp.eye(d), -jnp.eye(d)]))
             return jnp.repeat(ends, m, axis=0)  # [2dM, d]: each row's M members together
 
-        self._score = jax.jit(scored)  # of forward runs in chunks (_forward)
-        if self.estimator == "tangent":  # one program, the runs' tangents with them
-            self._grad = jax.jit(tangent)
-        else:  # forward runs in chunks, then the estimate from their records
-            self._rows = jax.jit(rows)
-            self._estimate = jax.jit(perturbation_of_mean if pooled else perturbation)
+        return rows, perturbation_of_mean if self.pooled else perturbation
 
-    def _retry(self, call, values):
-        v = parameter_vector(self.params, self.names, values)
-        for tries in range(4):
-            out = call(v)
-            nb_out, rebuilds = out[-1]  # the runs' lists as they left them know what overflowed
-            if not bool(jnp.any(nb_out.overflowed)):
-                self.last_rebuilds = int(rebuilds)
-                self.last_rerun_steps = tries * self.n_steps  # the whole call, each time
-                return out
-            self._nb1 = enlarged(self.scene, self.starts.x[0], nb_out)
+    def _tangents(self, v):
+        """(losses, the members' estimates, objective, records, counts) of the tangent
+        estimator's one program, re-run with an enlarged list while the runs overflow
+        (:func:`sphjax.retry.retry_overflow`; each re-runs the whole call)."""
+
+        def overflowed(out):
+            nb_out, _ = out[-1]  # the runs' lists as they left them know what overflowed
+            return bool(jnp.any(nb_out.overflowed))
+
+        def enlarge(out):
+            self._nb1 = enlarged(self.scene, self.starts.x[0], out[-1][0])
             self.reruns += 1
             self._compile()
-        raise RuntimeError("neighbour list still overflows after 4 enlargements")
+
+        out, tries = retry_overflow(
+            lambda: self._grad(v), overflowed, enlarge, where="in an ensemble's tangent runs"
+        )
+        *head, (_, rebuilds) = out
+        counts = dict(reruns=tries, rerun_steps=tries * self.n_steps, rebuilds=int(rebuilds))
+        return (*head, counts)
 
     def _batch(self, pvals, nb):
         """(parameters [B], lists [B]) of B runs: the objective's parameters with the rows
@@ -456,12 +479,13 @@ class EnsembleObjective:
         d = 1 if shard is None else shard.size
         return shard, block if block is not None and (b // d) % block == 0 else None
 
-    def _forward(self, pvals) -> dict:
-        """The records of forward runs with parameter rows ``pvals`` [B, d], B a multiple
-        of M, the members' starts repeated: by :func:`sphjax.run.run` in chunks of
+    def _forward(self, pvals) -> tuple[dict, dict]:
+        """(records, counts) of forward runs with parameter rows ``pvals`` [B, d], B a
+        multiple of M, the members' starts repeated: by :func:`sphjax.run.run` in chunks of
         ``chunk_steps``, so that a chunk whose lists overflow is re-run alone with larger ones
         (counted in ``reruns``, and kept for the later calls) and a blow-up is named at its
-        chunk (:class:`sphjax.run.SimulationError`)."""
+        chunk (:class:`sphjax.run.SimulationError`). ``counts``: the call's ``reruns``,
+        ``rerun_steps`` and ``rebuilds``."""
         pvals = jnp.asarray(pvals)
         b = pvals.shape[0]
         pb, nb0 = self._batch(pvals, self._nb1)
@@ -478,9 +502,9 @@ class EnsembleObjective:
             self.reruns += res.n_retries
             one = jax.tree.map(lambda a: a[0], res.neighbours)
             self._nb1 = allocate(self.scene, self.starts.x[0], **list_sizes(one))
-        self.last_rebuilds = int(res.n_rebuilds)
-        self.last_rerun_steps = int(res.rerun_steps)
-        return res.records
+        counts = dict(reruns=int(res.n_retries), rerun_steps=int(res.rerun_steps),
+                      rebuilds=int(res.n_rebuilds))  # fmt: skip
+        return res.records, counts
 
     def first_list(self) -> Neighbours:
         """One member's list as the objective holds it now (enlarged by any overflow)."""
@@ -501,63 +525,115 @@ class EnsembleObjective:
         ratio = lambda r: stable_ratio(self.scene, self.params, self.names, r, self.dt)
         return max(ratio(jnp.asarray(r, self.params.dtype)) for r in rows)
 
+    def evaluate(self, values=None, gradient: bool = True) -> Evaluation:
+        """The objective at ``values`` as an :class:`sphjax.objective.Evaluation`. Forward
+        (``gradient`` False): the M members at ``values``, their own losses in ``losses``.
+        With ``gradient``: the estimate of its derivative (``grad``, the mean of the members'
+        ``grads``) from the runs (2M with "perturbation", the θ·e^(σξ) runs first; with
+        ``ensemble_loss="mean"`` 2dM, parameter by parameter, up then down), their records,
+        ``rows`` and ``losses``, and the estimate's ``spread`` (:func:`spread`)."""
+        v = self.vector(values)
+        d = len(self.names)
+        if not gradient:
+            rows = jnp.broadcast_to(v, (self.members, d))
+            rec, counts = self._forward(rows)
+            losses, value = self._score(rec)
+            g = None
+        elif self.estimator == "tangent":
+            losses, g, value, rec, counts = self._tangents(v)
+            rec = jax.tree.map(np.asarray, rec)
+            rows = jnp.broadcast_to(v, (self.members, d))
+        else:
+            rows = self._rows(v)
+            rec, counts = self._forward(rows)
+            losses, g, value = self._estimate(v, rec)
+        rows, losses = np.asarray(rows, np.float64), np.asarray(losses, np.float64)
+        grads = None if g is None else np.asarray(g, np.float64)
+        mean = None if g is None else dict(zip(self.names, grads.mean(axis=0).tolist()))
+        return Evaluation(
+            float(value), rec, mean, at_values=not gradient or self.estimator == "tangent",
+            lists=list_sizes(self._nb1), losses=losses, rows=rows, grads=grads,
+            spread={} if g is None else spread(losses, grads, rows, self.names), **counts,
+        )  # fmt: skip
+
+    # -- the last evaluation's outputs, for callers of values / value / value_and_grad -----
+    def _keep(self, ev: Evaluation) -> Evaluation:
+        self.last = ev
+        return ev
+
     def values(self, values=None) -> np.ndarray:
         """The members' own losses [M] at ``values`` (forward only); the objective over
         them (their mean, or the loss of their mean misfit) in ``last_value``."""
-        v = self.vector(values)
-        rec = self._forward(jnp.broadcast_to(v, (self.members, len(self.names))))
-        losses, value = self._score(rec)
-        self.last_records = rec
-        self.last_value = float(value)
-        return np.asarray(losses, np.float64)
+        return self._keep(self.evaluate(values, gradient=False)).losses
 
     def value(self, values=None) -> float:
         """The objective at ``values``: ⟨L⟩, the mean of the members' losses, or with
         ``ensemble_loss="mean"`` the loss of the members' mean misfit."""
-        self.values(values)
-        return self.last_value
+        return self._keep(self.evaluate(values, gradient=False)).value
 
     def value_and_grad(self, values=None):
-        """(the objective, {name: estimate of its derivative by name}); the records of the
-        runs (2M with "perturbation": the θ·e^(σξ) runs first; with ``ensemble_loss="mean"``
-        2dM, parameter by parameter, up then down) in ``last_records``."""
-        v = self.vector(values)
-        if self.estimator == "tangent":
-            losses, g, value, rec, _ = self._retry(lambda v: self._grad(v), values)
-            rec = jax.tree.map(np.asarray, rec)
-            rows = jnp.broadcast_to(v, (self.members, len(self.names)))
-        else:
-            rows = self._rows(v)
-            rec = self._forward(rows)
-            losses, g, value = self._estimate(v, rec)
-        self.last_records = rec
-        self.last_rows = np.asarray(rows, np.float64)
-        self.last_losses = np.asarray(losses, np.float64)
-        self.last_grads = np.asarray(g, np.float64)
-        self.last_value = float(value)
-        mean = self.last_grads.mean(axis=0)
-        return self.last_value, {n: float(mean[i]) for i, n in enumerate(self.names)}
+        """(the objective, {name: estimate of its derivative by name}): :meth:`evaluate`'s
+        ``value`` and ``grad``, the evaluation kept in ``last``."""
+        ev = self._keep(self.evaluate(values))
+        return ev.value, ev.grad
+
+    last_records = property(lambda self: self._last("records"), doc="the last call's records")
+    last_value = property(lambda self: self._last("value"), doc="the last call's objective")
+    last_losses = property(lambda self: self._last("losses"), doc="the last call's run losses")
+    last_rows = property(lambda self: self._last("rows"), doc="the last call's parameter rows")
+    last_grads = property(lambda self: self._last("grads"), doc="the members' last estimates")
+    last_rebuilds = property(lambda self: self._last("rebuilds"), doc="the last call's rebuilds")
+    last_rerun_steps = property(
+        lambda self: self._last("rerun_steps") or 0, doc="steps the last call advanced again"
+    )
+
+    def _last(self, name):
+        return None if self.last is None else getattr(self.last, name)
 
     def agreeing(self, rtol: float = AGREEING) -> np.ndarray:
-        """The parameter rows [k, d] of the last gradient's runs (``last_rows``) at which two
-        or more members, from their different starts, gave one loss to ``rtol`` (the spread
-        over their largest). There the runs forgot their starts and nothing later grew the
-        rounding they differ by (measured in the rezoned oil tank by
-        ``benchmarks/start_memory.py``: each rezoning puts the members on the same lattice
-        nodes and the viscosity damps what differs in their velocities, to rounding within
-        about 2 s), so the loss does not depend on the start: the members' standard error
-        is zero from those runs whatever their number."""
-        rows, losses = self.last_rows, self.last_losses
-        out = []
-        for r in np.unique(rows, axis=0):
-            at = losses[np.all(rows == r, axis=1)]
-            if len(at) > 1 and np.ptp(at) <= rtol * np.max(np.abs(at)):
-                out.append(r)
-        return np.asarray(out, np.float64).reshape(-1, rows.shape[1])
+        """:func:`agreeing` of the last gradient's runs (``last_rows``, ``last_losses``)."""
+        return agreeing(self.last_rows, self.last_losses, rtol)
 
     def standard_error(self) -> dict:
         """Standard errors over the members of the last ⟨L⟩ and gradient estimates."""
-        se = lambda a: float(np.std(a, ddof=1) / math.sqrt(len(a))) if len(a) > 1 else math.nan
-        out = {"loss": se(self.last_losses)}
-        out.update({n: se(self.last_grads[:, i]) for i, n in enumerate(self.names)})
-        return out
+        return standard_error(self.last_losses, self.last_grads, self.names)
+
+
+def agreeing(rows, losses, rtol: float = AGREEING) -> np.ndarray:
+    """The parameter rows [k, d] among a gradient's runs' ``rows`` at which two or more
+    members, from their different starts, gave one loss to ``rtol`` (the spread over their
+    largest). There the runs forgot their starts and nothing later grew the rounding they
+    differ by (measured in the rezoned oil tank by ``benchmarks/start_memory.py``: each
+    rezoning puts the members on the same lattice nodes and the viscosity damps what differs
+    in their velocities, to rounding within about 2 s), so the loss does not depend on the
+    start: the members' standard error is zero from those runs whatever their number."""
+    out = []
+    for r in np.unique(rows, axis=0):
+        at = losses[np.all(rows == r, axis=1)]
+        if len(at) > 1 and np.ptp(at) <= rtol * np.max(np.abs(at)):
+            out.append(r)
+    return np.asarray(out, np.float64).reshape(-1, rows.shape[1])
+
+
+def standard_error(losses, grads, names) -> dict:
+    """Standard errors over the members of ⟨L⟩ (``"loss"``, from the runs' ``losses``) and
+    of each gradient estimate (from the members' ``grads`` [M, d]); NaN with one member."""
+    se = lambda a: float(np.std(a, ddof=1) / math.sqrt(len(a))) if len(a) > 1 else math.nan
+    out = {"loss": se(losses)}
+    out.update({n: se(grads[:, i]) for i, n in enumerate(names)})
+    return out
+
+
+def spread(losses, grads, rows, names) -> dict:
+    """What a fit's history entry says of a gradient estimate's noise: the losses of the
+    runs behind it (``run_losses``; with "perturbation" the θ·e^(σξ) runs first), the
+    standard error over the members of each parameter's estimate (``grad_<name>_se``; with
+    one member there is none) and the parameter rows at which the members gave one loss
+    (``agreeing``: :func:`agreeing`), where there are any."""
+    out = {"run_losses": np.asarray(losses, np.float64).tolist()}
+    se = standard_error(losses, grads, names)
+    out.update({f"grad_{n}_se": se[n] for n in names if math.isfinite(se[n])})
+    agree = agreeing(rows, losses)
+    if len(agree):  # members that are one run there (forgotten_starts)
+        out["agreeing"] = [dict(zip(names, r.tolist())) for r in agree]
+    return out

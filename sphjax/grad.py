@@ -44,7 +44,9 @@ from .checks import check_run
 from .config import ConfigError, Params, Scene
 from .integrate import prime, stable_dt
 from .neighbours import allocate, enlarged
+from .objective import Evaluation
 from .remat import AUTO_STEPS_BYTES, REMAT_POLICIES, nested_scan, remat_levels
+from .retry import retry_overflow
 from .run import choose_dt, simulate
 from .state import initial_state
 from .tank import period_windows
@@ -95,6 +97,8 @@ def period_soft_maxima(t, eta, period: float, temperature, n_periods: int | None
 
 # ---- objectives ------------------------------------------------------------------------------
 
+GRADIENT_MODES = ("reverse", "forward")
+
 
 def _check_names(params: Params, names) -> tuple[str, ...]:
     names = tuple(names)
@@ -124,10 +128,13 @@ class Objective:
     ``value(v)``, ``value_and_grad(v)`` (reverse mode, checkpointed by ``remat``) and
     ``forward_grad(v)`` (forward mode, one jvp per parameter; cheaper for one or two
     parameters and no stored trajectory) take ``v``: a dict name → value, or a sequence in the
-    order of ``names``; missing names keep their value in ``params``. ``fn`` is the pure
-    function of a vector of ``len(names)`` values returning (loss, (records, overflowed)), for
-    users who compose their own transforms (``jax.vmap``, ``jax.hessian``). ``reruns``
-    counts the calls re-run with an enlarged list after an overflow.
+    order of ``names``; missing names keep their value in ``params``. ``evaluate(v)`` (the
+    :class:`sphjax.objective.FitObjective` protocol) returns all of one evaluation, the
+    gradient by ``mode`` ("reverse" or "forward"), as an :class:`sphjax.objective.
+    Evaluation`. ``fn`` is the pure function of a vector of ``len(names)`` values returning
+    (loss, (records, overflowed)), for users who compose their own transforms (``jax.vmap``,
+    ``jax.hessian``). A run whose list overflows is run again with a larger one
+    (:func:`sphjax.retry.retry_overflow`); ``reruns`` counts them so far.
     """
 
     scene: Scene
@@ -142,10 +149,12 @@ class Objective:
     record_every: int = 1
     remat: str | int = "auto"
     allow_unstable: bool = False
+    mode: str = "reverse"
 
     def __post_init__(self):
-
         self.names = _check_names(self.params, self.names)
+        if self.mode not in GRADIENT_MODES:
+            raise ConfigError(f"mode={self.mode!r} must be 'reverse' or 'forward'")
         remat_levels(self.remat)
         check_run(self.scene, self.params, allow_unstable=self.allow_unstable)
         if self.params.rho0.ndim != 0:
@@ -203,54 +212,66 @@ class Objective:
         return parameter_vector(self.params, self.names, values)
 
     def _retry(self, call, values):
-
+        """(``call(v)``, the list enlargements it took): re-run with an enlarged list while
+        the run overflows (:func:`sphjax.retry.retry_overflow`)."""
         v = self.vector(values)
-        for _ in range(4):
-            out = call(v)
-            if not bool(out[-1]):
-                return out
+
+        def enlarge(_):
             x0 = initial_state(self.scene, self.params).x
             self.neighbours = enlarged(self.scene, x0, self.neighbours)
             self.reruns += 1
             self._compile()
-        raise RuntimeError("neighbour list still overflows after 4 enlargements")
 
-    def _plain(self, values):
-        def call(v):
+        return retry_overflow(
+            lambda: call(v), lambda out: bool(out[-1]), enlarge, where="in the objective's run"
+        )
+
+    def _program(self, how: str):
+        """``v -> (loss, gradient vector or None, records, overflowed)`` of an evaluation by
+        ``how``: "value" (forward only), "reverse" or "forward" mode."""
+
+        def value(v):
             val, (rec, over) = self._value(v)
-            return val, rec, over
+            return val, None, rec, over
 
-        return self._retry(call, values)
-
-    def records(self, values=None) -> dict:
-        """The run's records (numpy) at ``values``."""
-        return jax.tree.map(np.asarray, self._plain(values)[1])
-
-    def value(self, values=None) -> float:
-        """The loss at ``values`` (forward only)."""
-        return float(self._plain(values)[0])
-
-    def value_and_grad(self, values=None):
-        """(loss, {name: ∂loss/∂name}) by reverse mode through the checkpointed scan."""
-
-        def call(v):
+        def reverse(v):
             (val, (rec, over)), g = self._vg(v)
             return val, g, rec, over
 
-        val, g, rec, _ = self._retry(call, values)
-        self.last_records = jax.tree.map(np.asarray, rec)
-        return float(val), {n: float(g[i]) for i, n in enumerate(self.names)}
-
-    def forward_grad(self, values=None):
-        """(loss, {name: ∂loss/∂name}) by forward mode (a jvp per parameter, vmapped)."""
-
-        def call(v):
+        def forward(v):
             val, g, over, rec = self._fwd(v)
             return val, g, rec, over
 
-        val, g, rec, _ = self._retry(call, values)
-        self.last_records = jax.tree.map(np.asarray, rec)
-        return float(val), {n: float(g[i]) for i, n in enumerate(self.names)}
+        return {"value": value, "reverse": reverse, "forward": forward}[how]
+
+    def _evaluate(self, values, how: str) -> Evaluation:
+        (val, g, rec, _), reruns = self._retry(self._program(how), values)
+        grad = None if g is None else {n: float(g[i]) for i, n in enumerate(self.names)}
+        records = jax.tree.map(lambda a: np.asarray(a)[None], rec)  # one run
+        return Evaluation(float(val), records, grad, reruns=reruns)
+
+    def evaluate(self, values=None, gradient: bool = True) -> Evaluation:
+        """The loss at ``values`` and, with ``gradient``, its gradient by ``mode``; the
+        run's records (a leading axis of one run) and the list enlargements it took."""
+        return self._evaluate(values, self.mode if gradient else "value")
+
+    def records(self, values=None) -> dict:
+        """The run's records (numpy) at ``values``."""
+        return jax.tree.map(lambda a: a[0], self._evaluate(values, "value").records)
+
+    def value(self, values=None) -> float:
+        """The loss at ``values`` (forward only)."""
+        return self._evaluate(values, "value").value
+
+    def value_and_grad(self, values=None):
+        """(loss, {name: ∂loss/∂name}) by reverse mode through the checkpointed scan."""
+        ev = self._evaluate(values, "reverse")
+        return ev.value, ev.grad
+
+    def forward_grad(self, values=None):
+        """(loss, {name: ∂loss/∂name}) by forward mode (a jvp per parameter, vmapped)."""
+        ev = self._evaluate(values, "forward")
+        return ev.value, ev.grad
 
     def check_stable(self, values=None) -> float:
         """The ratio Δt / stable step at ``values`` (≤ 1: the fixed Δt is still stable)."""

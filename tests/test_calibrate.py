@@ -8,10 +8,12 @@ hundred steps, so each Adam iteration costs well under a second after compilatio
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
 import json
 import math
+import re
 from pathlib import Path
-from types import SimpleNamespace
 
 import h5py
 import numpy as np
@@ -20,14 +22,16 @@ import pytest
 import sphjax as sj
 from sphjax import scenes, tank
 from sphjax.calibrate import (
+    FitOptionError,
+    FitOptions,
     Reference,
-    _ensemble_spread,
     calibrate,
     gradient_note,
     load_reference,
     rerun_note,
 )
 from sphjax.config import ConfigError, Start, Viscosity
+from sphjax.ensemble import EnsembleObjective, spread
 from sphjax.probes import depth_at
 
 FALTINSEN = str(Path(__file__).parent / "data" / "faltinsen_2000_sloshing.csv")
@@ -129,17 +133,13 @@ def test_good_references_load(tmp_path):
 def test_refusals_come_before_any_compute(tmp_path, monkeypatch):
     """calibrate refuses a parameter the scene cannot fit and a reference longer than the
     run before it builds anything: neither objective is built, no step is chosen."""
-    import importlib
-
-    calibrate_module = importlib.import_module(
-        "sphjax.calibrate"
-    )  # (sphjax.calibrate is the function)
+    from sphjax import fit as fit_module
 
     def boom(*a, **k):
         raise AssertionError("compute started")
 
     for name in ("Objective", "EnsembleObjective"):
-        monkeypatch.setattr(calibrate_module, name, boom)
+        monkeypatch.setattr(fit_module, name, boom)
     monkeypatch.setattr(tank, "choose_dt", boom)  # the record plan's step choice
     scene, params = _tank()
     ref = load_reference(_write(tmp_path, "ok.csv", GOOD), scene=scene)
@@ -149,6 +149,46 @@ def test_refusals_come_before_any_compute(tmp_path, monkeypatch):
         calibrate(scene, params, ref, names=("mu",))
     with pytest.raises(ConfigError, match="beyond the run's t_end"):
         calibrate(scene, params, ref, t_end=0.02)
+
+
+def test_the_settings_are_refused_once_naming_field_value_and_fix():
+    """FitOptions refuses each bad setting on construction (no case needed) with a
+    FitOptionError naming the field, its value and a value to use; the same refusal worded
+    with other names (as the command line words it) names its options."""
+    with pytest.raises(FitOptionError) as e:
+        FitOptions(records_per_period=0)
+    assert str(e.value) == "records_per_period=0 must be ≥ 1 (e.g. records_per_period=100)"
+    assert (e.value.field, e.value.value) == ("records_per_period", 0)
+    cli = lambda f, v: f"--{f.replace('_', '-')} {v}"  # noqa: E731
+    assert (
+        e.value.spelled(cli) == "--records-per-period 0 must be ≥ 1 (e.g. --records-per-period 100)"
+    )
+    with pytest.raises(FitOptionError) as e:
+        FitOptions(iterations=6, average_last=7)
+    assert (
+        e.value.spelled(cli)
+        == "--average-last 7 must be from 0 to --iterations 6 (e.g. --average-last 2)"
+    )
+    with pytest.raises(FitOptionError) as e:
+        FitOptions(ensemble_loss="mean", estimator="tangent")
+    assert str(e.value) == ("ensemble_loss='mean' needs the perturbation estimator, not "
+                            "estimator='tangent': give estimator='perturbation'")  # fmt: skip
+    for bad, says in [
+        (dict(names=("rho0",)), "cannot fit 'rho0'"),
+        (dict(names=()), "name a parameter to fit"),
+        (dict(iterations=-1), "iterations=-1 must be ≥ 0"),
+        (dict(iterations=1.5), "iterations=1.5 must be an int ≥ 0"),
+        (dict(learning_rate=math.inf), "learning_rate=inf must be finite and > 0"),
+        (dict(sigma=2.0), "sigma=2.0 must be in (0, 1]"),
+        (dict(mode="sideways"), "mode='sideways' must be one of 'auto', 'reverse'"),
+        (dict(t_end=0.0), "t_end=0.0 must be finite and > 0 [s] (e.g. t_end=2)"),
+    ]:
+        with pytest.raises(ConfigError, match=re.escape(says)):
+            FitOptions(**bad)
+    assert FitOptions(names=["mu"], iterations=0).names == ("mu",)  # 0: evaluate only
+    given = inspect.signature(calibrate).parameters  # calibrate's defaults are the settings'
+    for f in dataclasses.fields(FitOptions):
+        assert given[f.name].default == f.default, f.name
 
 
 # ---- the synthetic twin ------------------------------------------------------------------
@@ -210,17 +250,17 @@ def test_zero_iterations_evaluate_the_start_without_a_gradient(monkeypatch):
     """iterations=0 fits nothing: the values stay, the loss is the ensemble's at the start
     (the members' forward runs at θ: what a fit that does not move reports at its end; its
     iterations report the mean over the θ·e^(±σ) runs instead), and no gradient is taken."""
-    from sphjax.ensemble import EnsembleObjective
-
     scene, params = _tank(alpha=0.1)
     ref = _twin_reference(scene, params)
     kw = dict(names=("alpha",), records_per_period=200, estimator="perturbation", members=2)
     one = calibrate(scene, params, ref, iterations=1, learning_rate=1e-9, **kw)
+    plain = EnsembleObjective.evaluate
 
-    def no_gradient(self, values=None):
-        raise AssertionError("a gradient was taken")
+    def no_gradient(self, values=None, gradient=True):
+        assert not gradient, "a gradient was taken"
+        return plain(self, values, gradient)
 
-    monkeypatch.setattr(EnsembleObjective, "value_and_grad", no_gradient)
+    monkeypatch.setattr(EnsembleObjective, "evaluate", no_gradient)
     zero = calibrate(scene, params, ref, iterations=0, **kw)
     assert zero.values == zero.initial and len(zero.history) == 1
     np.testing.assert_allclose(zero.loss, one.loss, rtol=1e-6)
@@ -228,22 +268,21 @@ def test_zero_iterations_evaluate_the_start_without_a_gradient(monkeypatch):
     assert zero.rms > 0 and np.all(np.isfinite(zero.fitted))
 
 
-def _fit_with_a_rerun(monkeypatch, method, iterations, once=False):
-    """A tiny ensemble fit of α whose ``EnsembleObjective.<method>`` counts one re-run of
-    100 steps after a neighbour-list overflow on each call (on its first only, with
-    ``once``), as an overflow in a chunk of 100 steps would."""
-    from sphjax.ensemble import EnsembleObjective
+def _fit_with_a_rerun(monkeypatch, with_gradient, iterations, once=False):
+    """A tiny ensemble fit of α whose evaluations (those ``with_gradient``, or the forward
+    ones) count one re-run of 100 steps after a neighbour-list overflow on each call (on its
+    first only, with ``once``), as an overflow in a chunk of 100 steps would."""
+    plain = EnsembleObjective.evaluate
+    calls = []
 
-    plain = getattr(EnsembleObjective, method)
+    def overflowing(self, values=None, gradient=True):
+        ev = plain(self, values, gradient)
+        if gradient == with_gradient and not (once and calls):
+            calls.append(1)  # one chunk of 100 steps advanced again
+            ev = dataclasses.replace(ev, reruns=ev.reruns + 1, rerun_steps=100)
+        return ev
 
-    def overflowing(self, values=None):
-        out = plain(self, values)
-        if not (once and getattr(self, "_overflowed_once", False)):
-            self._overflowed_once, self.reruns = True, self.reruns + 1
-            self.last_rerun_steps = 100  # one chunk of 100 steps advanced again
-        return out
-
-    monkeypatch.setattr(EnsembleObjective, method, overflowing)
+    monkeypatch.setattr(EnsembleObjective, "evaluate", overflowing)
     scene, params = _tank(alpha=0.1)
     ref = _twin_reference(scene, params)
     return calibrate(scene, params, ref, names=("alpha",), iterations=iterations,
@@ -257,18 +296,16 @@ def test_a_run_that_blows_up_in_a_gradient_names_the_iteration_and_keeps_its_cau
     names its step, member and particle) stops the fit with the iteration, the parameters and
     what to change, its cause kept, and the checkpoint named that holds the iterations before
     it."""
-    from sphjax.ensemble import EnsembleObjective
-
-    plain = EnsembleObjective.value_and_grad
+    plain = EnsembleObjective.evaluate
     calls = []
 
-    def second_blows_up(self, values=None):
-        calls.append(values)
-        if len(calls) == 2:
+    def second_blows_up(self, values=None, gradient=True):
+        calls.append(gradient)
+        if calls.count(True) == 2 and gradient:
             raise sj.SimulationError("blow-up: non-finite velocity between steps 40 and 60")
-        return plain(self, values)
+        return plain(self, values, gradient)
 
-    monkeypatch.setattr(EnsembleObjective, "value_and_grad", second_blows_up)
+    monkeypatch.setattr(EnsembleObjective, "evaluate", second_blows_up)
     scene, params = _tank(alpha=0.1)
     ref = _twin_reference(scene, params)
     ck = tmp_path / "fit.json"
@@ -286,7 +323,7 @@ def test_an_iteration_whose_runs_were_rerun_after_an_overflow_says_so(monkeypatc
     """The history entry of an iteration whose gradient call re-ran after a neighbour-list
     overflow counts the re-runs (what made that iteration cost more); the others say
     nothing."""
-    fit = _fit_with_a_rerun(monkeypatch, "value_and_grad", iterations=2, once=True)
+    fit = _fit_with_a_rerun(monkeypatch, True, iterations=2, once=True)
     assert fit.history[0]["reruns"] == 1
     assert "reruns" not in fit.history[1] and "reruns" not in fit.history[2]
     # each entry counts the list rebuilds of the runs that gave its loss, the final one too
@@ -299,7 +336,7 @@ def test_an_iteration_whose_runs_were_rerun_after_an_overflow_says_so(monkeypatc
 def test_a_fit_of_no_iteration_counts_its_runs_rerun_after_an_overflow(monkeypatch):
     """With no iteration the start's runs are the final ones: the final entry counts their
     re-runs after a list overflow (what made a scan's run cost twice its neighbours')."""
-    fit = _fit_with_a_rerun(monkeypatch, "values", iterations=0)
+    fit = _fit_with_a_rerun(monkeypatch, False, iterations=0)
     assert fit.history[-1]["reruns"] == 1 and fit.history[-1]["rerun_steps"] == 100
 
 
@@ -324,10 +361,9 @@ def test_an_ensemble_iteration_keeps_its_runs_losses_and_the_estimates_standard_
     note = gradient_note(e, ("alpha",))
     assert note == f", dL/dln alpha = {g * e['alpha']:.3g} ± {se * e['alpha']:.2g}"
     assert gradient_note(fit.history[-1], ("alpha",)) == ""
-    # one member: its standard error is NaN (EnsembleObjective.standard_error), left out
-    obj = SimpleNamespace(last_losses=runs[::2], standard_error=lambda: {"alpha": math.nan},
-                          agreeing=lambda: np.zeros((0, 1)))  # fmt: skip
-    assert _ensemble_spread(obj, ("alpha",)) == {"run_losses": runs[::2].tolist()}
+    # one member: its standard error is NaN (sphjax.ensemble.standard_error), left out
+    one = spread(runs[::2], np.array([[g]]), np.array([[0.22], [0.18]]), ("alpha",))
+    assert one == {"run_losses": runs[::2].tolist()}
     bare = {k: v for k, v in e.items() if k != "grad_alpha_se"}
     assert gradient_note(bare, ("alpha",)) == f", dL/dln alpha = {g * e['alpha']:.3g}"
 
@@ -350,7 +386,7 @@ def test_average_last_fits_the_geometric_mean_of_the_last_iterates():
     plain = calibrate(scene, params, ref, **kw)  # the default: the last iterate
     assert plain.averaged == 1 and plain.values == plain.last == fit.last
     assert fit.loss != plain.loss
-    with pytest.raises(ConfigError, match="average_last=5 must be an int from 0 to iterations"):
+    with pytest.raises(ConfigError, match="average_last=5 must be from 0 to iterations=4"):
         calibrate(scene, params, ref, average_last=5, **kw)
 
 
@@ -398,16 +434,18 @@ def test_a_resumed_ensemble_fit_skips_the_start_runs_and_keeps_the_enlarged_list
     sizes its earlier part left (an overflow there is not met again), and ends as the
     uninterrupted fit (to rounding: the list is wider). A checkpoint without them (written
     by an earlier sphjax) runs the start again and ends the same."""
-    from sphjax.ensemble import EnsembleObjective
-
     scene, params = _tank(alpha=0.1)
     ref = _twin_reference(scene, params)
     kw = dict(names=("alpha",), iterations=3, records_per_period=200, estimator="perturbation",
               members=1)  # fmt: skip
-    calls, widths = [], []
-    plain = EnsembleObjective.values
-    monkeypatch.setattr(EnsembleObjective, "values",
-                        lambda self, v=None: calls.append(1) or plain(self, v))  # fmt: skip
+    calls, widths = [], []  # the forward evaluations; the list widths of the gradients'
+    plain = EnsembleObjective.evaluate
+
+    def counted(self, v=None, gradient=True):
+        (widths.append(self.first_list().width) if gradient else calls.append(1))
+        return plain(self, v, gradient)
+
+    monkeypatch.setattr(EnsembleObjective, "evaluate", counted)
     whole = calibrate(scene, params, ref, **kw)
     assert len(calls) == 2  # the start, and the end
 
@@ -425,11 +463,8 @@ def test_a_resumed_ensemble_fit_skips_the_start_runs_and_keeps_the_enlarged_list
     width = data["lists"]["width"]
     data["lists"]["width"] = width + 8  # as if the earlier part had overflowed and grown it
     ck.write_text(json.dumps(data))
-    grad = EnsembleObjective.value_and_grad
-    monkeypatch.setattr(EnsembleObjective, "value_and_grad",
-                        lambda self, v=None: widths.append(self.first_list().width)
-                        or grad(self, v))  # fmt: skip
     calls.clear()
+    widths.clear()
     resumed = calibrate(scene, params, ref, checkpoint=ck, resume=True, **kw)
     assert len(calls) == 1 and set(widths) == {width + 8}  # no start runs; the kept list
     # the same fit, to the rounding of sums over a wider list's padded slots

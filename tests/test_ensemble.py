@@ -126,6 +126,39 @@ def test_an_overflowed_list_is_enlarged_counted_and_changes_nothing(tank):
     assert roomy.reruns == 0
 
 
+def test_an_evaluation_returns_what_it_ran_and_cost(tank):
+    """``evaluate`` (the fit's protocol) returns all of one call and keeps nothing for later
+    reading: the perturbation estimate from 2M runs about the values (not at them), their
+    records, rows and losses, the members' estimates and their spread, and the re-run its
+    overflowed list cost; the forward evaluation the M members at the values. The tangent
+    estimator's one program, whose list overflows, is re-run whole by the one retry policy
+    (its steps counted)."""
+    from sphjax.neighbours import list_sizes
+
+    scene, params = tank
+    x0 = initial_state(scene, params).x
+    bands = len(allocate(scene, x0).band_capacity)
+    small = lambda: allocate(scene, x0, band_capacity=(1,) * bands)  # noqa: E731
+    kw = dict(names=("mu",), n_steps=300, dt=2e-4, observe=_observe, record_every=20, members=2)
+    ens = EnsembleObjective(scene, params, _loss, neighbours=small(), **kw)
+    ev = ens.evaluate()
+    assert ens.last is None and ev.reruns == 1 and ev.rebuilds >= 0
+    assert ev.rerun_steps == 0  # the lists overflowed at the start: no step advanced again
+    assert not ev.at_values and ev.rows.shape == (4, 1) and ev.grads.shape == (2, 1)
+    assert ev.records["depth"].shape[0] == 4 and ev.losses.shape == (4,)
+    assert ev.grad["mu"] == pytest.approx(float(ev.grads.mean()), rel=1e-12)
+    assert ev.spread["run_losses"] == ev.losses.tolist() and "grad_mu_se" in ev.spread
+    assert ev.lists == list_sizes(ens.first_list())
+    fwd = ens.evaluate(gradient=False)
+    assert fwd.at_values and fwd.grad is None and fwd.spread == {} and fwd.reruns == 0
+    assert fwd.records["depth"].shape[0] == 2 and fwd.value == pytest.approx(fwd.losses.mean())
+    tangent = EnsembleObjective(scene, params, _loss, neighbours=small(), estimator="tangent",
+                                window=20, **kw)  # fmt: skip
+    ev = tangent.evaluate()
+    assert ev.reruns == 1 and ev.rerun_steps == 300 and tangent.reruns == 1 and ev.at_values
+    assert ev.grads.shape == (2, 1) and np.isfinite(ev.grad["mu"])
+
+
 def test_an_overflow_mid_run_reruns_only_its_chunk(tank):
     """Ghost bands with exactly the start's populations fit at first and overflow once the
     liquid runs up a wall (in one of the fifteen chunks of 100 steps): that chunk alone is

@@ -37,7 +37,10 @@ from sphjax.grad import (
     soft_max,
 )
 from sphjax.kernels import Kernel
+from sphjax.neighbours import allocate
 from sphjax.probes import depth_at
+from sphjax.retry import MAX_ENLARGEMENTS, ListOverflow, SimulationError, retry_overflow
+from sphjax.state import initial_state
 from sphjax.tank import period_maxima
 
 DEPTH = 0.03
@@ -371,3 +374,59 @@ def test_nested_memory_stays_sublinear_with_a_prime_record_count():
 
     nested, steps = memory("nested"), memory("steps")
     assert nested < 0.05 * steps, (nested, steps)
+
+
+# ---- the fit's protocol and the overflow policy -------------------------------------------
+
+
+def test_the_overflow_policy_enlarges_until_the_run_fits_then_gives_up():
+    """``retry_overflow`` re-runs after each overflow with an enlarged list and says how many
+    enlargements it took; after MAX_ENLARGEMENTS it raises ListOverflow (a SimulationError)
+    naming where, with the caller's result."""
+    runs, grown = [], []
+
+    def attempt():
+        runs.append(len(grown))
+        return len(grown)
+
+    out, n = retry_overflow(attempt, lambda k: k < 2, grown.append, where="in a test")
+    assert (out, n, runs, grown) == (2, 2, [0, 1, 2], [0, 1])
+    grown.clear()
+    with pytest.raises(ListOverflow) as e:
+        retry_overflow(attempt, lambda k: True, grown.append, where="in a test",
+                       result=lambda: "kept", then="; the result holds it")  # fmt: skip
+    assert isinstance(e.value, SimulationError) and e.value.result == "kept"
+    assert len(grown) == MAX_ENLARGEMENTS
+    assert str(e.value) == (
+        f"blow-up: neighbour overflow in a test not cured by {MAX_ENLARGEMENTS} enlargements of "
+        "the lists (particles clustering); the result holds it"
+    )
+
+
+def test_an_evaluation_returns_the_loss_gradient_records_and_reruns():
+    """``Objective.evaluate`` (the fit's protocol) returns the loss and gradient of
+    ``value_and_grad`` (reverse) or ``forward_grad`` (``mode="forward"``), the run's records
+    on a leading axis of one run, and the re-runs its overflowed list took; forward only
+    without ``gradient``."""
+    scene, params = _glycerine(Kernel.WENDLAND_C2)
+    kw = dict(names=("mu",), n_steps=100, observe=moment, record_every=10)
+    obj = Objective(scene, params, moment_loss, **kw)
+    val, g = obj.value_and_grad()
+    ev = obj.evaluate()
+    assert ev.value == val and ev.grad == g and ev.at_values and ev.reruns == 0
+    assert ev.records["m"].shape == (1, 10) and ev.lists is None and ev.notes() == {}
+    fwd = Objective(scene, params, moment_loss, mode="forward", **kw)
+    assert fwd.evaluate().grad["mu"] == pytest.approx(g["mu"], rel=1e-5)  # float32
+    plain = obj.evaluate(gradient=False)
+    assert plain.grad is None and plain.value == pytest.approx(val, rel=1e-6)
+    x0 = initial_state(scene, params).x
+    bands = len(allocate(scene, x0).band_capacity)
+    obj.neighbours = allocate(scene, x0, band_capacity=(1,) * bands)
+    obj._compile()  # a list too small for the run
+    ev = obj.evaluate()
+    assert ev.reruns >= 1 and obj.reruns == ev.reruns and ev.notes() == {"reruns": ev.reruns}
+    assert ev.value == pytest.approx(val, rel=1e-6) and ev.grad["mu"] == pytest.approx(
+        g["mu"], rel=1e-5
+    )
+    with pytest.raises(ConfigError, match="mode='sideways'"):
+        Objective(scene, params, moment_loss, mode="sideways", **kw)

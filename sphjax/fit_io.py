@@ -1,0 +1,208 @@
+"""What a fit keeps and writes, apart from its loop: its checkpoint, its output and its notes.
+
+- The checkpoint (JSON, atomic, written after every iteration of :func:`sphjax.fit.fit`):
+  what resuming needs (:class:`Kept`), with the fit's key (:func:`fit_key`), so that a
+  resume of another fit is refused naming what differs.
+- The output: :func:`write_fit` (HDF5) and :func:`plot_fit` (the figure).
+- The notes of a history entry on the command's iteration lines: :func:`gradient_note`,
+  :func:`rerun_note`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .config import ConfigError, Params, Scene
+from .figures import fit_figure
+from .io import _write_params, atomic_h5, atomic_path, scene_to_dict
+
+__all__ = [
+    "CHECKPOINT_VERSION",
+    "Kept",
+    "fit_key",
+    "save_checkpoint",
+    "load_checkpoint",
+    "write_fit",
+    "plot_fit",
+    "gradient_note",
+    "rerun_note",
+]
+
+# ---- a fit's checkpoint: what resuming it needs, written after every iteration -----------
+
+CHECKPOINT_VERSION = 1
+
+
+def fit_key(scene, params, reference, **settings) -> dict:
+    """What a resumed fit must share with the one that wrote the checkpoint: the settings
+    as given, and digests of the scene, the parameters and the reference's data."""
+
+    def digest(*parts) -> str:
+        h = hashlib.sha256()
+        for part in parts:
+            h.update(part if isinstance(part, bytes) else json.dumps(part).encode())
+        return h.hexdigest()[:16]
+
+    fields = {f.name: np.asarray(getattr(params, f.name)).tolist()
+              for f in dataclasses.fields(params)}  # fmt: skip
+    ref = (reference.kind, np.asarray(reference.t, np.float64).tobytes(),
+           np.asarray(reference.values, np.float64).tobytes(),
+           np.asarray(reference.probe_x, np.float64).tobytes())  # fmt: skip
+    return dict(settings, scene=digest(scene_to_dict(scene)), params=digest(fields),
+                reference=digest(*ref))  # fmt: skip
+
+
+@dataclasses.dataclass
+class Kept:
+    """What a fit's checkpoint holds: θ, the optimiser's state, the history and iterates so
+    far, and what spares a resumed fit the start's runs: the first member's series at the
+    start (``first``, for the figure; None in a checkpoint written without it) and the sizes
+    of an ensemble's neighbour list as its runs left it (``lists``, as :func:`sphjax.
+    neighbours.allocate` takes them; None: the start's own), so that the overflows the
+    earlier part met are not met again."""
+
+    theta: jax.Array
+    state: object
+    history: list
+    iterates: list
+    first: np.ndarray | None = None
+    lists: dict | None = None
+
+
+def save_checkpoint(path, key: dict, kept: Kept) -> None:
+    """Write ``kept`` with the fit's ``key`` to ``path`` (JSON, atomic)."""
+    leaves = [np.asarray(a).tolist() for a in jax.tree.leaves(kept.state)]
+    data = dict(version=CHECKPOINT_VERSION, key=key, theta=np.asarray(kept.theta).tolist(),
+                opt_state=leaves, history=kept.history,
+                iterates=[np.asarray(t).tolist() for t in kept.iterates],
+                first=np.round(np.asarray(kept.first, np.float64), 10).tolist(),  # 0.1 nm
+                lists=kept.lists)  # fmt: skip
+    with atomic_path(path, ".json") as tmp, open(tmp, "w") as f:
+        json.dump(data, f)
+
+
+def load_checkpoint(path, key: dict, start: Kept) -> Kept:
+    """What the checkpoint at ``path`` holds, refused (naming what differs) unless it was
+    written by the fit of ``key``; ``start``: the fit's own start, whose θ and optimiser
+    state give the types."""
+    try:
+        with open(path) as f:
+            data = json.load(f)
+    except (OSError, ValueError) as e:
+        raise ConfigError(f"resume: cannot read the fit checkpoint {path}: {e}") from None
+    if data.get("version") != CHECKPOINT_VERSION:
+        raise ConfigError(
+            f"resume: {path} is not a fit checkpoint of version {CHECKPOINT_VERSION}; "
+            "delete it to start the fit afresh"
+        )
+    differ = [k for k in sorted(set(key) | set(data["key"])) if data["key"].get(k) != key.get(k)]
+    if differ:
+        was = ", ".join(f"{k}: {data['key'].get(k)!r} there, {key.get(k)!r} here" for k in differ)
+        raise ConfigError(
+            f"resume: the checkpoint {path} is of another fit ({was}); give the options it "
+            "was started with, or delete it to start afresh"
+        )
+    template, treedef = jax.tree.flatten(start.state)
+    leaves = [jnp.asarray(v, dtype=t.dtype) for v, t in zip(data["opt_state"], template)]
+    state = jax.tree.unflatten(treedef, leaves)
+    th = jnp.asarray(data["theta"], dtype=start.theta.dtype)
+    first = data.get("first")
+    return Kept(th, state, data["history"], [np.asarray(t, np.float64) for t in data["iterates"]],
+                 first=None if first is None else np.asarray(first, np.float64),
+                 lists=data.get("lists"))  # fmt: skip
+
+
+def gradient_note(entry: dict, names) -> str:
+    """ ", dL/dln p = G ± SE" per parameter of a history entry: the step's gradient in the
+    log-parameter that the fit steps, with the members' standard error where it has one
+    (``grad_<name>_se``), and the values where the members gave one loss (``agreeing``:
+    :func:`sphjax.fit.forgotten_starts`); "" for an entry without a gradient (the final
+    one)."""
+    parts = []
+    for n in names:
+        if f"grad_{n}" not in entry:
+            continue
+        se = entry.get(f"grad_{n}_se")
+        pm = f" ± {se * entry[n]:.2g}" if se is not None else ""
+        parts.append(f", dL/dln {n} = {entry[f'grad_{n}'] * entry[n]:.3g}{pm}")
+    if parts and entry.get("agreeing"):
+        at = "; ".join(", ".join(f"{n} = {row[n]:.4g}" for n in names) for row in entry["agreeing"])
+        parts.append(f" (the members gave one loss at {at})")
+    return "".join(parts)
+
+
+def rerun_note(entry: dict) -> str:
+    """ ", N re-run after a list overflow (K steps)" for a history entry that re-ran, else
+    ""."""
+    if "reruns" not in entry:
+        return ""
+    steps = f" ({entry['rerun_steps']} steps)" if "rerun_steps" in entry else ""
+    return f", {entry['reruns']} re-run after a list overflow{steps}"
+
+
+# ---- the fit's output -----------------------------------------------------------------
+
+
+def write_fit(path, fit, scene: Scene, params: Params) -> None:
+    """The fit as HDF5 (atomic): fitted values, history, fitted/first/reference series."""
+    fitted = params.replace(**fit.values)
+    with atomic_h5(path) as f:
+        f.attrs["kind"] = "calibration"
+        f.attrs["scene"] = json.dumps(scene_to_dict(scene))
+        meta = {
+            "names": list(fit.names),
+            "values": fit.values,
+            "initial": fit.initial,
+            "loss": fit.loss,
+            "rms": fit.rms,
+            "reference": fit.reference.path,
+            "reference_kind": fit.reference.kind,
+            "fit_from": fit.fit_from,
+            "period": fit.period,
+            "dt": fit.dt,
+            "n_steps": fit.n_steps,
+            "estimator": fit.estimator,
+            "members": fit.members,
+            "averaged": fit.averaged,
+            "last": fit.last,
+            "wall_time_s": fit.wall_time,
+        }
+        f.attrs["meta"] = json.dumps(meta)
+        _write_params(f, fitted)
+        h = f.create_group("history")
+        for k in fit.history[0]:
+            h.create_dataset(k, data=np.asarray([e.get(k, np.nan) for e in fit.history]))
+        r = f.create_group("records")
+        r.create_dataset("t", data=fit.t)
+        r.create_dataset("elevation", data=fit.fitted)
+        r.create_dataset("elevation_initial", data=fit.first)
+        r.create_dataset("probe_x", data=fit.reference.probe_x)
+        g = f.create_group("reference")
+        g.create_dataset("t", data=fit.reference.t)
+        g.create_dataset("values", data=fit.reference.values)
+
+
+def plot_fit(path, fit) -> None:
+    """Figure: loss history (log scale) and fitted, starting and reference series
+    (:func:`sphjax.figures.fit_figure` of the fit's data)."""
+    ref = fit.reference
+    fit_figure(
+        path,
+        history=fit.history,
+        values=fit.values,
+        reference_kind=ref.kind,
+        reference_t=ref.t,
+        reference_values=ref.values,
+        probe_x=ref.probe_x,
+        t=fit.t,
+        first=fit.first,
+        fitted=fit.fitted,
+        period=fit.period,
+        fit_from=fit.fit_from,
+    )
