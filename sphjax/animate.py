@@ -1,5 +1,7 @@
 """An animation of a run result: the particles coloured by vorticity or pressure, one frame
-per snapshot, above the probe elevation series with a marker at the frame's time.
+per snapshot, above the probe elevation series with a marker at the frame's time. A tank on
+a structure is drawn where the structure has carried it (its X relative to the ground),
+with its walls.
 
 GIF through matplotlib's Pillow writer (no other dependency); MP4 through ffmpeg when it is
 installed.
@@ -60,6 +62,9 @@ def animate(path, field: str = "vorticity", out=None, *, fps: float = 4.0, dpi: 
         raise ConfigError(f"{path}: no probe records (t, elevation, probe_x); give a run result")
 
     x, ts = np.asarray(snaps["x"]), np.asarray(snaps["t"])
+    shift = np.zeros(len(ts))
+    if "structure" in rec:  # the tank rides the structure: X at each snapshot
+        shift = np.interp(ts, np.asarray(rec["t"]), np.asarray(rec["structure"])[:, 0])
     values = _frames(res, field)
     if field == "vorticity":
         lim = float(np.percentile(np.abs(values), 98)) or 1.0
@@ -76,8 +81,10 @@ def animate(path, field: str = "vorticity", out=None, *, fps: float = 4.0, dpi: 
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
-    ax.set_xlim(0, scene["length"])
-    ax.set_ylim(0, max(3 * depth, float(x[..., 1].max()) * 1.1))
+    length, top = scene["length"], max(3 * depth, float(x[..., 1].max()) * 1.1)
+    ax.set_xlim(min(0.0, shift.min()), length + max(0.0, shift.max()))
+    ax.set_ylim(0, top)
+    (walls,) = ax.plot([], [], color="0.3", lw=1.5)
     fig.colorbar(sc, ax=ax, fraction=0.02, label=f"{field} [{unit}]")
     title = ax.set_title("")
     t, eta = np.asarray(rec["t"]), np.asarray(rec["elevation"])
@@ -91,7 +98,9 @@ def animate(path, field: str = "vorticity", out=None, *, fps: float = 4.0, dpi: 
     fig.tight_layout()
 
     def draw(k):
-        sc.set_offsets(x[k])
+        sc.set_offsets(x[k] + np.asarray([shift[k], 0.0]))
+        if "structure" in rec:
+            walls.set_data(shift[k] + np.asarray([0, 0, length, length]), [top, 0, 0, top])
         sc.set_array(values[k])
         marker.set_xdata([float(ts[k])] * 2)
         title.set_text(f"{field} at t = {float(ts[k]):.3f} s")

@@ -19,6 +19,7 @@ import numpy as np
 from . import __version__, cli_calibrate, cli_sweep, compile_cache
 from .animate import animate
 from .config import ConfigError, Start
+from .damper import structure_summary
 from .devices import xla_flags_problem
 from .fields import displacement_thickness, slips
 from .figures import loads_figure, run_figures
@@ -150,7 +151,7 @@ def probe_lines(probes: dict) -> list[str]:
 
 def _sway(scene, params, c):
     """(A, ω, M) of a harmonic sway alone (:func:`load_summary`'s equivalent damping)."""
-    if not scene.sway or scene.roll or scene.heave or scene.motion_samples:
+    if not scene.sway or scene.roll or scene.heave or scene.motion_samples or scene.structure:
         return None
     mass = float(params.rho0) * c.length * c.depth
     return float(params.amplitude), float(params.omega), mass
@@ -183,6 +184,8 @@ def _run_summary(c, o, scene, params, case, snaps) -> dict:
         "output": c.output,
         "probes": probe_summary(t, eta, case.period, probes),
         "loads": load_summary(t, case.loads, case.period, _sway(scene, params, c)),
+        **({"structure": structure_summary(scene, params, t, case.loads["structure"],
+                                           case.period)} if scene.structure else {}),  # fmt: skip
         "displacement_thickness_mid_tank": [
             None if not np.isfinite(d) else float(d) for d in snaps["displacement_thickness"]
         ],
@@ -267,7 +270,21 @@ def cmd_run(a) -> int:
         if o.vtk:
             print(f"  ParaView: {summary['vtk']}")
         print("\n".join(probe_lines(summary["probes"])))
+        if scene.structure:
+            print(structure_line(summary["structure"]))
     return 0
+
+
+def structure_line(s: dict) -> str:
+    """The text summary of :func:`sphjax.damper.structure_summary`."""
+    d, a = s["displacement"], s["acceleration"]
+    if d["mean"] is None:
+        return f"  structure: max |X| {d['max'] * 1e3:.2f} mm (shorter than one period)"
+    line = (f"  structure: per-period max |X| {d['mean'] * 1e3:.2f} ± {d['std'] * 1e3:.2f} mm, "
+            f"|acceleration| {a['mean']:.3g} ± {a['std']:.2g} m/s²")  # fmt: skip
+    if "amplification" in s:
+        line += f", amplification {s['amplification']:.3g}"
+    return line
 
 
 def cmd_export(a) -> int:

@@ -19,7 +19,13 @@ import jax
 from . import __version__
 from .config import ConfigError
 from .devices import cpu_devices, split_cpu
-from .figures import loads_figure, loads_response_figure, response_figure, run_figures
+from .figures import (
+    loads_figure,
+    loads_response_figure,
+    response_figure,
+    run_figures,
+    structure_response_figure,
+)
 from .io import read_result
 from .sloshing import CaseOptions, add_case_arguments, build_case, refuse
 from .sweep import (
@@ -92,6 +98,12 @@ def _add_member_lists(p) -> None:
         "--pivot-heights",
         default=None,
         help="the roll pivot's height above the floor [m] per member (x from --pivot)",
+    )
+    p.add_argument(
+        "--mass-ratios",
+        default=None,
+        help="a tank on a structure: the liquid-to-structure mass ratio per member (0: the "
+        "bare structure, without its damper; a repeated ω/ω1 sweeps μ alone)",
     )
 
 
@@ -195,7 +207,7 @@ class SweepOptions:
     amplitudes: tuple[float, ...] | None
     mus: tuple[float, ...] | None
     alphas: tuple[float, ...] | None
-    motion: dict  # rolls [rad], heaves [m], pivot_heights [m]: tuples or None
+    motion: dict  # rolls [rad], heaves [m], pivot_heights [m], mass_ratios: tuples or None
     duration: str
     member_steps: str
     records_per_period: int
@@ -234,13 +246,16 @@ class SweepOptions:
             )
         motion = {"rolls": floats(a.roll_degs, "--roll-degs"),
                   "heaves": floats(a.heave_amplitudes, "--heave-amplitudes"),
-                  "pivot_heights": floats(a.pivot_heights, "--pivot-heights")}  # fmt: skip
+                  "pivot_heights": floats(a.pivot_heights, "--pivot-heights"),
+                  "mass_ratios": floats(a.mass_ratios, "--mass-ratios")}  # fmt: skip
         given = {"omega_ratio": ratios[0]}
         if motion["rolls"] is not None:  # the case rolls: as its first member
             given["roll_deg"] = motion["rolls"][0]
             motion["rolls"] = tuple(math.radians(v) for v in motion["rolls"])
         if motion["heaves"] is not None:
             given["heave_amplitude"] = motion["heaves"][0]
+        if motion["mass_ratios"] is not None and a.mass_ratio is None:  # on a structure
+            given["mass_ratio"] = max(motion["mass_ratios"]) or 0.01
         if a.preset is None and a.rows is None and a.dx is None:
             given["rows"] = QUICK_ROWS
         if alphas is not None and a.alpha is None:
@@ -329,9 +344,14 @@ def cmd_sweep(a) -> int:
         data = read_sweep(c.output)
         response_figure(data, fig)
         loads_fig = loads_response_figure(data, fig.replace("-response.png", "-loads.png"))
+        structure_fig = structure_response_figure(
+            data, fig.replace("-response.png", "-structure.png")
+        )
     out = {**meta, **summary(sw)}
     if not c.no_figures:
         out["figure"], out["loads_figure"] = fig, loads_fig
+        if structure_fig:
+            out["structure_figure"] = structure_fig
     if c.json:
         print(json.dumps(out, indent=2))
         return 0
@@ -367,7 +387,8 @@ def cmd_plot(a) -> int:
             path = base + "-response.png"
             data = read_sweep(a.result)
             response_figure(data, path)
-            written = [path, loads_response_figure(data, base + "-loads.png")]
+            written = [path, loads_response_figure(data, base + "-loads.png"),
+                       structure_response_figure(data, base + "-structure.png")]  # fmt: skip
             written = [w for w in written if w]
         else:
             written = _plot_run(a.result, base)

@@ -15,6 +15,7 @@ import numpy as np
 from .tank import period_maxima
 
 __all__ = ["run_figures", "loads_figure", "response_figure", "loads_response_figure",
+           "structure_response_figure",
            "fit_figure"]  # fmt: skip
 
 
@@ -60,11 +61,13 @@ def run_figures(out, length, depth, t, eta, probes, snaps, title="") -> list[str
 def loads_figure(out, t, loads: dict, title="") -> str:
     """Write ``STEM-loads.png`` beside ``out``: the liquid's force on the tank [N/m] (both
     laboratory axes) and its moment about the pivot [N m/m] against ``t`` [s], and the wall
-    pressure [Pa] at each sensor when ``loads`` has ``pressure`` (with ``sensor_xy``)."""
+    pressure [Pa] at each sensor when ``loads`` has ``pressure`` (with ``sensor_xy``), and the
+    structure's displacement X [mm] relative to the ground when it has ``structure``."""
     base = os.path.splitext(out)[0]
-    has_p = "pressure" in loads
-    fig = Figure(figsize=(8, 6 if has_p else 4.5))
-    axes = fig.subplots(3 if has_p else 2, 1, sharex=True)
+    has_p, has_s = "pressure" in loads, "structure" in loads
+    rows = 2 + has_p + has_s
+    fig = Figure(figsize=(8, 1.5 + 1.5 * rows))
+    axes = fig.subplots(rows, 1, sharex=True)
     f = np.asarray(loads["force"])
     axes[0].plot(t, f[:, 0], label="F_x (base shear)")
     axes[0].plot(t, f[:, 1] - np.mean(f[:, 1]), label="F_y − its mean (the weight)")
@@ -78,6 +81,9 @@ def loads_figure(out, t, loads: dict, title="") -> str:
             axes[2].plot(t, np.asarray(loads["pressure"])[:, j], label=f"({x:g}, {y:g}) m")
         axes[2].set_ylabel("pressure [Pa]")
         axes[2].legend(fontsize=8)
+    if has_s:
+        axes[-1].plot(t, np.asarray(loads["structure"])[:, 0] * 1e3)
+        axes[-1].set_ylabel("structure X [mm]")
     axes[-1].set_xlabel("t [s]")
     fig.tight_layout()
     fig.savefig(base + "-loads.png", dpi=120)
@@ -145,6 +151,35 @@ def loads_response_figure(data: dict, path) -> str | None:
         ax.set_xlabel(label)
         ax.set_ylabel(name)
         ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    return path
+
+
+def structure_response_figure(data: dict, path) -> str | None:
+    """The response curves of a tank on a structure (a sweep's ``stats/structure_x``,
+    ``structure_acc`` [B]): the structure's mean per-period maximum |X| [mm] and the tank's
+    absolute acceleration [m/s²] against ω/ω1, one curve per mass ratio (μ = 0: the bare
+    structure, without the damper). Returns ``path``, or None for a sweep without one."""
+    st = data["stats"]
+    if "structure_x" not in st:
+        return None
+    ratio = np.asarray(data["members"]["omega_ratio"])
+    mu = np.asarray(data["params"]["mass_ratio"])
+    fig = Figure(figsize=(8.0, 3.4))
+    axes = fig.subplots(1, 2)
+    for m in np.unique(mu):
+        sel = np.flatnonzero(mu == m)
+        sel = sel[np.argsort(ratio[sel])]
+        label = "bare structure" if m == 0 else f"μ = {m:g}"
+        axes[0].plot(ratio[sel], np.asarray(st["structure_x"])[sel] * 1e3, "o-", label=label)
+        axes[1].plot(ratio[sel], np.asarray(st["structure_acc"])[sel], "o-", label=label)
+    axes[0].set_ylabel("structure |X|, per-period max [mm]")
+    axes[1].set_ylabel("absolute acceleration, per-period max [m/s²]")
+    for ax in axes:
+        ax.set_xlabel("ω/ω1")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     return path

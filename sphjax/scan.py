@@ -20,6 +20,7 @@ import jax.numpy as jnp
 
 from .config import ConfigError, Params, Scene
 from .integrate import prime_checked, step
+from .motion import ground_acceleration
 from .neighbours import Neighbours
 from .remat import nested_scan, remat_levels
 from .state import State
@@ -82,7 +83,9 @@ def simulate(
     """Advance ``n_steps`` steps of size ``dt``; record ``observe`` every ``record_every``.
 
     Returns (state, nb, records, n_rebuilds). ``records`` is the pytree returned by
-    ``observe(scene, params, state)`` plus ``"t"``, stacked over the n_steps // record_every
+    ``observe(scene, params, state)`` plus ``"t"`` (and, for a tank on a structure,
+    ``"structure"``: X, X', X'' relative to the ground and the tank's absolute acceleration
+    x_g'' + X'' [4]), stacked over the n_steps // record_every
     records (axis 0; axis 1 when batched). ``state`` must have its rates evaluated
     (:func:`sphjax.integrate.prime`). Overflow is data: ``nb.overflowed``.
     ``between_records(params, state, nb) -> state``, of one system (vmapped over a batch), is
@@ -122,7 +125,8 @@ def simulate(
         out = {"t": s.t}
         if scene.structure:  # the tank's sway follows the structure's state
             p = bind(scene, p, s.structure)
-            out["structure"] = s.structure
+            a_p = s.structure[2] + ground_acceleration(scene, p, s.t)  # the tank's, absolute
+            out["structure"] = jnp.concatenate([s.structure, a_p[None]])
         if observe is not None:
             out.update(observe(scene, p, s, nb) if with_nb else observe(scene, p, s))
         return out

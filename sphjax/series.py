@@ -88,14 +88,14 @@ def _integrate_twice(t: np.ndarray, a: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * np.diff(t))])
 
 
-def _columns(path: str) -> dict[str, np.ndarray]:
+def _columns(path: str, option: str) -> dict[str, np.ndarray]:
     try:
         with open(path, newline="") as f:
             rows = list(csv.reader(f))
     except OSError as e:
-        raise ConfigError(f"--motion-file {path}: cannot be read ({e.strerror})") from None
+        raise ConfigError(f"{option} {path}: cannot be read ({e.strerror})") from None
     if len(rows) < 3:
-        raise ConfigError(f"--motion-file {path}: needs a header row and at least 2 samples")
+        raise ConfigError(f"{option} {path}: needs a header row and at least 2 samples")
     head = [h.strip() for h in rows[0]]
     data = {}
     for j, name in enumerate(head):
@@ -103,33 +103,34 @@ def _columns(path: str) -> dict[str, np.ndarray]:
             data[name] = np.array([float(r[j]) for r in rows[1:] if r], np.float64)
         except (ValueError, IndexError):
             raise ConfigError(
-                f"--motion-file {path}: column {name!r} has a value that is not a number"
+                f"{option} {path}: column {name!r} has a value that is not a number"
             ) from None
     return data
 
 
-def read_motion_csv(path: str) -> MotionSeries:
+def read_motion_csv(path: str, option: str = "--motion-file") -> MotionSeries:
     """The motion of a CSV file (module docstring), checked: a ``t`` column, increasing;
-    displacement or acceleration columns (not both); every value finite."""
-    data = _columns(path)
+    displacement or acceleration columns (not both); every value finite. ``option``: the
+    command-line option the messages name."""
+    data = _columns(path, option)
     disp = [c for c in DISPLACEMENTS if c in data]
     acc = [c for c in ACCELERATIONS if c in data]
     if "t" not in data or not (disp or acc):
         raise ConfigError(
-            f"--motion-file {path}: needs a column t [s] and at least one of "
+            f"{option} {path}: needs a column t [s] and at least one of "
             f"{', '.join(DISPLACEMENTS)} (or the accelerations {', '.join(ACCELERATIONS)}); "
             f"it has {', '.join(data) or 'none'}"
         )
     if disp and acc:
         raise ConfigError(
-            f"--motion-file {path}: give displacements ({', '.join(disp)}) or accelerations "
+            f"{option} {path}: give displacements ({', '.join(disp)}) or accelerations "
             f"({', '.join(acc)}), not both"
         )
     for name, col in data.items():
         bad = ~np.isfinite(col)
         if bad.any():
             raise ConfigError(
-                f"--motion-file {path}: column {name!r} is not finite at row "
+                f"{option} {path}: column {name!r} is not finite at row "
                 f"{int(np.argmax(bad)) + 2} ({col[bad][0]})"
             )
     t = data["t"]
@@ -137,7 +138,7 @@ def read_motion_csv(path: str) -> MotionSeries:
     if np.any(steps <= 0):
         k = int(np.argmax(steps <= 0))
         raise ConfigError(
-            f"--motion-file {path}: t must increase, but t = {t[k]:g} s at row {k + 2} is "
+            f"{option} {path}: t must increase, but t = {t[k]:g} s at row {k + 2} is "
             f"followed by {t[k + 1]:g} s"
         )
     names = acc or disp

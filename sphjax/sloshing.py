@@ -19,6 +19,7 @@ import numpy as np
 from . import scenes
 from .checks import RefusedValue, UnstableResolution, below_eq7, check_run
 from .config import ConfigError, Params, Scene, Start, Viscosity
+from .damper import add_structure_arguments, ground_motion, structure_options
 from .energy import TERMS as ENERGY_TERMS
 from .energy import budget_closure
 from .fields import bottom_profile, vorticity
@@ -88,8 +89,9 @@ PRESETS = {
 def add_motion_arguments(p):
     """The tank's motion (sphjax.motion): sway, heave and roll at the excitation ω."""
     p.add_argument(
-        "--amplitude", type=float, default=0.03,
-        help="sway amplitude A [m] (0: no sway, with --roll-deg or --heave-amplitude)",
+        "--amplitude", type=float, default=None,
+        help="sway amplitude A [m] (default 0.03; 0: no sway, with --roll-deg or "
+        "--heave-amplitude; on a structure the ground's, default 0)",
     )  # fmt: skip
     p.add_argument(
         "--motion-file", default=None, metavar="CSV",
@@ -249,6 +251,7 @@ def add_case_arguments(
     p.add_argument("--length", type=float, default=1.0, help="tank length L [m]")
     p.add_argument("--tank-height", type=float, default=0.3, help="tank height [m]")
     add_motion_arguments(p)
+    add_structure_arguments(p)
     p.add_argument(
         "--preset",
         choices=sorted(PRESETS),
@@ -310,12 +313,18 @@ class CaseOptions:
     depth: float = 0.06
     length: float = 1.0
     tank_height: float = 0.3
-    amplitude: float = 0.03
+    amplitude: float | None = None  # None: 0.03 m, or 0 on a structure
     heave_amplitude: float = 0.0
     roll_deg: float = 0.0
     pivot: str | None = None
     phase_deg: str = "0,0,0"
     motion_file: str | None = None
+    mass_ratio: float | None = None  # a structure under the tank (sphjax.damper)
+    structure_frequency: float | None = None
+    tuning: float | None = None
+    structure_damping: float = 0.01
+    structure_force: float = 0.0
+    ground_motion: str | None = None
     rows: int | None = None
     dx: float | None = None
     periods: float | None = 3.0
@@ -425,13 +434,13 @@ def _checked_spacing(o: CaseOptions) -> float:
     return dx
 
 
-def _check_motion_options(o: CaseOptions) -> None:
+def _check_motion_options(o: CaseOptions, amplitude: float) -> None:
     """The excitation's options: frequency, amplitudes and the roll angle."""
     _must(
         _finite(o.omega_ratio) and o.omega_ratio > 0, "--omega-ratio", o.omega_ratio,
         "finite and > 0", 1.2,
     )  # fmt: skip
-    _must(_finite(o.amplitude) and o.amplitude >= 0, "--amplitude", o.amplitude, "≥ 0 [m]", 0.03)
+    _must(_finite(amplitude) and amplitude >= 0, "--amplitude", amplitude, "≥ 0 [m]", 0.03)
     _must(_finite(o.heave_amplitude) and o.heave_amplitude >= 0, "--heave-amplitude",
           o.heave_amplitude, "≥ 0 [m]", 0.005)  # fmt: skip
     _must(_finite(o.roll_deg) and 0 <= o.roll_deg < 90, "--roll-deg", o.roll_deg,
@@ -461,7 +470,13 @@ def build_case(o: CaseOptions) -> TankCase:
     below eq. 7's bound, else off."""
     liq = liquid(o.liquid)
     dx = _checked_spacing(o)
-    _check_motion_options(o)
+    structure = structure_options(o, o.length, o.depth)
+    amplitude = o.amplitude if o.amplitude is not None else (0.0 if structure else 0.03)
+    _check_motion_options(o, amplitude)
+    if o.ground_motion is not None and (amplitude or o.motion_file):
+        raise ConfigError(
+            "--ground-motion is the ground's motion: leave out --amplitude and --motion-file"
+        )
     pivot = parse_numbers(o.pivot, "--pivot", 2, "0.5,0.15")
     phase = np.radians(parse_numbers(o.phase_deg, "--phase-deg", 3, "0,0,90"))
     if o.periods is not None:
@@ -480,7 +495,7 @@ def build_case(o: CaseOptions) -> TankCase:
         dx=dx,
         rho0=liq.rho,
         mu=liq.mu,
-        amplitude=o.amplitude,
+        amplitude=amplitude,
         omega_ratio=o.omega_ratio,
         wall_condition=o.wall,
         kernel=Kernel(o.kernel),
@@ -490,9 +505,12 @@ def build_case(o: CaseOptions) -> TankCase:
         roll=math.radians(o.roll_deg),
         phase=tuple(phase),
         pivot=pivot,
+        **structure,
     )
     if o.motion_file is not None:
         scene, params = _with_motion_file(scene, params, o)
+    if o.ground_motion is not None:
+        scene, params = ground_motion(scene, params, o.ground_motion)
     params = params.replace(
         c_s=o.sound_speed_factor * math.sqrt(float(-params.gravity[1]) * o.depth)
     )
@@ -682,7 +700,7 @@ def _fields_fn(scene: Scene, batched: bool):
     return jax.jit(jax.vmap(fields) if batched else fields)
 
 
-LOAD_RECORDS = ("force", "moment", "pressure", "pressure_norm")
+LOAD_RECORDS = ("force", "moment", "pressure", "pressure_norm", "structure")
 
 
 def _case(scene, params, probes, sensors, res) -> CaseRun:

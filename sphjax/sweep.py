@@ -105,7 +105,10 @@ class SweepResult:
     after a neighbour overflow). loads: per member [B], over the same k periods, the mean
     per-period maximum of the liquid's base shear |F_x| [N/m] (``force_x``) and of its
     moment |M| [N m/m] (``moment``), and the mean energy the tank puts in per cycle, E_d
-    [J/m] (``tank_work``, the energy the liquid dissipates once steady; :mod:`sphjax.energy`).
+    [J/m] (``tank_work``, the energy the liquid dissipates once steady; :mod:`sphjax.energy`);
+    on a structure also the mean per-period maximum of its |X| [m] (``structure_x``) and of
+    the tank's absolute acceleration [m/s²] (``structure_acc``), and the damping ratio the
+    liquid adds to it (``zeta_added``, :func:`_damping_added`).
     """
 
     params: Params
@@ -164,13 +167,16 @@ def sweep_params(
     rolls=None,
     heaves=None,
     pivot_heights=None,
+    mass_ratios=None,
     omega1: float | None = None,
 ) -> Params:
     """The batch of a sweep: ``params`` with ω = ω/ω1 · ω1 for each of ``omega_ratios`` and,
     member by member, the sway amplitude A [m], viscosity μ [Pa s] or artificial-viscosity α
     from the lists given (one value for all members, or one per frequency); likewise the roll
     amplitude Θ [rad], the heave amplitude [m] and the pivot's height above the floor [m] of
-    a scene that rolls or heaves (a frequency repeated sweeps one of these alone).
+    a scene that rolls or heaves (a frequency repeated sweeps one of these alone), and the
+    mass ratio μ of a tank on a structure (0: the bare structure, the liquid's load left
+    out: the structure with and without its damper in one batch).
 
     ω1 defaults to the first mode of the scene's tank (eq. 1, from its length and still
     depth). ``mus`` needs a scene with a physical viscosity, ``alphas`` one with artificial
@@ -196,6 +202,10 @@ def sweep_params(
             "(use artificial viscosity: --alpha, or viscosity=Viscosity.ARTIFICIAL)"
         )
     motion = _motion_lists(scene, n, rolls, heaves, pivot_heights)
+    mass = _as_list("mass ratios", mass_ratios, n, positive=False)
+    if mass is not None and not scene.structure:
+        raise ConfigError("mass ratios: the tank is not on a structure (give --mass-ratio)")
+    motion.append(("mass_ratio", mass))
     w1 = first_mode(scene.length, still_depth(scene)) if omega1 is None else float(omega1)
     members = []
     for i, r in enumerate(ratios):
@@ -385,6 +395,8 @@ def run_sweep(
     )
     loads = _member_loads({key: np.asarray(v)[back] for key, v in res.records.items()},
                           t, n_rec, period, k)  # fmt: skip
+    if scene.structure:
+        loads["zeta_added"] = _damping_added(scene, params, loads)
     w1 = first_mode(scene.length, depth) if omega1 is None else float(omega1)
     run_time = calls[-1][0] - calls[0][0] if len(calls) > 1 else float("nan")
     run_steps = calls[-1][1] - calls[0][1] if len(calls) > 1 else 0
@@ -415,9 +427,16 @@ def run_sweep(
 
 def _member_loads(records: dict, t, n_rec, period, k: int) -> dict:
     """The loads' statistics of :class:`SweepResult` per member, over its last k periods."""
-    out = {name: np.zeros(len(n_rec)) for name in ("force_x", "moment", "tank_work")}
+    names = ("force_x", "moment", "tank_work")
+    if "structure" in records:
+        names += ("structure_x", "structure_acc")
+    out = {name: np.zeros(len(n_rec)) for name in names}
     for i, n in enumerate(n_rec):
         ti = t[i, :n]
+        if "structure" in records:  # |X| and the absolute acceleration's |x_g'' + X''|
+            s = np.abs(np.asarray(records["structure"])[i, :n])
+            out["structure_x"][i] = np.mean(_period_maxima(ti, s[:, :1], period[i], k))
+            out["structure_acc"][i] = np.mean(_period_maxima(ti, s[:, 3:], period[i], k))
         fx = np.abs(np.asarray(records["force"])[i, :n, 0])
         out["force_x"][i] = np.mean(_period_maxima(ti, fx[:, None], period[i], k))
         mom = np.abs(np.asarray(records["moment"])[i, :n])
@@ -426,6 +445,20 @@ def _member_loads(records: dict, t, n_rec, period, k: int) -> dict:
         rows = budget_closure(ti, terms, float(period[i]))[-k:]
         out["tank_work"][i] = np.mean([r["tank_work"] for r in rows]) if rows else np.nan
     return out
+
+
+def _damping_added(scene: Scene, params: Params, loads: dict) -> np.ndarray:
+    """The damping ratio the liquid adds to the structure, per member [B]: the viscous
+    dashpot that would dissipate the liquid's E_d per cycle (``tank_work``) at the tank's
+    absolute amplitude X_a = |x_p''| / ω², ζ_a = E_d / (2π M ω_s ω X_a²), M = m_l / μ (NaN
+    where μ = 0: the bare structure)."""
+    p = jax.tree.map(lambda a: np.asarray(a, np.float64), params)
+    m_l = p.rho0 * scene.volume * scene.n_particles
+    w = p.omega
+    x_a = loads["structure_acc"] / (w * w)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        big_m = np.where(p.mass_ratio > 0, m_l / p.mass_ratio, np.nan)
+        return loads["tank_work"] / (2 * np.pi * big_m * p.structure_omega * w * x_a * x_a)
 
 
 def summary(sw: SweepResult) -> dict:
@@ -445,6 +478,7 @@ def summary(sw: SweepResult) -> dict:
             "steps": int(sw.member_steps[i]),
             "roll": float(np.asarray(p.roll)[i]),
             "heave": float(np.asarray(p.heave)[i]),
+            "mass_ratio": float(np.asarray(p.mass_ratio)[i]),
             "pivot": [float(v) for v in np.asarray(p.pivot)[i]],
             "loads": {key: float(v[i]) for key, v in sw.loads.items()},
             "probes": {

@@ -17,7 +17,9 @@ Each coupling test was checked to fail with the liquid's load on the structure d
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import re
 
 import jax
 import jax.numpy as jnp
@@ -26,10 +28,12 @@ import pytest
 from scipy.optimize import curve_fit
 
 from sphjax import initial_state, scenes
+from sphjax.cli import main
 from sphjax.config import ConfigError, Kernel
 from sphjax.energy import energy_terms
 from sphjax.forces import rates_and_bands
 from sphjax.grad import Objective, central_difference
+from sphjax.io import read_result
 from sphjax.loads import wall_loads
 from sphjax.motion import structure_force
 from sphjax.run import run
@@ -236,3 +240,71 @@ def test_structure_options_are_checked():
         scenes.sloshing_tank(structure=True, structure_omega=0.0)
     with pytest.raises(ConfigError, match="horizontally: drop heave and roll"):
         scenes.sloshing_tank(structure=True, roll=0.05)
+
+
+CLI_TANK = ["--length", "0.12", "--depth", "0.03", "--tank-height", "0.1", "--rows", "3",
+            "--probes", "0.01,0.06"]  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--tuning", "1.1"], "--tuning describe the structure under the tank: give its mass"),
+        (["--mass-ratio", "0.7"], "--mass-ratio 0.7 must be in .0, 0.5.: the structure feels"),
+        (["--mass-ratio", "0.02", "--tuning", "1", "--structure-frequency", "0.8"],
+         "give --structure-frequency or --tuning, not both"),
+        (["--mass-ratio", "0.02", "--structure-damping", "-0.1"], "--structure-damping -0.1"),
+        (["--mass-ratio", "0.02", "--tuning", "0"], "--tuning 0 must be > 0"),
+        (["--mass-ratio", "0.02", "--roll-deg", "2"], "drop heave and roll, or the structure"),
+        (["--mass-ratio", "0.02", "--ground-motion", "G", "--amplitude", "0.01"],
+         "--ground-motion is the ground's motion: leave out --amplitude"),
+        (["--mass-ratio", "0.02", "--ground-motion", "GY"], "give the column x .or ax. only"),
+    ],
+)  # fmt: skip
+def test_structure_options_are_refused_before_compute(tmp_path, capsys, argv, message):
+    (tmp_path / "G").write_text("t,ax\n0,0\n1,0.1\n2,0\n")
+    (tmp_path / "GY").write_text("t,x,y\n0,0,0\n1,0.001,0.001\n2,0,0\n")
+    argv = [a if a not in ("G", "GY") else str(tmp_path / a) for a in argv]
+    assert main(["run", *CLI_TANK, *argv, "--output", str(tmp_path / "x.h5")]) == 2
+    assert re.search(message, capsys.readouterr().err), message
+
+
+def test_a_run_on_a_structure_records_and_draws_it(tmp_path, capsys):
+    """``sphjax run --mass-ratio 0.05 --structure-force 0.5``: the structure's X, X', X''
+    and the tank's absolute acceleration are in the HDF5 and the summary (with the dynamic
+    amplification, between the static 1 and the bare structure's 1/(2ζ) = 25 at ω = ω_s);
+    the loads figure gets the structure's panel; ``animate`` draws the tank where the
+    structure carries it."""
+    out = tmp_path / "s.h5"
+    argv = ["run", *CLI_TANK, "--mass-ratio", "0.05", "--structure-force", "0.5",
+            "--structure-damping", "0.02", "--omega-ratio", "1", "--periods", "2",
+            "--output", str(out), "--json"]  # fmt: skip
+    assert main(argv) == 0
+    s = json.loads(capsys.readouterr().out)["structure"]
+    assert s["mass_ratio"] == pytest.approx(0.05) and s["tuning"] == pytest.approx(1.0)
+    assert 1.0 < s["amplification"] < 25.0, s
+    rec = read_result(out)["records"]
+    x = np.asarray(rec["structure"])
+    assert x.shape == (len(rec["t"]), 4)
+    assert s["displacement"]["max"] == pytest.approx(np.max(np.abs(x[:, 0])), rel=1e-6)
+    np.testing.assert_allclose(x[:, 3], x[:, 2], atol=1e-6)  # no ground motion: a = X''
+    assert (tmp_path / "s-loads.png").stat().st_size > 0
+    assert main(["animate", str(out)]) == 0
+    assert (tmp_path / "s-vorticity.gif").stat().st_size > 0
+
+
+def test_a_sweep_with_and_without_the_damper(tmp_path, capsys):
+    """``sphjax sweep --omega-ratios 1,1 --mass-ratios 0.05,0``: the structure with its
+    damper and bare, in one batch; at ω = ω_s = ω1 the damper lowers the structure's peak
+    and adds damping (ζ_added > 0), the bare structure has none (NaN); the structure's
+    response figure is written."""
+    out = tmp_path / "w.h5"
+    argv = ["sweep", *CLI_TANK, "--omega-ratios", "1,1", "--mass-ratios", "0.05,0",
+            "--structure-force", "0.5", "--structure-damping", "0.02", "--periods", "2",
+            "--records-per-period", "20", "--devices", "1", "--output", str(out),
+            "--json"]  # fmt: skip
+    assert main(argv) == 0
+    damped, bare = (m["loads"] for m in json.loads(capsys.readouterr().out)["members"])
+    assert 0 < damped["structure_x"] < bare["structure_x"], (damped, bare)
+    assert damped["zeta_added"] > 0 and math.isnan(bare["zeta_added"])
+    assert (tmp_path / "w-structure.png").stat().st_size > 0
