@@ -136,6 +136,13 @@ def register(sub) -> None:
         "member's count, each with its Δt shrunk to fit its duration",
     )
     p.add_argument(
+        "--steady-periods",
+        type=int,
+        default=None,
+        help="the statistics over the last N whole periods (default: all --periods), leaving "
+        "the start-up transient out",
+    )
+    p.add_argument(
         "--records-per-period",
         type=int,
         default=100,
@@ -217,6 +224,7 @@ class SweepOptions:
     coordinator: str | None
     num_processes: int | None
     process_id: int | None
+    steady_periods: int | None = None
 
     @classmethod
     def from_args(cls, a) -> SweepOptions:
@@ -263,7 +271,7 @@ class SweepOptions:
         return cls(
             CaseOptions.from_args(a, **given), ratios, amps, mus, alphas, motion, a.duration,
             a.member_steps, a.records_per_period, a.devices, _member_block(a.member_block),
-            a.distributed, a.coordinator, a.num_processes, a.process_id,
+            a.distributed, a.coordinator, a.num_processes, a.process_id, a.steady_periods,
         )  # fmt: skip
 
 
@@ -322,6 +330,7 @@ def cmd_sweep(a) -> int:
         progress=bar,
         allow_unstable=c.allow_unstable,
         rezone_interval=tc.rezone_interval,
+        steady_periods=o.steady_periods,
     )
     meta = {
         "sphjax_version": __version__,

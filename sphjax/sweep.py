@@ -97,7 +97,8 @@ class SweepResult:
     params: the batch [B]; omega_ratio [B] (ω/ω1, ω1 from the still depth, eq. 1);
     period [B] excitation period [s]; probes [P] distances from the left wall [m];
     t [B, T] record times [s] (each member its own); eta [B, T, P] elevation above the still
-    level [m]; maxima [B, k, P] per-period maxima over the last k = ``periods`` periods [m];
+    level [m]; maxima [B, k, P] per-period maxima over the last k periods (``steady_periods``,
+    default all ``periods``) [m];
     mean, std [B, P] their mean and standard deviation [m]; steps (the longest member's);
     member_steps [B] (each member's; its records after them are NaN); dt [B] [s]; duration
     ("own" or "common"); n_devices; member_block; wall_time [s] (compile included); run_time
@@ -283,8 +284,13 @@ class ProgressBar(Progress):
         self.members = members
 
 
-def _check_sweep_options(duration, member_steps, periods, records_per_period) -> None:
+def _check_sweep_options(duration, member_steps, periods, records_per_period, steady) -> None:
     """Refuse the options of :func:`run_sweep` that no sweep can take."""
+    if steady is not None and not (isinstance(steady, int) and 1 <= steady <= periods):
+        raise ConfigError(
+            f"steady_periods={steady!r} must be a whole number of periods in [1, periods="
+            f"{periods:g}] (the last periods the statistics take)"
+        )
     if duration not in DURATIONS:
         raise ConfigError(f"duration={duration!r}: choose one of {DURATIONS}")
     if member_steps not in MEMBER_STEPS:
@@ -325,6 +331,7 @@ def run_sweep(
     omega1: float | None = None,
     rezone_interval: float | None = None,
     member_steps: str = "own",
+    steady_periods: int | None = None,
 ) -> SweepResult:
     """Run the batch ``params`` (from :func:`sweep_params` or :func:`sphjax.stack_params`) of
     the swaying tank ``scene``, recording the elevation at ``probes`` [m from the left wall]
@@ -340,12 +347,14 @@ def run_sweep(
     count at its own stable Δt; a member done early is held at no cost in blocks of one,
     and the members are dealt to the devices so that their step totals balance) or
     ``"common"`` (all take the longest member's count, each with its Δt shrunk to fit its
-    duration). Bad input is refused before any compute (:class:`ConfigError`)."""
+    duration). ``steady_periods``: the statistics (maxima, loads) over the last so many whole
+    periods (default: all ``periods``), leaving a start-up transient out. Bad input is refused
+    before any compute (:class:`ConfigError`)."""
     t0 = time.perf_counter()
     b = batch_size(params)
     if b is None:
         raise ConfigError("run_sweep takes a batch of parameters (sweep_params, stack_params)")
-    _check_sweep_options(duration, member_steps, periods, records_per_period)
+    _check_sweep_options(duration, member_steps, periods, records_per_period, steady_periods)
     member_block = resolve_member_block(member_block)
     probes = tuple(float(p) for p in probes)
     if not probes:
@@ -388,7 +397,7 @@ def run_sweep(
     eta = np.asarray(res.records["depth"])[back] - depth
     taken = np.full(b, n_steps) if counts is None else counts[:b]
     period = excitation_period(params)
-    k = int(math.floor(periods + 1e-9))
+    k = steady_periods or int(math.floor(periods + 1e-9))
     n_rec = taken // record_every
     maxima = np.stack(
         [_period_maxima(t[i, : n_rec[i]], eta[i, : n_rec[i]], period[i], k) for i in range(b)]

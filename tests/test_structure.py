@@ -294,8 +294,9 @@ def test_a_run_on_a_structure_records_and_draws_it(tmp_path, capsys):
 
 
 def test_a_sweep_with_and_without_the_damper(tmp_path, capsys):
-    """``sphjax sweep --omega-ratios 1,1 --mass-ratios 0.05,0``: the structure with its
-    damper and bare, in one batch; at ω = ω_s = ω1 the damper lowers the structure's peak
+    """``sphjax sweep --omega-ratios 1,1 --mass-ratios 0.05,0 --steady-periods 1``: the
+    structure with its damper and bare, in one batch, the statistics over the last period
+    (more than the run has are refused); at ω = ω_s = ω1 the damper lowers the structure's peak
     and adds damping (ζ_added > 0), the bare structure has none (NaN); the structure's
     response figure is written."""
     out = tmp_path / "w.h5"
@@ -303,7 +304,11 @@ def test_a_sweep_with_and_without_the_damper(tmp_path, capsys):
             "--structure-force", "0.5", "--structure-damping", "0.02", "--periods", "2",
             "--records-per-period", "20", "--devices", "1", "--output", str(out),
             "--json"]  # fmt: skip
-    assert main(argv) == 0
+    assert main([*argv, "--steady-periods", "3"]) == 2
+    assert "steady_periods=3 must be a whole number of periods in [1, periods=2]" in (
+        capsys.readouterr().err
+    )
+    assert main([*argv, "--steady-periods", "1"]) == 0
     damped, bare = (m["loads"] for m in json.loads(capsys.readouterr().out)["members"])
     assert 0 < damped["structure_x"] < bare["structure_x"], (damped, bare)
     assert damped["zeta_added"] > 0 and math.isnan(bare["zeta_added"])
