@@ -20,18 +20,11 @@ import time
 
 import jax
 
-from .calibrate import (
-    ESTIMATORS,
-    calibrate,
-    gradient_note,
-    load_reference,
-    plot_fit,
-    rerun_note,
-    write_fit,
-)
+from .calibrate import calibrate, gradient_note, load_reference, plot_fit, rerun_note, write_fit
 from .config import ConfigError
 from .devices import cpu_devices, device_mesh, split_cpu
 from .ensemble import ensemble_mesh, ensemble_runs
+from .fit import ESTIMATORS, MODES, FitOptionError, FitOptions
 from .progress import Progress, format_seconds
 from .sloshing import CaseOptions, add_case_arguments, build_case, refuse
 from .tank import excitation_period
@@ -55,6 +48,17 @@ def register(subparsers) -> None:
         default="",
         help="map CSV columns to probe positions [m], e.g. 'H=0.05,B=1.68'",
     )
+    _add_fit_arguments(c)
+    _add_estimator_arguments(c)
+    c.set_defaults(dt_factor=0.9)  # --dt-factor comes with the case options
+    # Not used by a fit (the probes are the reference's, the duration the reference's or
+    # --t-end): None unless given, and refused when given.
+    c.set_defaults(probes=None, periods=None)
+    c.set_defaults(func=cmd_calibrate)
+
+
+def _add_fit_arguments(c) -> None:
+    """The fit's options: what is fitted, by how many Adam iterations, on which records."""
     c.add_argument("--fit", default="alpha", help="parameters to fit, comma-separated")
     c.add_argument("--omega", type=float, default=None, help="sway ω [rad/s] (over --omega-ratio)")
     c.add_argument("--mu", type=float, default=None, help="starting μ [Pa s] (over the liquid's)")
@@ -65,7 +69,7 @@ def register(subparsers) -> None:
     c.add_argument("--records-per-period", type=int, default=100)
     c.add_argument(
         "--mode",
-        choices=["auto", "reverse", "forward"],
+        choices=MODES,
         default="auto",
         help="gradient mode (auto: forward for up to 2 parameters)",
     )
@@ -82,9 +86,13 @@ def register(subparsers) -> None:
         help="fit a series reference as it is, or its per-period maxima (the paper's "
         "statistic; a maxima reference is fitted as maxima either way)",
     )
+
+
+def _add_estimator_arguments(c) -> None:
+    """The gradient estimator's options, the tail averaging and the checkpoint."""
     c.add_argument(
         "--estimator",
-        choices=["auto", "exact", "perturbation", "tangent"],
+        choices=ESTIMATORS,
         default="auto",
         help="gradient of one run (exact; for runs up to a few thousand steps) or of the loss "
         "averaged over perturbed starts (perturbation: for whole records; tangent: windowed "
@@ -140,11 +148,6 @@ def register(subparsers) -> None:
         help="ensemble: share its runs over N devices (default: on a CPU host one device per "
         "core, at most one per run; elsewhere all visible devices that divide the runs)",
     )
-    c.set_defaults(dt_factor=0.9)  # --dt-factor comes with the case options
-    # Not used by a fit (the probes are the reference's, the duration the reference's or
-    # --t-end): None unless given, and refused when given.
-    c.set_defaults(probes=None, periods=None)
-    c.set_defaults(func=cmd_calibrate)
 
 
 def _probe_map(text: str) -> dict:
@@ -167,108 +170,89 @@ def _probe_map(text: str) -> dict:
 @dataclasses.dataclass(frozen=True)
 class CalibrateOptions:
     """The options of ``sphjax calibrate``: the case's (``case.omega``/``case.mu`` the
-    starting ω and μ where given), the reference and the fit's."""
+    starting ω and μ where given), the reference and the fit's settings (``fit``, checked
+    by the library and refused in the command's words), and the command's own: the devices,
+    the checkpoint and whether to resume from it."""
 
     case: CaseOptions
     reference: str
     reference_probes: dict
-    names: tuple[str, ...]
-    iterations: int
-    learning_rate: float
-    t_end: float | None
-    fit_from: float
-    records_per_period: int
-    mode: str
-    remat: int | str
     statistic: str
-    estimator: str
-    members: int
-    sigma: float
-    window_periods: float
-    seed: int
+    fit: FitOptions
     devices: int | None = None
-    average_last: int = 0
     checkpoint: str | None = None
     resume: bool = False
-    ensemble_loss: str = "members"
 
     @property
     def runs(self) -> int:
         """Systems one gradient estimate advances: 2 per member (perturbation, and auto, which
         is perturbation over a whole record; 2 per member and parameter with --ensemble-loss
         mean), 1 per member (tangent) or 1 (exact)."""
-        return _runs(self.estimator, self.members, self.ensemble_loss, len(self.names))
+        f = self.fit
+        return _runs(f.estimator, f.members, f.ensemble_loss, len(f.names))
 
     @classmethod
     def from_args(cls, a) -> CalibrateOptions:
-        if a.probes is not None:
-            raise ConfigError(
-                f"--probes {a.probes}: sphjax calibrate takes its probes from the reference's "
-                "columns; drop --probes (map CSV columns with --reference-probes NAME=X)"
-            )
-        if a.periods is not None:
-            raise ConfigError(
-                f"--periods {a.periods}: sphjax calibrate runs as long as the reference; "
-                "drop --periods (give the duration as --t-end SECONDS)"
-            )
-        if a.omega is not None and not (math.isfinite(a.omega) and a.omega > 0):
-            raise ConfigError(f"--omega {a.omega} must be finite and > 0 [rad/s] (e.g. --omega 2)")
-        if a.mu is not None and not (math.isfinite(a.mu) and a.mu > 0):
-            raise ConfigError(f"--mu {a.mu} must be finite and > 0 [Pa s] (e.g. --mu 0.934)")
+        _refuse_case_options(a)
+        # The command writes a fit: at least one iteration (the library's iterations=0
+        # evaluates the start alone).
         if not a.iterations >= 1:
             raise ConfigError(f"--iterations {a.iterations} must be ≥ 1 (e.g. --iterations 30)")
-        if not (math.isfinite(a.learning_rate) and a.learning_rate > 0):
-            raise ConfigError(
-                f"--learning-rate {a.learning_rate} must be finite and > 0 (e.g. "
-                "--learning-rate 0.2)"
-            )
-        if a.t_end is not None and not (math.isfinite(a.t_end) and a.t_end > 0):
-            raise ConfigError(f"--t-end {a.t_end} must be finite and > 0 [s] (e.g. --t-end 2)")
-        if not (math.isfinite(a.fit_from) and a.fit_from >= 0):
-            raise ConfigError(f"--fit-from {a.fit_from} must be finite and ≥ 0 [s] (e.g. 0)")
-        if not a.records_per_period >= 1:
-            raise ConfigError(
-                f"--records-per-period {a.records_per_period} must be ≥ 1 (e.g. "
-                "--records-per-period 100)"
-            )
-        if not 0 <= a.average_last <= a.iterations:
-            raise ConfigError(
-                f"--average-last {a.average_last} must be from 0 to --iterations "
-                f"{a.iterations} (e.g. --average-last {max(1, a.iterations // 3)})"
-            )
-        if not a.members >= 1:
-            raise ConfigError(f"--members {a.members}: give an int ≥ 1, e.g. --members 4")
-        if not (math.isfinite(a.window_periods) and a.window_periods > 0):
-            raise ConfigError(f"--window-periods {a.window_periods}: give a value > 0, e.g. 0.05")
-        if not (math.isfinite(a.sigma) and 0 < a.sigma <= 1):
-            raise ConfigError(f"--sigma {a.sigma}: give a value in (0, 1], e.g. 0.1")
         if a.devices is not None and a.devices < 1:
             raise ConfigError(f"--devices {a.devices} must be ≥ 1 (e.g. --devices 1)")
-        names = tuple(s.strip() for s in a.fit.split(",") if s.strip())
-        if not names:
-            raise ConfigError(f"--fit {a.fit!r}: name a parameter to fit, e.g. --fit alpha")
-        if a.ensemble_loss == "mean" and a.estimator not in ("perturbation", "auto"):
+        case = CaseOptions.from_args(a)
+        o = cls(case, a.reference, _probe_map(a.reference_probes), a.statistic,
+                _fit_options(a, case), a.devices)  # fmt: skip
+        if a.devices is not None and o.runs % a.devices:
+            fits = [d for d in range(1, o.runs + 1) if o.runs % d == 0 and d <= 2 * a.devices]
             raise ConfigError(
-                f"--ensemble-loss mean needs the perturbation estimator, not --estimator "
-                f"{a.estimator}: give --estimator perturbation"
-            )
-        runs = _runs(a.estimator, a.members, a.ensemble_loss, len(names))
-        if a.devices is not None and runs % a.devices:
-            fits = [d for d in range(1, runs + 1) if runs % d == 0 and d <= 2 * a.devices]
-            raise ConfigError(
-                f"--devices {a.devices} does not divide the ensemble's {runs} runs: use "
+                f"--devices {a.devices} does not divide the ensemble's {o.runs} runs: use "
                 + " or ".join(f"--devices {d}" for d in fits[-2:])
             )
-        case = CaseOptions.from_args(a)
         ck = case.checkpoint(a.checkpoint, a.resume, "json", "fit checkpoint")
-        assert a.estimator in ESTIMATORS  # argparse's choices
-        return cls(
-            case, a.reference, _probe_map(a.reference_probes), names,
-            a.iterations, a.learning_rate, a.t_end, a.fit_from, a.records_per_period, a.mode,
-            int(a.remat) if a.remat.isdigit() else a.remat, a.statistic, a.estimator,
-            a.members, a.sigma, a.window_periods, a.seed, a.devices, a.average_last,
-            ck, a.resume, a.ensemble_loss,
+        return dataclasses.replace(o, checkpoint=ck, resume=a.resume)
+
+
+def _refuse_case_options(a) -> None:
+    """Refuse the case options a fit does not take, and starting values that cannot be."""
+    if a.probes is not None:
+        raise ConfigError(
+            f"--probes {a.probes}: sphjax calibrate takes its probes from the reference's "
+            "columns; drop --probes (map CSV columns with --reference-probes NAME=X)"
+        )
+    if a.periods is not None:
+        raise ConfigError(
+            f"--periods {a.periods}: sphjax calibrate runs as long as the reference; "
+            "drop --periods (give the duration as --t-end SECONDS)"
+        )
+    if a.omega is not None and not (math.isfinite(a.omega) and a.omega > 0):
+        raise ConfigError(f"--omega {a.omega} must be finite and > 0 [rad/s] (e.g. --omega 2)")
+    if a.mu is not None and not (math.isfinite(a.mu) and a.mu > 0):
+        raise ConfigError(f"--mu {a.mu} must be finite and > 0 [Pa s] (e.g. --mu 0.934)")
+
+
+def _option(field: str, value) -> str:
+    """A fit setting as the command names it: ``--option value``."""
+    if field == "names":
+        return "--fit " + (",".join(value) or "''")
+    return f"--{field.replace('_', '-')} {value}"
+
+
+def _fit_options(a, case: CaseOptions) -> FitOptions:
+    """The fit's settings of the options (:class:`sphjax.fit.FitOptions`), a refusal
+    worded with the command's options."""
+    try:
+        return FitOptions(
+            names=tuple(s.strip() for s in a.fit.split(",") if s.strip()),
+            iterations=a.iterations, learning_rate=a.learning_rate, t_end=a.t_end,
+            fit_from=a.fit_from, records_per_period=a.records_per_period,
+            remat=int(a.remat) if a.remat.isdigit() else a.remat, dt_factor=case.dt_factor,
+            mode=a.mode, allow_unstable=case.allow_unstable, estimator=a.estimator,
+            members=a.members, sigma=a.sigma, window_periods=a.window_periods, seed=a.seed,
+            average_last=a.average_last, ensemble_loss=a.ensemble_loss,
         )  # fmt: skip
+    except FitOptionError as e:
+        raise ConfigError(e.spelled(_option)) from None
 
 
 def iteration_log(names, iterations: int, enabled: bool, stream=None):
@@ -349,34 +333,15 @@ def cmd_calibrate(a) -> int:
     if o.statistic == "maxima":
         ref = ref.maxima(float(excitation_period(params)))
     mesh = ensemble_mesh(o.runs, _mesh(o.runs, o.devices))
-    fit = calibrate(
-        scene,
-        params,
-        ref,
-        names=o.names,
-        iterations=o.iterations,
-        learning_rate=o.learning_rate,
-        t_end=o.t_end,
-        fit_from=o.fit_from,
-        records_per_period=o.records_per_period,
-        remat=o.remat,
-        dt_factor=c.dt_factor,
-        mode=o.mode,
-        log=iteration_log(o.names, o.iterations, enabled=c.progress is not False),
-        run_progress=runs_progress(enabled=c.progress),
-        allow_unstable=c.allow_unstable,
-        rezone_interval=tc.rezone_interval,
-        estimator=o.estimator,
-        members=o.members,
-        sigma=o.sigma,
-        window_periods=o.window_periods,
-        seed=o.seed,
-        mesh=mesh,
-        average_last=o.average_last,
-        checkpoint=o.checkpoint,
-        resume=o.resume,
-        ensemble_loss=o.ensemble_loss,
-    )
+    settings = dataclasses.asdict(dataclasses.replace(o.fit, rezone_interval=tc.rezone_interval))
+    try:
+        fit = calibrate(
+            scene, params, ref, **settings, mesh=mesh, checkpoint=o.checkpoint, resume=o.resume,
+            log=iteration_log(o.fit.names, o.fit.iterations, enabled=c.progress is not False),
+            run_progress=runs_progress(enabled=c.progress),
+        )  # fmt: skip
+    except FitOptionError as e:  # a setting the case refuses (the plan's)
+        raise ConfigError(e.spelled(_option)) from None
     for w in fit.warnings:  # on stderr, with --json too
         print(f"warning: {w}", file=sys.stderr)
     write_fit(c.output, fit, scene, params)
@@ -386,31 +351,7 @@ def cmd_calibrate(a) -> int:
     if not c.no_figures:
         figure = os.path.splitext(c.output)[0] + ".png"
         plot_fit(figure, fit)
-    summary = {
-        "fitted": fit.values,
-        "initial": fit.initial,
-        "loss_initial": fit.history[0]["loss"],
-        "loss": fit.loss,
-        "rms_m": fit.rms,
-        "iterations": len(fit.history) - 1,
-        "warnings": list(fit.warnings),
-        "averaged_over": fit.averaged,
-        "last_iterate": fit.last,
-        "estimator": fit.estimator,
-        "ensemble_loss": o.ensemble_loss,
-        "members": fit.members,
-        "devices": 1 if mesh is None or fit.estimator == "exact" else mesh.size,
-        "reference": ref.path,
-        "reference_kind": ref.kind,
-        "probes": ref.probe_x.tolist(),
-        "start": scene.start.value,
-        "particles": scene.n_particles,
-        "steps": fit.n_steps,
-        "dt": fit.dt,
-        "wall_time_s": fit.wall_time,
-        "output": c.output,
-        "figure": figure,
-    }
+    summary = _summary(o, fit, ref, scene, mesh, figure)
     if c.json:
         print(json.dumps(summary, indent=2))
     else:
@@ -422,3 +363,32 @@ def cmd_calibrate(a) -> int:
             f"{fit.rms * 1e3:.3g} mm) in {fit.wall_time:.0f} s → {c.output}"
         )
     return 0 if math.isfinite(fit.loss) else 1
+
+
+def _summary(o: CalibrateOptions, fit, ref, scene, mesh, figure) -> dict:
+    """The ``--json`` summary of a finished fit."""
+    return {
+        "fitted": fit.values,
+        "initial": fit.initial,
+        "loss_initial": fit.history[0]["loss"],
+        "loss": fit.loss,
+        "rms_m": fit.rms,
+        "iterations": len(fit.history) - 1,
+        "warnings": list(fit.warnings),
+        "averaged_over": fit.averaged,
+        "last_iterate": fit.last,
+        "estimator": fit.estimator,
+        "ensemble_loss": o.fit.ensemble_loss,
+        "members": fit.members,
+        "devices": 1 if mesh is None or fit.estimator == "exact" else mesh.size,
+        "reference": ref.path,
+        "reference_kind": ref.kind,
+        "probes": ref.probe_x.tolist(),
+        "start": scene.start.value,
+        "particles": scene.n_particles,
+        "steps": fit.n_steps,
+        "dt": fit.dt,
+        "wall_time_s": fit.wall_time,
+        "output": o.case.output,
+        "figure": figure,
+    }

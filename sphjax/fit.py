@@ -262,9 +262,10 @@ class FitPlan:
             estimator = "exact" if n_steps <= EXACT_STEPS else "perturbation"
         if options.ensemble_loss == "mean" and estimator == "exact":
             raise FitOptionError(
-                "{0} needs an ensemble, not {1} (what estimator='auto' takes for a run of "
-                f"{n_steps} ≤ {EXACT_STEPS} steps): give {{2}}",
-                "ensemble_loss", "mean", ("estimator", "exact"), ("estimator", "perturbation"),
+                "{0} needs an ensemble, not {1} (what {2} takes for a run of "
+                f"{n_steps} ≤ {EXACT_STEPS} steps): give {{3}}",
+                "ensemble_loss", "mean", ("estimator", "exact"), ("estimator", "auto"),
+                ("estimator", "perturbation"),
             )  # fmt: skip
         mode = options.mode  # measured (bench_grad.py, 80 / 1350 particles): 1 jvp costs 2.5 /
         # 2.6 forward runs, 2 jvps 4.0 / 6.1, the checkpointed vjp 5-6.4 for any number

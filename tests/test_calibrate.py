@@ -151,10 +151,11 @@ def test_refusals_come_before_any_compute(tmp_path, monkeypatch):
         calibrate(scene, params, ref, t_end=0.02)
 
 
-def test_the_settings_are_refused_once_naming_field_value_and_fix():
+def test_the_settings_are_refused_once_naming_field_value_and_fix(tmp_path):
     """FitOptions refuses each bad setting on construction (no case needed) with a
     FitOptionError naming the field, its value and a value to use; the same refusal worded
-    with other names (as the command line words it) names its options."""
+    with other names (as the command line words it) names its options. What the case makes
+    of a setting is refused by the plan the same way (a short run: "auto" is exact)."""
     with pytest.raises(FitOptionError) as e:
         FitOptions(records_per_period=0)
     assert str(e.value) == "records_per_period=0 must be ≥ 1 (e.g. records_per_period=100)"
@@ -186,6 +187,12 @@ def test_the_settings_are_refused_once_naming_field_value_and_fix():
         with pytest.raises(ConfigError, match=re.escape(says)):
             FitOptions(**bad)
     assert FitOptions(names=["mu"], iterations=0).names == ("mu",)  # 0: evaluate only
+    scene, params = _tank()
+    ref = load_reference(_write(tmp_path, "ok.csv", GOOD), scene=scene)
+    with pytest.raises(FitOptionError) as e:
+        calibrate(scene, params, ref, ensemble_loss="mean")
+    assert str(e.value).startswith("ensemble_loss='mean' needs an ensemble, not estimator='exact'")
+    assert e.value.spelled(cli).endswith("give --estimator perturbation")
     given = inspect.signature(calibrate).parameters  # calibrate's defaults are the settings'
     for f in dataclasses.fields(FitOptions):
         assert given[f.name].default == f.default, f.name
