@@ -408,13 +408,20 @@ class _Driver:
         return jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + a.shape), nb) if b else nb
 
     def primed(self, state: State, nb: Neighbours) -> tuple[State, Neighbours]:
-        """Rates at the chunk start, with a list large enough for them (enlarged if not)."""
-        while True:
-            s, checked = prime_jit(self.scene, self.params, state, nb, self.plan.batched)
-            if not bool(jnp.any(checked.overflowed)):
-                return s, nb
+        """Rates at the chunk start, with a list large enough for them (enlarged if not, by
+        :func:`sphjax.retry.retry_overflow`)."""
+        lists = [nb]
+
+        def enlarge(out):
             self.enlargements += 1
-            nb = self.broadcast(enlarged(self.scene, _first(state.x, self.plan.batch), checked))
+            x = _first(state.x, self.plan.batch)
+            lists.append(self.broadcast(enlarged(self.scene, x, out[1])))
+
+        (s, _), _ = retry_overflow(
+            lambda: prime_jit(self.scene, self.params, state, lists[-1], self.plan.batched),
+            lambda out: bool(jnp.any(out[1].overflowed)), enlarge, where=f"at step {self.done}",
+        )  # fmt: skip
+        return s, lists[-1]
 
     def start(self, state: State | None, nb: Neighbours | None) -> None:
         """The carry at the run's start: ``state`` (default: the scene's initial state) with
