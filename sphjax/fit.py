@@ -308,17 +308,16 @@ class FitPlan:
     def key(self) -> dict:
         """What a resumed fit must share with the one that wrote its checkpoint
         (:func:`sphjax.fit_io.fit_key`)."""
-        o = self
-        op = self.options
-        settings = dict(names=list(o.names), p0=o.p0.tolist(), iterations=op.iterations,
-                        learning_rate=op.learning_rate, b1=op.b1, estimator=o.estimator,
-                        members=op.members, sigma=op.sigma, seed=op.seed, scale=op.scale,
-                        window_periods=op.window_periods, tangent_filter=op.tangent_filter,
-                        n_steps=o.n_steps, dt=o.dt, record_every=o.record_every,
-                        fit_from=op.fit_from, temperature=o.temperature, mode=o.mode,
-                        tol=op.tol)  # fmt: skip
-        if op.ensemble_loss != "members":
-            settings["ensemble_loss"] = op.ensemble_loss
+        o = self.options
+        settings = dict(names=list(self.names), p0=self.p0.tolist(), iterations=o.iterations,
+                        learning_rate=o.learning_rate, b1=o.b1, estimator=self.estimator,
+                        members=o.members, sigma=o.sigma, seed=o.seed, scale=o.scale,
+                        window_periods=o.window_periods, tangent_filter=o.tangent_filter,
+                        n_steps=self.n_steps, dt=self.dt, record_every=self.record_every,
+                        fit_from=o.fit_from, temperature=self.temperature, mode=self.mode,
+                        tol=o.tol)  # fmt: skip
+        if o.ensemble_loss != "members":  # (a key without it: the fits before the option)
+            settings["ensemble_loss"] = o.ensemble_loss
         return fit_key(self.scene, self.params, self.reference, **settings)
 
     def objective(self, loss, misfit, scale, lists=None, mesh="auto", progress=None):
