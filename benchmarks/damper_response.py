@@ -3,8 +3,8 @@
 The tank (L = 1 m, H = 0.06 m, glycerine, no-slip walls) rides a structure tuned to its first
 sloshing mode (ω_s = ω1), damped at ζ_s = 2 %, pushed by F0/M sin(ωt) (F0/M = 0.005 m/s²,
 ramped in over 2 periods). One batch per mass ratio μ = 0 (the bare structure: the liquid's
-load left out), 0.01, 0.03 and 0.05, over ω/ω1 = 0.8-1.2, for 10 periods, the statistics
-over the last 4: the structure's per-period maximum |X|, the tank's absolute acceleration,
+load left out), 0.02 and 0.05, over ω/ω1 = 0.8-1.2, for 10 periods, the statistics over the
+last 3: the structure's per-period maximum |X|, the tank's absolute acceleration,
 the liquid's base shear and E_d per cycle, and the damping ratio the liquid adds
 (:func:`sphjax.sweep.run_sweep`). The bare structure is checked against its equation of
 motion integrated here over the same ramped force (Runge-Kutta, 4000 steps a period, the
@@ -13,7 +13,7 @@ same windows: 10 periods are not steady at ζ_s = 2 %, whose transient decays ov
 Den Hartog's optimal tuning and damping for the equivalent tuned-mass damper (the first
 mode's sloshing mass, μ m1/m_l) are given beside.
 
-    python benchmarks/damper_response.py --json docs/damper.json       # ≈ 1 h of one core
+    python benchmarks/damper_response.py --json docs/damper.json       # ≈ 25 min of one core
     python benchmarks/damper_response.py --report docs/damper.json     # docs/damper.md
 
 Each mass ratio's batch is kept in the JSON as it finishes; a rerun with the same ``--json``
@@ -42,9 +42,9 @@ from sphjax.theory import den_hartog, omega1, sloshing_mass, structure_response 
 
 LENGTH, DEPTH, RHO, MU = 1.0, 0.06, 1261.0, 0.934
 ZETA, FORCE = 0.02, 0.005
-RATIOS = (0.8, 0.9, 0.95, 1.0, 1.05, 1.1, 1.2)
-MASS_RATIOS = (0.0, 0.01, 0.03, 0.05)
-PERIODS, STEADY = 12, 4
+RATIOS = (0.8, 0.9, 1.0, 1.1, 1.2)
+MASS_RATIOS = (0.0, 0.02, 0.05)
+PERIODS, STEADY = 10, 3
 RAMP_PERIODS = 2.0
 
 

@@ -9,7 +9,9 @@ One step of size Δt from (x, v, δ) with rates (a, D) evaluated there:
 
 The rates at the new point use a first-order prediction of v and δ, which enters the update
 multiplied by Δt/2: the local error stays O(Δt³), so the scheme is second order also with
-velocity-dependent (viscous) forces.
+velocity-dependent (viscous) forces. A structure under the tank (:mod:`sphjax.structure`)
+takes the same step, its acceleration at the new point lagged by one step in the liquid's
+body force.
 
 Time-step limits (all with h the smoothing length), documented in :func:`stable_dt`:
 acoustic CFL Δt ≤ 0.25 h / c_s (Monaghan 1992); viscous diffusion Δt ≤ 0.0625 h² / ν

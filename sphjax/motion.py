@@ -28,6 +28,10 @@ r_s = 30 s²(1 − s)², r_ss = 60 s (1 − s)(1 − 2s), and S, C = sin, cos(ω
 A scene without the ramp traces none of the r terms. ω = 0 with φ = π/2 holds a DOF at its
 amplitude: a tank tilted by Θ, or shifted, at rest.
 
+On a structure (``scene.structure``, :mod:`sphjax.structure`) the prescribed sway is the
+ground's, x_g, and the tank's is x_p = x_g + X, with X and its derivatives read from
+``params.structure_state`` (which the integrator sets from the state).
+
 **The tank frame.** Writing a particle's laboratory acceleration through the frame's
 (X'' = d'' + R[r'' + 2θ' J r' + θ'' J (r − p) − θ'² (r − p)], J the rotation by +90°,
 J (a, b) = (−b, a)) and Newton's law X'' = g + (pair forces), the particle feels in the tank

@@ -37,7 +37,7 @@ from sphjax.io import read_result
 from sphjax.loads import wall_loads
 from sphjax.motion import structure_force
 from sphjax.run import run
-from sphjax.structure import bind, liquid_force
+from sphjax.structure import bind, liquid_force, structure_energy
 from sphjax.theory import coupled_frequencies, omega1
 
 G = 9.81
@@ -55,16 +55,20 @@ def _crossing_frequency(t, x):
     return 2 * math.pi / np.mean(np.diff(tc))
 
 
-def test_bare_structure_is_the_damped_oscillator():
+@pytest.mark.parametrize("drive", ["force", "ground"])
+def test_bare_structure_is_the_damped_oscillator(drive):
     """μ = 0: the structure ignores the liquid. Pushed by F0/M sin(ωt) from rest (ω = 0.8
-    ω_s, ζ_s = 5 %), its X(t) is the closed form, particular plus transient; velocity
-    Verlet's error at the run's Δt is 1e-7 of the peak (bound 1e-5)."""
+    ω_s, ζ_s = 5 %), or standing on ground swayed as A sin(ωt) with A ω² = F0/M (the same
+    equation for X, X'' + 2ζ_s ω_s X' + ω_s² X = −x_g''), its X(t) is the closed form,
+    particular plus transient; velocity Verlet's error at the run's Δt is 1e-7 of the peak
+    (bound 1e-5)."""
     ws, z, f0 = 2 * math.pi, 0.05, 0.2
     w = 0.8 * ws
+    kw = dict(structure_force=f0) if drive == "force" else dict(amplitude=f0 / w**2)
     with jax.enable_x64(True):
         scene, params = scenes.sloshing_tank(
-            length=0.2, depth=0.04, height=0.1, rows=6, amplitude=0.0, omega=w, structure=True,
-            structure_omega=ws, structure_damping=z, structure_force=f0, dtype=jnp.float64,
+            length=0.2, depth=0.04, height=0.1, rows=6, **{"amplitude": 0.0, **kw}, omega=w,
+            structure=True, structure_omega=ws, structure_damping=z, dtype=jnp.float64,
         )  # fmt: skip
         res = run(scene, params, t_end=1.0, record_every=50)
     x, t = np.asarray(res.records["structure"])[:, 0], np.asarray(res.records["t"])
@@ -219,7 +223,8 @@ def test_energy_of_structure_and_liquid_closes_per_period():
     big_m = m_l / float(params.mass_ratio)
     ws, z = float(params.structure_omega), float(params.structure_damping)
     x, u = r["structure"][:, 0], r["structure"][:, 1]
-    e_s = 0.5 * big_m * (u**2 + (ws * x) ** 2)
+    e_s = sum(structure_energy(params, r["structure"], m_l))
+    np.testing.assert_allclose(e_s, 0.5 * big_m * (u**2 + (ws * x) ** 2), rtol=1e-5)
     e_l = r["kinetic"] + r["elastic"] + m * u * r["vx"] + 0.5 * m_l * u**2 + m * G * r["y"]
     power_in = big_m * r["force"] * u
     loss = 2 * z * ws * big_m * u**2 + r["D_physical"]
