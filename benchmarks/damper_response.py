@@ -193,7 +193,8 @@ def main(argv=None):
         print(json.dumps(done[-1]), flush=True)
         if a.json:  # each batch kept as it finishes: a rerun goes on from here
             done.sort(key=lambda b: b["mass_ratio"])
-            write_json(a.json, dict(meta("damper_response", argv, **vars(a)), response=done))
+            args = {k: v for k, v in vars(a).items() if k != "figure"}  # no machine path
+            write_json(a.json, dict(meta("damper_response", argv, **args), response=done))
     print(response_table(done), den_hartog_table(done), sep="\n")
     return 0
 

@@ -27,6 +27,21 @@ def _frames(res: dict, field: str) -> np.ndarray:
     return np.stack([point_data(snaps, params, k)[field] for k in range(len(snaps["t"]))])
 
 
+def _writer(animation, out: str, suffix: str, fps: float):
+    """matplotlib's writer for ``out``: Pillow for a GIF, ffmpeg for an MP4 (refused when it
+    is not installed)."""
+    if suffix == ".gif":
+        return animation.PillowWriter(fps=fps)
+    if suffix != ".mp4":
+        raise ConfigError(f"--out {out}: the animation is written as .gif or .mp4")
+    if not animation.writers.is_available("ffmpeg"):
+        raise ConfigError(
+            f"--out {out}: an .mp4 needs ffmpeg, which is not on PATH; install it or "
+            f"write a GIF (--out {os.path.splitext(out)[0]}.gif)"
+        )
+    return animation.FFMpegWriter(fps=fps)
+
+
 def animate(path, field: str = "vorticity", out=None, *, fps: float = 4.0, dpi: int = 80):
     """Write the animation of the run result ``path`` to ``out`` (``.gif``, or ``.mp4`` with
     ffmpeg; default: the result path without ``.h5`` plus ``-FIELD.gif``). Returns ``out``.
@@ -45,17 +60,7 @@ def animate(path, field: str = "vorticity", out=None, *, fps: float = 4.0, dpi: 
     path = os.fspath(path)
     out = os.fspath(out) if out is not None else f"{os.path.splitext(path)[0]}-{field}.gif"
     suffix = os.path.splitext(out)[1].lower()
-    if suffix == ".gif":
-        writer = animation.PillowWriter(fps=fps)
-    elif suffix == ".mp4":
-        if not animation.writers.is_available("ffmpeg"):
-            raise ConfigError(
-                f"--out {out}: an .mp4 needs ffmpeg, which is not on PATH; install it or "
-                f"write a GIF (--out {os.path.splitext(out)[0]}.gif)"
-            )
-        writer = animation.FFMpegWriter(fps=fps)
-    else:
-        raise ConfigError(f"--out {out}: the animation is written as .gif or .mp4")
+    writer = _writer(animation, out, suffix, fps)
     res = load_run(path)
     rec, snaps, scene = res["records"], res["snapshots"], res["scene"]
     if "elevation" not in rec or "t" not in rec or "probe_x" not in rec:

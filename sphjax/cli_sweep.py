@@ -107,18 +107,8 @@ def _add_member_lists(p) -> None:
     )
 
 
-def register(sub) -> None:
-    p = sub.add_parser(
-        "sweep",
-        help="a frequency sweep (paper Fig. 4) as one vmapped program over all devices",
-        description="Run the swaying tank for a batch of excitation frequencies (and "
-        "optionally amplitudes, μ or α per member) in one compiled, vmapped program, sharded "
-        "over all visible devices; write one HDF5 file and the Fig. 4 response curves.",
-    )
-    # The default is H/dx = QUICK_ROWS unless --preset, --rows or --dx say otherwise.
-    add_case_arguments(p, omega_ratio=False, output="sphjax-out/sweep.h5", preset=None)
-    p.set_defaults(periods=10.0)
-    _add_member_lists(p)
+def _add_duration_arguments(p) -> None:
+    """How long the members run, in steps and periods, and which periods the statistics take."""
     p.add_argument(
         "--duration",
         choices=DURATIONS,
@@ -142,6 +132,21 @@ def register(sub) -> None:
         help="the statistics over the last N whole periods (default: all --periods), leaving "
         "the start-up transient out",
     )
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "sweep",
+        help="a frequency sweep (paper Fig. 4) as one vmapped program over all devices",
+        description="Run the swaying tank for a batch of excitation frequencies (and "
+        "optionally amplitudes, μ or α per member) in one compiled, vmapped program, sharded "
+        "over all visible devices; write one HDF5 file and the Fig. 4 response curves.",
+    )
+    # The default is H/dx = QUICK_ROWS unless --preset, --rows or --dx say otherwise.
+    add_case_arguments(p, omega_ratio=False, output="sphjax-out/sweep.h5", preset=None)
+    p.set_defaults(periods=10.0)
+    _add_member_lists(p)
+    _add_duration_arguments(p)
     p.add_argument(
         "--records-per-period",
         type=int,
@@ -348,19 +353,8 @@ def cmd_sweep(a) -> int:
     if not lead:
         return 0
     write_sweep(c.output, scene, sw, meta=meta)
-    fig = os.path.splitext(c.output)[0] + "-response.png"
-    if not c.no_figures:
-        data = read_sweep(c.output)
-        response_figure(data, fig)
-        loads_fig = loads_response_figure(data, fig.replace("-response.png", "-loads.png"))
-        structure_fig = structure_response_figure(
-            data, fig.replace("-response.png", "-structure.png")
-        )
-    out = {**meta, **summary(sw)}
-    if not c.no_figures:
-        out["figure"], out["loads_figure"] = fig, loads_fig
-        if structure_fig:
-            out["structure_figure"] = structure_fig
+    figures = {} if c.no_figures else sweep_figures(c.output, os.path.splitext(c.output)[0])
+    out = {**meta, **summary(sw), **figures}
     if c.json:
         print(json.dumps(out, indent=2))
         return 0
@@ -378,9 +372,23 @@ def cmd_sweep(a) -> int:
         )
         loads = f"{sw.loads['force_x'][i]:10.3g}  {sw.loads['tank_work'][i]:9.3g}"
         print(f"  {r:5.3g}  {cells}{loads}")
-    if not c.no_figures:
-        print(f"  figures: {fig}, {loads_fig}")
+    if figures:
+        print(f"  figures: {', '.join(figures.values())}")
     return 0
+
+
+def sweep_figures(path, base) -> dict:
+    """The figures of the sweep file ``path``, beside ``base``: the Fig. 4 response curves
+    (``figure``), the loads' (``loads_figure``) and, on a structure, its response
+    (``structure_figure``); those the file has data for."""
+    data = read_sweep(path)
+    response_figure(data, base + "-response.png")
+    out = {
+        "figure": base + "-response.png",
+        "loads_figure": loads_response_figure(data, base + "-loads.png"),
+        "structure_figure": structure_response_figure(data, base + "-structure.png"),
+    }
+    return {k: v for k, v in out.items() if v}
 
 
 def cmd_plot(a) -> int:
@@ -393,12 +401,7 @@ def cmd_plot(a) -> int:
         raise ConfigError(f"{a.result}: not an HDF5 file ({e})") from None
     try:
         if sweep:
-            path = base + "-response.png"
-            data = read_sweep(a.result)
-            response_figure(data, path)
-            written = [path, loads_response_figure(data, base + "-loads.png"),
-                       structure_response_figure(data, base + "-structure.png")]  # fmt: skip
-            written = [w for w in written if w]
+            written = list(sweep_figures(a.result, base).values())
         else:
             written = _plot_run(a.result, base)
     except ValueError as e:  # another format version, or not a sphjax file

@@ -403,9 +403,7 @@ def run_sweep(
         [_period_maxima(t[i, : n_rec[i]], eta[i, : n_rec[i]], period[i], k) for i in range(b)]
     )
     loads = _member_loads({key: np.asarray(v)[back] for key, v in res.records.items()},
-                          t, n_rec, period, k)  # fmt: skip
-    if scene.structure:
-        loads["zeta_added"] = _damping_added(scene, params, loads)
+                          t, n_rec, period, k, scene, params)  # fmt: skip
     w1 = first_mode(scene.length, depth) if omega1 is None else float(omega1)
     run_time = calls[-1][0] - calls[0][0] if len(calls) > 1 else float("nan")
     run_steps = calls[-1][1] - calls[0][1] if len(calls) > 1 else 0
@@ -434,8 +432,9 @@ def run_sweep(
     )
 
 
-def _member_loads(records: dict, t, n_rec, period, k: int) -> dict:
-    """The loads' statistics of :class:`SweepResult` per member, over its last k periods."""
+def _member_loads(records: dict, t, n_rec, period, k: int, scene: Scene, params) -> dict:
+    """The loads' statistics of :class:`SweepResult` per member, over its last k periods
+    (on a structure, with the damping the liquid adds: :func:`_damping_added`)."""
     names = ("force_x", "moment", "tank_work")
     if "structure" in records:
         names += ("structure_x", "structure_acc")
@@ -453,6 +452,8 @@ def _member_loads(records: dict, t, n_rec, period, k: int) -> dict:
         terms = {key: np.asarray(records[key])[i, :n] for key in ENERGY_KEYS if key in records}
         rows = budget_closure(ti, terms, float(period[i]))[-k:]
         out["tank_work"][i] = np.mean([r["tank_work"] for r in rows]) if rows else np.nan
+    if scene.structure:
+        out["zeta_added"] = _damping_added(scene, params, out)
     return out
 
 
