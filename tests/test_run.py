@@ -13,6 +13,7 @@ import pytest
 import sphjax as sj
 from sphjax import scenes
 from sphjax.neighbours import allocate, rebuild
+from sphjax.run import choose_dt
 
 
 @pytest.fixture(scope="module")
@@ -40,11 +41,24 @@ def test_overflowed_chunk_is_rerun_with_larger_capacity(tank):
 
 
 def test_t_end_is_reached_exactly_with_a_stable_step(tank):
+    """The tank's numbers written out: dx = 0.03 m / 5 rows = 6 mm, h = 1.33 dx = 7.98 mm,
+    c_s = 10 · 2√(gH) = 20 √(9.81 · 0.03) = 10.85 m/s, so the acoustic limit is
+    0.25 h / c_s = 1.839e-4 s; the viscous one (0.0625 h² ρ0/μ with μ = 0.934 Pa s,
+    ρ0 = 1261 kg/m³: 5.4e-3 s) and the force one are ~30 times longer. 0.01 s is 54.4 such
+    steps: 55 of 0.01/55 s. At half the step, 108.8: 109; with the sound speed doubled,
+    the same."""
     scene, params = tank
+    acoustic = 0.25 * 1.33 * 0.006 / (20.0 * np.sqrt(9.81 * 0.03))
+    assert acoustic == pytest.approx(1.839e-4, rel=1e-3)
+    assert float(sj.stable_dt(scene, params)) == pytest.approx(acoustic, rel=1e-5)
     res = sj.run(scene, params, t_end=0.01)
+    assert res.n_steps == 55
+    assert float(res.dt) == pytest.approx(0.01 / 55, rel=1e-6)
     assert float(res.state.t) == pytest.approx(0.01, rel=1e-5)
-    assert float(res.dt) <= float(sj.stable_dt(scene, params))
-    assert res.n_steps == int(np.ceil(0.01 / float(sj.stable_dt(scene, params))))
+    assert choose_dt(scene, params, t_end=0.01, dt_factor=0.5)[0] == 109
+    stiffer = params.replace(c_s=2 * params.c_s)
+    n, dt = choose_dt(scene, stiffer, t_end=0.01)
+    assert n == 109 and float(dt) == pytest.approx(0.01 / 109, rel=1e-6)
 
 
 def test_dt_beyond_the_stability_limit_is_refused_before_compute(tank):
