@@ -324,9 +324,10 @@ def test_driver_does_not_recompile_for_new_params():
 def test_grad_wrt_viscosity_is_finite():
     """d(kinetic energy after 10 steps)/dμ through prime, the scan, the neighbour-rebuild cond
     and the ghost bands, for the start-up of Poiseuille flow (Cleary viscosity, no-slip
-    walls; the channel is the cheapest scene to compile in reverse mode): finite, and
-    negative (more viscosity, less flow), since the no-slip walls shear the liquid from the
-    first step."""
+    walls; the channel is the cheapest scene to compile in reverse mode): negative (more
+    viscosity, less flow), since the no-slip walls shear the liquid from the first step, and
+    equal to the central difference of the energy over μ(1 ± 1 %), evaluated by the same
+    compiled program (measured: agreement to 1e-4 for steps of 0.3-10 %)."""
     scene, params = _channel(None)
     state = initial_state(scene, params)
     nb = allocate(scene, state.x)
@@ -338,7 +339,11 @@ def test_grad_wrt_viscosity_is_finite():
         final = simulate(scene, p, s, nb, n_steps=10, dt=dt)[0]
         return 0.5 * jnp.sum(final.v**2)
 
-    e, g = jax.jit(jax.value_and_grad(energy))(params.mu)
+    value_and_grad = jax.jit(jax.value_and_grad(energy))
+    e, g = value_and_grad(params.mu)
     assert np.isfinite(float(e)) and float(e) > 0
-    assert np.isfinite(float(g)), float(g)
     assert float(g) < 0.0
+    r, mu = 0.01, float(params.mu)
+    above, below = (float(value_and_grad(params.mu * (1 + s))[0]) for s in (r, -r))
+    fd = (above - below) / (2 * r * mu)
+    assert float(g) == pytest.approx(fd, rel=2e-3), (float(g), fd)
