@@ -1,4 +1,5 @@
-"""`sphjax animate`: one GIF frame per snapshot (a small synthetic result, no simulation)."""
+"""`sphjax animate`: one GIF frame per snapshot, its particles coloured by the field asked
+for (a small synthetic result, no simulation)."""
 
 import os
 import stat
@@ -34,13 +35,42 @@ def result(tmp_path_factory):
     }
     path = tmp_path_factory.mktemp("anim") / "tank.h5"
     write_result(path, scene, params, records=records, snapshots=snaps)
-    return path, frames
+    return path, snaps, float(params.rho0), float(params.c_s)
+
+
+def _expected_colours(snaps, rho0, c_s, field):
+    """The colours each frame must carry: the snapshot's vorticity, or the pressure of its
+    density by Tait's law written out, P = ρ0 (c_s²/7)((1 + δ)^7 − 1)."""
+    if field == "vorticity":
+        return snaps["vort"]
+    delta = snaps["delta"].astype(np.float64)
+    return rho0 * c_s**2 / 7.0 * ((1.0 + delta) ** 7 - 1.0)
 
 
 @pytest.mark.parametrize("field", ["vorticity", "pressure"])
-def test_gif_has_one_frame_per_snapshot(result, field, capsys):
-    path, frames = result
+def test_gif_has_one_frame_per_snapshot(result, field, capsys, monkeypatch):
+    """One frame per snapshot, and the particles of frame k coloured by the field of
+    snapshot k (the colour arrays the scatter is given, recorded as it draws)."""
+    from matplotlib.collections import Collection, PathCollection
+
+    path, snaps, rho0, c_s = result
+    frames = len(snaps["t"])
+    drawn = []
+    set_array = Collection.set_array
+
+    def record(self, a):
+        if isinstance(self, PathCollection):
+            drawn.append(np.array(a, np.float64))
+        return set_array(self, a)
+
+    monkeypatch.setattr(Collection, "set_array", record)
     assert main(["animate", str(path), "--field", field]) == 0
+    expected = _expected_colours(snaps, rho0, c_s, field)
+    assert len(drawn) >= frames
+    for k, colours in enumerate(drawn[-frames:]):
+        np.testing.assert_allclose(
+            colours, expected[k], rtol=1e-5, atol=1e-6 * np.abs(expected).max()
+        )
     out = path.parent / f"tank-{field}.gif"
     assert capsys.readouterr().out.strip() == str(out)
     with Image.open(out) as im:
@@ -50,7 +80,7 @@ def test_gif_has_one_frame_per_snapshot(result, field, capsys):
 
 
 def test_bad_output_and_missing_ffmpeg_are_refused(result, tmp_path, capsys, monkeypatch):
-    path, _ = result
+    path = result[0]
     assert main(["animate", str(path), "--out", str(tmp_path / "a.png")]) == 2
     assert ".gif or .mp4" in capsys.readouterr().err
     from matplotlib import animation
