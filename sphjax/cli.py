@@ -18,6 +18,8 @@ import numpy as np
 
 from . import __version__, cli_calibrate, cli_sweep, compile_cache
 from .animate import animate
+from .case_file import COMMANDS as CASE_COMMANDS
+from .case_file import case_of, expand, write_case
 from .config import ConfigError, Start
 from .damper import structure_summary
 from .devices import xla_flags_problem
@@ -254,7 +256,8 @@ def cmd_run(a) -> int:
         params,
         records=case.records(),
         snapshots=snaps,
-        meta={k: v for k, v in summary.items() if k not in ("probes", "loads")},
+        meta={**{k: v for k, v in summary.items() if k not in ("probes", "loads")},
+              "case": getattr(a, "case_record", None)},  # fmt: skip
     )
     os.remove(ck)
     if not c.no_figures:
@@ -344,7 +347,20 @@ def cmd_theory(a) -> int:
 
 
 def main(argv=None) -> int:
-    a = _parser().parse_args(argv)
+    parser = _parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        a = parser.parse_args(expand(parser, argv))  # a case file's options, then argv's
+    except ConfigError as e:
+        print(f"sphjax: error: {e}", file=sys.stderr)
+        return 2
+    if a.command in CASE_COMMANDS:  # the case that runs: kept by the result, and saved
+        if a.case is not None:  # a positional argument that is not a .toml case file
+            print(f"sphjax: error: {a.case}: a case file is named *.toml", file=sys.stderr)
+            return 2
+        a.case_record = case_of(parser, a.command, a)
+        if a.save_case:
+            write_case(a.save_case, a.case_record, a.command)
     compile_cache.enable()  # $SPHJAX_COMPILE_CACHE=off disables it
     try:
         problem = xla_flags_problem()  # before JAX starts its backend, which reads them

@@ -344,7 +344,7 @@ def cmd_calibrate(a) -> int:
         raise ConfigError(e.spelled(_option)) from None
     for w in fit.warnings:  # on stderr, with --json too
         print(f"warning: {w}", file=sys.stderr)
-    write_fit(c.output, fit, scene, params)
+    write_fit(c.output, fit, scene, params, case=getattr(a, "case_record", None))
     if os.path.exists(o.checkpoint):  # the fit is written: nothing left to resume
         os.remove(o.checkpoint)
     figure = None

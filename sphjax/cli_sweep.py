@@ -338,6 +338,7 @@ def cmd_sweep(a) -> int:
         steady_periods=o.steady_periods,
     )
     meta = {
+        "case": getattr(a, "case_record", None),
         "sphjax_version": __version__,
         "liquid": c.liquid,
         "wall": c.wall,

@@ -149,8 +149,9 @@ def rerun_note(entry: dict) -> str:
 # ---- the fit's output -----------------------------------------------------------------
 
 
-def write_fit(path, fit, scene: Scene, params: Params) -> None:
-    """The fit as HDF5 (atomic): fitted values, history, fitted/first/reference series."""
+def write_fit(path, fit, scene: Scene, params: Params, case: dict | None = None) -> None:
+    """The fit as HDF5 (atomic): fitted values, history, fitted/first/reference series, and
+    the command's ``case`` (:mod:`sphjax.case_file`) when given."""
     fitted = params.replace(**fit.values)
     with atomic_h5(path) as f:
         f.attrs["kind"] = "calibration"
@@ -172,6 +173,7 @@ def write_fit(path, fit, scene: Scene, params: Params) -> None:
             "averaged": fit.averaged,
             "last": fit.last,
             "wall_time_s": fit.wall_time,
+            "case": case,
         }
         f.attrs["meta"] = json.dumps(meta)
         _write_params(f, fitted)

@@ -17,6 +17,7 @@ import jax
 import numpy as np
 
 from . import scenes
+from .case_file import add_case_file_arguments
 from .checks import RefusedValue, UnstableResolution, below_eq7, check_run
 from .config import ConfigError, Params, Scene, Start, Viscosity
 from .damper import add_structure_arguments, ground_motion, structure_options
@@ -250,6 +251,7 @@ def add_case_arguments(
     p.add_argument("--depth", type=float, default=0.06, help="still depth H [m]")
     p.add_argument("--length", type=float, default=1.0, help="tank length L [m]")
     p.add_argument("--tank-height", type=float, default=0.3, help="tank height [m]")
+    add_case_file_arguments(p)
     add_motion_arguments(p)
     add_structure_arguments(p)
     p.add_argument(
