@@ -27,6 +27,13 @@ from sphjax.sloshing import (
 
 
 def test_run_writes_hdf5_json_and_figures(tmp_path, capsys):
+    """1.5 periods of the default tank (L = 1 m, 3 rows of dx = 2 cm: H = 6 cm, glycerine,
+    ω = 1.2 ω1) with 2 snapshots. ω1 = √(g k tanh kH), k = π/L, is 2.396 rad/s, so the run
+    ends at 1.5 · 2π/(1.2 ω1) = 3.278 s, the step count times Δt. The summary is that of
+    the written records: each probe's largest elevation, and its one whole period's maximum,
+    that of the records in (0, T] alone (the mid-tank probe rises higher in the half period
+    after it). The mid-tank probe sits at the first mode's node: in the first period it
+    rises under a tenth of what the wall probes do (measured: 1.5 mm against 23 mm)."""
     out = tmp_path / "r.h5"
     rc = main(
         [
@@ -34,7 +41,7 @@ def test_run_writes_hdf5_json_and_figures(tmp_path, capsys):
             "--rows",
             "3",
             "--periods",
-            "0.25",
+            "1.5",
             "--snapshots",
             "2",
             "--output",
@@ -44,18 +51,42 @@ def test_run_writes_hdf5_json_and_figures(tmp_path, capsys):
     )
     assert rc == 0
     summary = json.loads(capsys.readouterr().out)
-    assert summary["steps"] > 0 and summary["sphjax_version"] == __version__
-    assert set(summary["probes"]) == {"0.01", "0.05", "0.5"}
+    assert summary["sphjax_version"] == __version__
+    omega1 = np.sqrt(9.81 * np.pi * np.tanh(np.pi * 0.06))
+    assert summary["omega1"] == pytest.approx(omega1, rel=1e-6)
+    period = 2 * np.pi / (1.2 * omega1)
+    t_end = 1.5 * period
+    assert t_end == pytest.approx(3.2778, rel=1e-4)
+    assert summary["t_end"] == pytest.approx(t_end, rel=1e-6)
+    assert summary["steps"] * summary["dt"] == pytest.approx(t_end, rel=1e-6)
     res = read_result(out)
     assert res["sphjax_version"] == __version__
     assert res["scene"]["wall_condition"] == "no-slip"
     assert float(res["params"]["mu"]) == pytest.approx(0.934)
+    assert float(res["params"]["omega"]) == pytest.approx(1.2 * omega1, rel=1e-6)
+    rec, snaps = res["records"], res["snapshots"]
+    t, eta = np.asarray(rec["t"], np.float64), np.asarray(rec["elevation"], np.float64)
+    np.testing.assert_allclose(np.diff(t), t[0], rtol=1e-4)  # evenly, from the first step
+    assert t[-1] == pytest.approx(t_end, rel=1e-6)
+    np.testing.assert_allclose(snaps["t"], [t_end / 2, t_end], rtol=1e-6)
     n = 50 * 3
-    assert res["snapshots"]["x"].shape == (2, n, 2)
-    assert res["snapshots"]["profile_u"].shape == (2, 40)  # mid-tank bottom profile
-    assert res["snapshots"]["displacement_thickness"].shape == (2,)
+    assert snaps["x"].shape == (2, n, 2)
+    assert snaps["profile_u"].shape == (2, 40)  # mid-tank bottom profile
+    np.testing.assert_allclose(
+        summary["displacement_thickness_mid_tank"], snaps["displacement_thickness"], rtol=1e-6
+    )
     # Elevation starts at the still level: the probe reads exactly H on the lattice.
-    assert np.all(np.abs(res["records"]["elevation"][0]) < 2e-3)
+    assert np.all(np.abs(eta[0]) < 2e-3)
+    np.testing.assert_allclose(rec["probe_x"], [0.01, 0.05, 0.5])
+    first = t <= period * (1 + 1e-6)
+    for j, key in enumerate(("0.01", "0.05", "0.5")):
+        probe = summary["probes"][key]
+        assert probe["max"] == pytest.approx(eta[:, j].max(), rel=1e-6)
+        assert probe["per_period_max"] == [pytest.approx(eta[first, j].max(), rel=1e-6)]
+        assert probe["mean"] == probe["per_period_max"][0] and probe["std"] == 0.0
+    wall = eta[first, :2].max(axis=0)
+    assert np.all(wall > 0.01) and eta[first, 2].max() < 0.1 * wall.min()
+    assert summary["probes"]["0.5"]["max"] > 2 * summary["probes"]["0.5"]["per_period_max"][0]
     assert (tmp_path / "r-probes.png").stat().st_size > 0
     assert (tmp_path / "r-vorticity.png").stat().st_size > 0
 
