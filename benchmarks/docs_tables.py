@@ -14,6 +14,8 @@ rewrites its page from that file with ``--report FILE`` (:func:`report`), withou
 anything; the table itself comes from one function that the live print uses too.
 
 The benchmarks directory is on ``sys.path`` when a script in it runs: ``import docs_tables``.
+A study in ``benchmarks/studies/`` puts it there itself and passes ``folder="studies"``: its
+commands name ``benchmarks/studies/SCRIPT.py`` while its regions keep the key ``SCRIPT``.
 """
 
 from __future__ import annotations
@@ -28,15 +30,22 @@ ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
 DOCS = os.path.join(ROOT, "docs")
 
 
-def meta(script: str, argv: list[str] | None = None, **args) -> dict:
-    """What a JSON records besides its figures: the command (``python benchmarks/SCRIPT.py``
-    and its arguments), the parsed arguments ``args``, XLA_FLAGS, jax version, cores, devices."""
+def script_path(script: str, folder: str = "") -> str:
+    """``benchmarks/SCRIPT.py``, or ``benchmarks/FOLDER/SCRIPT.py`` for a script in a folder
+    of benchmarks/ (``folder="studies"``)."""
+    return "/".join(["benchmarks", *([folder] if folder else []), f"{script}.py"])
+
+
+def meta(script: str, argv: list[str] | None = None, *, folder: str = "", **args) -> dict:
+    """What a JSON records besides its figures: the command (``python benchmarks/SCRIPT.py``,
+    or ``benchmarks/FOLDER/SCRIPT.py``, and its arguments), the parsed arguments ``args``,
+    XLA_FLAGS, jax version, cores, devices."""
     import jax
 
     argv = sys.argv[1:] if argv is None else list(argv)
     args = {k: v for k, v in args.items() if k not in ("report", "page")}  # not the figures'
     return dict(
-        command=shlex.join(["python", f"benchmarks/{script}.py", *argv]),  # as a shell reads it
+        command=shlex.join(["python", script_path(script, folder), *argv]),  # as a shell reads it
         args=args,
         xla_flags=os.environ.get("XLA_FLAGS", ""),
         jax_version=jax.__version__,
@@ -62,19 +71,21 @@ def markdown_table(caption: str, columns: list[str], rows) -> str:
     return "\n".join(lines) + "\n"
 
 
-def report_or_measure(script: str, a, argv, render: Mapping[str, Callable], measure) -> None:
+def report_or_measure(
+    script: str, a, argv, render: Mapping[str, Callable], measure, folder: str = ""
+) -> None:
     """The end of a one-table script's ``main``, after parsing into ``a``: with ``--report``,
     rewrite the page from that JSON and run nothing; else ``measure(a)``, print its table
     (``render``'s one entry) and, with ``--json``, write it under the table's name with
-    :func:`meta`."""
+    :func:`meta`. ``folder``: that of the script under benchmarks/ (:func:`script_path`)."""
     if a.report:
-        report(a.report, a.page, script, render)
+        report(a.report, a.page, script, render, folder)
         return
     ((name, table),) = render.items()
     entry = measure(a)
     print(table(entry), flush=True)
     if a.json:
-        write_json(a.json, dict(meta(script, argv, **vars(a)), **{name: entry}))
+        write_json(a.json, dict(meta(script, argv, folder=folder, **vars(a)), **{name: entry}))
 
 
 def write_json(path: str, data) -> None:
@@ -103,11 +114,14 @@ def rewrite(
     xla_flags: str | None,
     jax_version: str | None,
     cores: int | None = None,
+    folder: str = "",
 ) -> None:
     """Replace the region ``<!-- SCRIPT: NAME -->`` … ``<!-- /SCRIPT -->`` of ``page`` by a
     comment saying where the table comes from, and ``markdown``, indented as the head marker
     is (a region in a list item). The page is written whole (a temporary file renamed over
-    it). A page without the region is an error."""
+    it). A page without the region is an error. ``folder``: that of the script under
+    benchmarks/ (:func:`script_path`); a ``command`` recorded before the script moved there
+    is named with its path now."""
     with open(page) as f:
         text = f.read()
     head, end = f"<!-- {script}: {name} -->", f"<!-- /{script} -->"
@@ -116,7 +130,11 @@ def rewrite(
     a = text.index(head) + len(head)
     b = text.index(end, a)
     src = _rel(source_json)
-    how = [f"from {src} by `python benchmarks/{script}.py --report {src}`"]
+    path = script_path(script, folder)
+    how = [f"from {src} by `python {path} --report {src}`"]
+    old = f"python {script_path(script)}"
+    if command and folder and (command == old or command.startswith(old + " ")):
+        command = f"python {path}" + command[len(old) :]
     if command:
         how.append(f"measured by `{command}`")
     # None: a JSON written before the flags were recorded; "": the flags were not set.
@@ -142,10 +160,15 @@ def write_text(path: str, text: str) -> None:
 
 
 def report(
-    source_json: str, page: str, script: str, render: Mapping[str, Callable[[object], str]]
+    source_json: str,
+    page: str,
+    script: str,
+    render: Mapping[str, Callable[[object], str]],
+    folder: str = "",
 ) -> list[str]:
     """Rewrite each region of ``page`` whose table the JSON holds: ``render[NAME]`` turns the
-    JSON's ``NAME`` entry into markdown. Returns the names rewritten; an error when none."""
+    JSON's ``NAME`` entry into markdown. Returns the names rewritten; an error when none.
+    ``folder``: that of the script under benchmarks/ (:func:`script_path`)."""
     with open(source_json) as f:
         data = json.load(f)
     done = []
@@ -165,6 +188,7 @@ def report(
             own if own is not None else data.get("xla_flags"),
             data.get("jax_version"),
             data.get("cores"),
+            folder,
         )
         done.append(name)
     if not done:
