@@ -537,7 +537,12 @@ def test_members_that_were_one_run_are_reported():
 
 def test_cli_calibrate_end_to_end(tmp_path, capsys):
     """`sphjax calibrate` at tiny size against the Faltinsen-format CSV layout: writes the
-    fit file and the figure and prints a --json summary."""
+    fit file and the figure and prints a --json summary. At α = 0.2 the run overshoots the
+    reference (measured ∂L/∂ln α = −0.35), so Adam raises α: its first step is the learning
+    rate, 0.2 in ln α, and its second at most the cosine schedule's 0.102. The summary's
+    losses are the relative squared misfit Σ(η − W)²/ΣW² of the written records (the
+    fitted run's and the initial one's) at the reference times, and its rms the misfit's
+    root mean square."""
     from sphjax.cli import main
 
     ref = _write(tmp_path, "ref.csv", "t,W\n0.02,0.0005\n0.04,0.001\n0.06,0.0015\n")
@@ -575,14 +580,35 @@ def test_cli_calibrate_end_to_end(tmp_path, capsys):
     assert main(argv) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["iterations"] == 2 and summary["output"] == str(out)
-    assert math.isfinite(summary["loss"]) and summary["fitted"]["alpha"] > 0
+    alpha = summary["fitted"]["alpha"]
+    assert summary["initial"]["alpha"] == pytest.approx(0.2, rel=1e-6)
+    assert 0.2 * math.exp(0.2) < alpha <= 0.2 * math.exp(0.2 + 0.102) * (1 + 1e-4), alpha
+    assert summary["loss"] < summary["loss_initial"]
     assert (tmp_path / "fit.png").stat().st_size > 1000
     assert not (tmp_path / "fit-checkpoint.json").exists()  # written, then removed at the end
     with h5py.File(out) as f:
         assert f.attrs["kind"] == "calibration"
         assert f["history/loss"].shape == (3,)
         assert f["records/elevation"].shape[1] == 1
-        assert float(f["params/alpha"][()]) == pytest.approx(summary["fitted"]["alpha"])
+        assert float(f["params/alpha"][()]) == pytest.approx(alpha)
+        history = {k: f[f"history/{k}"][()] for k in ("alpha", "loss", "grad_alpha")}
+        t, eta = f["records/t"][()], f["records/elevation"][()][:, 0]
+        eta0 = f["records/elevation_initial"][()][:, 0]
+    assert history["alpha"][0] == pytest.approx(0.2) and history["alpha"][-1] == pytest.approx(
+        alpha
+    )
+    assert history["grad_alpha"][0] < 0
+    assert math.log(history["alpha"][1] / 0.2) == pytest.approx(0.2, rel=1e-3)
+    w = np.asarray([0.0005, 0.001, 0.0015])
+    at = [int(np.argmin(np.abs(t - tr))) for tr in (0.02, 0.04, 0.06)]
+    np.testing.assert_allclose(t[at], [0.02, 0.04, 0.06], rtol=1e-6)
+    misfit, misfit0 = eta[at] - w, eta0[at] - w
+    assert summary["loss"] == pytest.approx(np.sum(misfit**2) / np.sum(w**2), rel=1e-4)
+    assert summary["loss_initial"] == pytest.approx(np.sum(misfit0**2) / np.sum(w**2), rel=1e-4)
+    assert list(history["loss"][[0, -1]]) == pytest.approx(
+        [summary["loss_initial"], summary["loss"]]
+    )
+    assert summary["rms_m"] == pytest.approx(np.sqrt(np.mean(misfit**2)), rel=1e-4)
 
 
 def test_cli_refuses_malformed_reference(tmp_path, capsys):
