@@ -8,6 +8,8 @@ import math
 import os
 import pathlib
 
+import pytest
+
 NOTEBOOKS = pathlib.Path(__file__).resolve().parent.parent / "notebooks"
 
 
@@ -37,13 +39,18 @@ def test_calibrate_alpha_notebook(tmp_path, monkeypatch):
 def test_calibrate_interfoam_notebook(tmp_path, monkeypatch):
     """The interFoam calibration notebook at small size (H/dx = 3, 2 periods, one member, 2
     iterations): it loads the shared record, fits μ with the ensemble estimator, and draws
-    its figure. At that size it shows the workflow: the fitted value and the losses are
-    finite and the fit moved μ from its start, within Adam's first two steps."""
+    its figure. At that size it shows the workflow: the losses are finite, Adam's first step
+    moves ln μ by its learning rate, 0.2, against the first gradient's sign, and its second
+    by at most the cosine schedule's 0.102; the fitted value is the last iterate."""
     ns = _run("calibrate_interfoam.ipynb", tmp_path, monkeypatch)
     fit, mu0 = ns["fit"], ns["mu0"]
     assert fit.estimator == "perturbation" and fit.members == 1
     assert len(fit.reference.t) == 2 and fit.reference.kind == "maxima"
     assert all(math.isfinite(e["loss"]) for e in fit.history)
-    m = fit.values["mu"] / mu0
-    assert math.isfinite(m) and m != 3.0 and 3.0 * math.exp(-0.5) < m < 3.0 * math.exp(0.5)
+    ms = [e["mu"] / mu0 for e in fit.history]
+    assert len(ms) == 3 and ms[0] == pytest.approx(3.0, rel=1e-6)
+    first = -math.copysign(0.2, fit.history[0]["grad_mu"])
+    assert math.log(ms[1] / ms[0]) == pytest.approx(first, rel=1e-3), ms
+    assert 0 < abs(math.log(ms[2] / ms[1])) <= 0.102 * (1 + 1e-3), ms
+    assert fit.values["mu"] / mu0 == pytest.approx(ms[2], rel=1e-6)
     assert os.path.getsize(tmp_path / "sphjax-out" / "calibrate_interfoam.png") > 1000
