@@ -489,7 +489,7 @@ def _overturning_text(results) -> str:
         f"{mm(fs, 'crest_overhang_extent_median')}), {fs['crest_overhangs_over_half_depth']} "
         "of them H/2 or more. A no-slip overhang restarted without rezoning, without δ-SPH, "
         "with particle shifting or with half the step tips over all the same, at the front "
-        "of a bore ([model notes](model-notes.md), `benchmarks/oil_overhang_trials.py`).\n"
+        "of a bore ([model notes](model-notes.md), `benchmarks/studies/oil_overhang_trials.py`).\n"
     )
 
 

@@ -8,8 +8,8 @@ the stored overhang), without rezoning, without δ-SPH, with particle shifting a
 with half the step. An overhang that every variant keeps is not made by the stabiliser
 taken away.
 
-    python benchmarks/oil_overhang_trials.py --out OUT --json docs/oil-overhang-trials.json
-    python benchmarks/oil_overhang_trials.py --report docs/oil-overhang-trials.json
+    python benchmarks/studies/oil_overhang_trials.py --out OUT --json docs/oil-overhang-trials.json
+    python benchmarks/studies/oil_overhang_trials.py --report docs/oil-overhang-trials.json
 
 ``OUT`` holds the finished run (``OUT/no-slip-1.2.h5``, from ``oil_runs.py run``). Each
 variant costs one snapshot interval, 3528 steps of 15 000 particles (about 2 CPU-minutes;
@@ -24,9 +24,13 @@ import os
 import sys
 import time
 
-import docs_tables
 import numpy as np
-from oil_runs import CASES, DX, LENGTH, OVERHANG_COLUMN, WALL_BAND, _longest_run
+
+# docs_tables and oil_runs, in benchmarks/
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import docs_tables  # noqa: E402
+from oil_runs import CASES, DX, LENGTH, OVERHANG_COLUMN, WALL_BAND, _longest_run  # noqa: E402
 
 VARIANTS = ("as run", "no rezoning", "no δ-SPH", "shifting", "half Δt")
 
@@ -117,7 +121,8 @@ def run(a):
         rows = entry["rows"]
         print(f"{variant}: overhanging columns at {row['columns']} (stored: {stored})", flush=True)
         if a.json:
-            data.update(docs_tables.meta("oil_overhang_trials", **vars(a)), trials=entry)
+            meta = docs_tables.meta("oil_overhang_trials", folder="studies", **vars(a))
+            data.update(meta, trials=entry)
             docs_tables.write_json(a.json, data)
     print(trials_markdown(entry))
 
@@ -154,7 +159,9 @@ def main(argv=None):
     docs_tables.add_arguments(ap, os.path.join(docs_tables.DOCS, "model-notes.md"))
     a = ap.parse_args(argv)
     if a.report:
-        docs_tables.report(a.report, a.page, "oil_overhang_trials", {"trials": trials_markdown})
+        docs_tables.report(
+            a.report, a.page, "oil_overhang_trials", {"trials": trials_markdown}, "studies"
+        )
         return
     bad = [v for v in a.variants.split(",") if v not in VARIANTS]
     if bad:

@@ -1,7 +1,7 @@
 """Does a run's cost depend on the viscosity? One forward run of the calibration twin's tank
 at each of several μ multipliers m, its neighbour-list rebuilds and its wall time.
 
-The case is the twin's of ``benchmarks/calibration_studies.py``: glycerine, no-slip,
+The case is the twin's of ``benchmarks/studies/calibration_studies.py``: glycerine, no-slip,
 ω/ω1 = 1.0, tank-rest start, at H/dx = ``--rows``, with the fit's fixed step (that of the
 start, m = 3, at ``dt_factor`` 0.9) for ``--periods`` periods. A lower μ moves the particles
 more between rebuilds, so they rebuild more often; this measures what that costs. Every run
@@ -9,9 +9,9 @@ uses one list (allocated for the start and enlarged, before the timed rounds, un
 overflows it), so the width is the same for all; the m values are timed in turn within each
 round (the machine's drift cancels), after compilation.
 
-    python benchmarks/rebuild_cost.py                           # H/dx = 6, m = 3 and 0.95
-    python benchmarks/rebuild_cost.py --json docs/rebuild-cost.json
-    python benchmarks/rebuild_cost.py --report docs/rebuild-cost.json
+    python benchmarks/studies/rebuild_cost.py   # H/dx = 6, m = 3 and 0.95
+    python benchmarks/studies/rebuild_cost.py --json docs/rebuild-cost.json
+    python benchmarks/studies/rebuild_cost.py --report docs/rebuild-cost.json
 """
 
 from __future__ import annotations
@@ -24,7 +24,9 @@ import statistics
 import sys
 import time
 
-import docs_tables
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # docs_tables
+
+import docs_tables  # noqa: E402
 
 PAGE = os.path.join(docs_tables.DOCS, "gradients.md")
 
@@ -118,7 +120,8 @@ def main(argv=None):
     ap.add_argument("--m", default="3,0.95", help="μ multipliers, comma-separated")
     ap.add_argument("--rounds", type=int, default=3)
     docs_tables.add_arguments(ap, PAGE)
-    docs_tables.report_or_measure("rebuild_cost", ap.parse_args(argv), argv, RENDER, measure)
+    a = ap.parse_args(argv)
+    docs_tables.report_or_measure("rebuild_cost", a, argv, RENDER, measure, "studies")
 
 
 if __name__ == "__main__":

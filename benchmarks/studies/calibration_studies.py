@@ -5,15 +5,17 @@ the per-period maxima of the elevation at 1, 5 and 50 cm from the left wall over
 with ``sphjax.calibrate`` and its ensemble perturbation estimator (``estimator=
 "perturbation"``: ``--members`` pairs of runs at m·e^(±σ) from starts perturbed by 10⁻³ dx).
 
-    python benchmarks/calibration_studies.py twin       # glycerine, H/dx = 6, ω/ω1 = 1.0
-    python benchmarks/calibration_studies.py interfoam  # glycerine 1.0 → 1.1, oil 0.9
-    python benchmarks/calibration_studies.py twin --rows 3 --seeds 1   # a quicker look
-    python benchmarks/calibration_studies.py interfoam --rows 3 --liquids glycerine
-    python benchmarks/calibration_studies.py collect --rows 3   # twin fits stopped early, from
-                                                                # their logs
-    python benchmarks/calibration_studies.py scan --liquids oil --oil-rows 12 --m 1,2 --seed 0
-    python benchmarks/calibration_studies.py interfoam --liquids oil --oil-rows 12 --members 2 \
-        --m-start 4 --sigma 0.3   # a fit from the scan's best m, smoothed wider: its own rows
+    python benchmarks/studies/calibration_studies.py twin   # glycerine, H/dx = 6, ω/ω1 = 1.0
+    python benchmarks/studies/calibration_studies.py interfoam   # glycerine 1.0 → 1.1, oil 0.9
+    python benchmarks/studies/calibration_studies.py twin --rows 3 --seeds 1   # a quicker look
+    python benchmarks/studies/calibration_studies.py interfoam --rows 3 --liquids glycerine
+    python benchmarks/studies/calibration_studies.py collect --rows 3   # twin fits stopped
+                                                                        # early, from their logs
+    python benchmarks/studies/calibration_studies.py scan --liquids oil --oil-rows 12 \
+        --m 1,2 --seed 0
+    python benchmarks/studies/calibration_studies.py interfoam --liquids oil --oil-rows 12 \
+        --members 2 --m-start 4 --sigma 0.3   # a fit from the scan's best m, smoothed wider:
+                                              # its own rows
 
 ``twin``: the reference is the same scene at m = 1 from a start of its own (perturbed by
 10⁻³ dx, seeds 101, 102, 103: a statistical twin, not a bit-identical one); the fit starts
@@ -36,8 +38,9 @@ part to the logged one; the time between the parts does not count). Both are als
 the JSON under "in_progress" until the fit ends, with the record fitted, so a fit resumes
 from a fresh clone of the repository too, against the same record (a twin's reference run
 is not bit-identical on another CPU). ``python
-benchmarks/calibration_studies.py --report FILE`` writes the tables of docs/gradients.md from
-that JSON. Costs: wall seconds of each fit and of one gradient against one forward run.
+benchmarks/studies/calibration_studies.py --report FILE`` writes the tables of
+docs/gradients.md from that JSON. Costs: wall seconds of each fit and of one gradient
+against one forward run.
 """
 
 from __future__ import annotations
@@ -51,7 +54,7 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DATA = ROOT / "tests" / "data"
 PROBES = {"eta_1cm": 0.01, "eta_5cm": 0.05, "eta_50cm": 0.5}
 PROBE_X = (0.01, 0.05, 0.5)
@@ -179,10 +182,9 @@ def fit_files(out, name):
 
 
 def progress_file(path) -> str:
-    """Where the fits in progress of the studies JSON ``path`` are kept: beside this script
-    (``benchmarks/progress/NAME``), not in docs/, which holds finished figures only."""
-    return os.path.join(os.path.dirname(os.path.abspath(__file__)), "progress",
-                        os.path.basename(path))  # fmt: skip
+    """Where the fits in progress of the studies JSON ``path`` are kept: in
+    ``benchmarks/progress/NAME``, not in docs/, which holds finished figures only."""
+    return os.path.join(ROOT, "benchmarks", "progress", os.path.basename(path))
 
 
 def keep_progress(path, name, log_path, ck, ref=None):
@@ -271,7 +273,7 @@ def save(path, key, value):
     if os.path.exists(path):
         with open(path) as f:
             data = json.load(f)
-    data.setdefault("command", "python benchmarks/calibration_studies.py")
+    data.setdefault("command", "python benchmarks/studies/calibration_studies.py")
     data.setdefault("xla_flags", os.environ.get("XLA_FLAGS", ""))
     data["jax_version"] = jax.__version__
     data[key] = value
@@ -598,7 +600,8 @@ def main(argv=None):
         import docs_tables
 
         src = sys.argv[sys.argv.index("--report") + 1]
-        docs_tables.report(src, str(ROOT / "docs" / "gradients.md"), "calibration_studies", RENDER)
+        page = str(ROOT / "docs" / "gradients.md")
+        docs_tables.report(src, page, "calibration_studies", RENDER, "studies")
         return
     from sphjax.devices import xla_flags_problem
 

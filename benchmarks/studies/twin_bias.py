@@ -14,9 +14,10 @@ and the members' spread [mm²] (the variance of a maximum over the members, aver
 periods and probes). A spread that falls with m pulls the minimum of ⟨L⟩ to a larger m than
 the one whose mean maxima match the reference.
 
-    python benchmarks/twin_bias.py --json docs/twin-bias.json
-    python benchmarks/twin_bias.py --report docs/twin-bias.json     # the table in the docs
-    python benchmarks/twin_bias.py --rows 6 --m-values 1,1.1 --json docs/twin-bias-rows6.json
+    python benchmarks/studies/twin_bias.py --json docs/twin-bias.json
+    python benchmarks/studies/twin_bias.py --report docs/twin-bias.json     # the table in the docs
+    python benchmarks/studies/twin_bias.py --rows 6 --m-values 1,1.1 \
+        --json docs/twin-bias-rows6.json
 """
 
 from __future__ import annotations
@@ -25,11 +26,15 @@ import argparse
 import json
 import math
 import os
+import sys
 import time
 
-import calibration_studies as cs
-import docs_tables
 import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # docs_tables
+
+import calibration_studies as cs  # noqa: E402
+import docs_tables  # noqa: E402
 
 PAGE = os.path.join(docs_tables.DOCS, "gradients.md")
 
@@ -117,14 +122,14 @@ def main():
     if a.report:  # the table of its size (twin_bias at H/dx = 3, else twin_bias_rowsN)
         with open(a.report) as f:
             names = [k for k in json.load(f) if k.startswith("twin_bias")]
-        docs_tables.report(a.report, a.page, "twin_bias", dict.fromkeys(names, markdown))
+        docs_tables.report(a.report, a.page, "twin_bias", dict.fromkeys(names, markdown), "studies")
         return
     m_values = [float(v) for v in a.m_values.split(",")]
     seeds = [int(v) for v in a.seeds.split(",")]
     entry = measure(a.rows, a.members, m_values, seeds, a.periods)
     print(markdown(entry))
     if a.json:
-        meta = docs_tables.meta("twin_bias", **vars(a))
+        meta = docs_tables.meta("twin_bias", folder="studies", **vars(a))
         name = "twin_bias" if a.rows == 3 else f"twin_bias_rows{a.rows}"  # a table per size
         docs_tables.write_json(a.json, dict(meta, **{name: entry}))
 

@@ -17,17 +17,17 @@ At each m, the script computes
   (:class:`sphjax.ensemble.EnsembleObjective`), for each filter asked, with their standard
   error over the members, and the cost of one estimate against one forward ensemble.
 
-    python benchmarks/ensemble_gradient.py              # three m, ~1.5 h of one core
-    python benchmarks/ensemble_gradient.py --m 1 --periods 2 --fd-members 4   # a quick look
+    python benchmarks/studies/ensemble_gradient.py              # three m, ~1.5 h of one core
+    python benchmarks/studies/ensemble_gradient.py --m 1 --periods 2 --fd-members 4   # a quick look
 
 Writes the JSON (``--json``, default docs/ensemble-gradient.json) and its table beside it
 (docs/ensemble-gradient.md) after each m; ``--report FILE.json`` rewrites the table only.
 More members for an m already measured: run again with another ``--seed`` (and
 ``--fd-from`` the first JSON, to reuse its reference), then pool the files:
 
-    python benchmarks/ensemble_gradient.py --m 2 --seed 1 --members 12 \
+    python benchmarks/studies/ensemble_gradient.py --m 2 --seed 1 --members 12 \
         --fd-from docs/ensemble-gradient.json --json more.json
-    python benchmarks/ensemble_gradient.py --merge docs/ensemble-gradient.json more.json \
+    python benchmarks/studies/ensemble_gradient.py --merge docs/ensemble-gradient.json more.json \
         --json docs/ensemble-gradient.json
 
 Pooling uses the members' counts, means and standard deviations, so it is exact: the pooled
@@ -40,13 +40,17 @@ import argparse
 import json
 import math
 import os
+import sys
 import time
 from pathlib import Path
 
-import docs_tables
 import numpy as np
 
-DATA = Path(__file__).resolve().parents[1] / "tests" / "data"
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # docs_tables
+
+import docs_tables  # noqa: E402
+
+DATA = Path(__file__).resolve().parents[2] / "tests" / "data"
 REFERENCE = DATA / "interfoam_glycerine_noslip_w1.0.csv"
 PROBES = {"eta_1cm": 0.01, "eta_5cm": 0.05, "eta_50cm": 0.5}
 
@@ -119,7 +123,7 @@ def parse_estimators(text):
 
 HEADER = """# The ensemble gradient estimator against central differences
 
-<!-- written by `python benchmarks/ensemble_gradient.py` from docs/ensemble-gradient.json;
+<!-- written by `python benchmarks/studies/ensemble_gradient.py` from docs/ensemble-gradient.json;
 do not edit -->
 
 Glycerine, no-slip, ω/ω1 = 1.0, H/dx = {rows} ({particles} particles), {periods:g} periods
@@ -264,7 +268,7 @@ def main(argv=None):
         "a suffix @m1;m2 measures one at those m only",
     )  # fmt: skip
     ap.add_argument("--records-per-period", type=int, default=100)
-    ap.add_argument("--json", default=str(Path(__file__).resolve().parents[1] / "docs" /
+    ap.add_argument("--json", default=str(Path(__file__).resolve().parents[2] / "docs" /
                                           "ensemble-gradient.json"))  # fmt: skip
     ap.add_argument("--report", default=None, help="only rewrite the table of this JSON")
     ap.add_argument("--seed", type=int, default=0, help="seed of the estimates' members")
@@ -285,7 +289,7 @@ def main(argv=None):
         with open(a.fd_from) as f:
             known = {r["m"]: r for r in json.load(f)["results"]}
     estimators = parse_estimators(a.estimators)
-    out = dict(command="python benchmarks/ensemble_gradient.py", args=vars(a),
+    out = dict(command="python benchmarks/studies/ensemble_gradient.py", args=vars(a),
                xla_flags=os.environ.get("XLA_FLAGS", ""), results=[])  # fmt: skip
     case = (a.rows, a.omega_ratio, a.periods)
     nb = None

@@ -1,8 +1,8 @@
 """How long do perturbed starts stay apart? Two members of an ensemble, side by side.
 
-    python benchmarks/start_memory.py --json docs/start-memory.json   # the cases below
-    python benchmarks/start_memory.py --cases "oil,6,1,0.1,2;glycerine,3,1,none" --t-end 1
-    python benchmarks/start_memory.py --report docs/start-memory.json
+    python benchmarks/studies/start_memory.py --json docs/start-memory.json   # the cases below
+    python benchmarks/studies/start_memory.py --cases "oil,6,1,0.1,2;glycerine,3,1,none" --t-end 1
+    python benchmarks/studies/start_memory.py --report docs/start-memory.json
 
 The ensemble gradient (:mod:`sphjax.ensemble`) averages over runs whose starts differ by
 10⁻³ dx, the part of a start an experiment does not control. That only samples the run's
@@ -31,21 +31,25 @@ import dataclasses
 import json
 import math
 import os
+import sys
 import time
 
-import docs_tables
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from sphjax import scenes
-from sphjax.calibrate import plan_fit
 from sphjax.ensemble import perturbed_states
 from sphjax.rezone import lattice_shape, with_rezoning
 from sphjax.run import run
 from sphjax.scan import resolve_member_block, stack_params
 from sphjax.state import initial_state
+from sphjax.tank import plan_fit
 from sphjax.theory import liquid as table
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # docs_tables
+
+import docs_tables  # noqa: E402
 
 PAGE = os.path.join(docs_tables.DOCS, "gradients.md")
 RATIOS = {"oil": 0.9, "glycerine": 1.0}  # ω/ω1 of the interFoam record of each liquid
@@ -178,14 +182,16 @@ def main(argv=None):
     docs_tables.add_arguments(ap, PAGE)
     a = ap.parse_args(argv)
     if a.report:
-        docs_tables.report(a.report, a.page, "start_memory", {"start_memory": table_markdown})
+        docs_tables.report(
+            a.report, a.page, "start_memory", {"start_memory": table_markdown}, "studies"
+        )
         return
     out = []
     for case in parse_cases(a.cases, a.t_end):
         print(f"{case}:", flush=True)
         out.append(one(*case, a.seed))
         if a.json:  # after each case, with the other cases the file holds
-            save(a.json, dict(docs_tables.meta("start_memory", argv, **vars(a))), out)
+            save(a.json, docs_tables.meta("start_memory", argv, folder="studies", **vars(a)), out)
     print("\n" + table_markdown(out))
 
 
