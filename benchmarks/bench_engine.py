@@ -459,7 +459,7 @@ def profile_table(advance_steps=300, n_steps=200, state_path=None):
     from sphjax import blocks
     from sphjax.eos import pressure_over_rho0
     from sphjax.equations import Fields, pair_sums
-    from sphjax.forces import _padded, _take
+    from sphjax.forces import padded_fields, take_fields
     from sphjax.motion import body_force
 
     ((_, scene, params, s, nb, dt, _),) = [c for c in _layout_cases(False) if "oil" in c[0]]
@@ -471,7 +471,7 @@ def profile_table(advance_steps=300, n_steps=200, state_path=None):
         scene, s, nb = _checkpoint_state(scene, params, state_path)
     x, v, d, t = s.x, s.v, s.delta, s.t
     n = x.shape[0]
-    fp = jax.jit(lambda x, v, d: _padded(x, v, d, *(lambda p, i: (p * i * i, i))(
+    fp = jax.jit(lambda x, v, d: padded_fields(x, v, d, *(lambda p, i: (p * i * i, i))(
         pressure_over_rho0(d, params.c_s), 1.0 / (1.0 + d))))(x, v, d)  # fmt: skip
     f_body = body_force(scene, params, t)
     nowalls = scene.replace(walls=frozenset())
@@ -480,7 +480,7 @@ def profile_table(advance_steps=300, n_steps=200, state_path=None):
         a = Fields(*(f[me][:, None] for f in fp))
         return pair_sums(scene, params, a, Fields(*b), f_body)
 
-    gathered = jax.jit(lambda idx: _take(fp, idx))(nb.idx)
+    gathered = jax.jit(lambda idx: take_fields(fp, idx))(nb.idx)
     me = jnp.arange(n)
     parts = {
         "force evaluation (fluid + ghost pairs, body force)": jax.jit(
@@ -489,7 +489,8 @@ def profile_table(advance_steps=300, n_steps=200, state_path=None):
             lambda x, v, d, nb: rates(nowalls, params, x, v, d, t, nb)[:2]),
         "fluid pairs only, whole (ROWS = 0)": "whole",
         "fluid pairs: gathers of the 7 fields (summed per row)": jax.jit(lambda idx: (
-            blocks.in_blocks(lambda i: tuple(jnp.sum(g, axis=1) for g in _take(fp, i)), idx))),
+            blocks.in_blocks(lambda i: tuple(jnp.sum(g, axis=1) for g in take_fields(fp, i)),
+                             idx))),
         "fluid pairs: arithmetic on fields gathered beforehand (read from memory)": jax.jit(
             lambda *b: blocks.in_blocks(arithmetic, me, *b)),
         "neighbour rebuild": jax.jit(lambda x, nb: rebuild(scene, x, nb).idx),

@@ -59,7 +59,7 @@ def _setup(rows, b, steps):
     import sphjax as sj
     from sphjax import scenes
     from sphjax.neighbours import allocate
-    from sphjax.run import _prime
+    from sphjax.scan import prime_jit
     from sphjax.state import initial_state
     from sphjax.sweep import sweep_params
 
@@ -70,7 +70,7 @@ def _setup(rows, b, steps):
     state = jax.vmap(lambda p: initial_state(scene, p))(batch)
     nb1 = allocate(scene, state.x[0])
     nb = jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + a.shape), nb1)
-    state, nb = _prime(scene, batch, state, nb, True)
+    state, nb = prime_jit(scene, batch, state, nb, True)
     return scene, batch, state, nb, nb1, jnp.full((b,), dt, batch.dtype), steps
 
 
@@ -101,24 +101,24 @@ def _memory(jitted, *args, **kw) -> float:
 def single_time(scene, batch, state, nb1, dt, steps, repeat, i):
     import jax
 
-    from sphjax.run import _prime, _simulate_jit
+    from sphjax.scan import prime_jit, simulate_jit
 
     p = jax.tree.map(lambda a: a[i], batch)
     s = jax.tree.map(lambda a: a[i], state)
-    s, n = _prime(scene, p, s, nb1, False)
+    s, n = prime_jit(scene, p, s, nb1, False)
     kw = dict(n_steps=steps, dt=dt[i], observe=None, record_every=steps, batched=False)
-    t, out = _median(lambda: _simulate_jit(scene, p, s, n, **kw), repeat)
-    return t, int(out[3]), _memory(_simulate_jit, scene, p, s, n, **kw)
+    t, out = _median(lambda: simulate_jit(scene, p, s, n, **kw), repeat)
+    return t, int(out[3]), _memory(simulate_jit, scene, p, s, n, **kw)
 
 
 def batch_time(scene, batch, state, nb, dt, steps, repeat, mesh=None, block=None):
-    from sphjax.run import _simulate_jit, _simulate_members
+    from sphjax.scan import simulate_jit, simulate_members
 
     kw = dict(n_steps=steps, dt=dt, observe=None, record_every=steps, batched=True)
     if mesh is None and block is None:
-        fn, extra = _simulate_jit, {}
+        fn, extra = simulate_jit, {}
     else:
-        fn, extra = _simulate_members, dict(mesh=mesh, block=block)
+        fn, extra = simulate_members, dict(mesh=mesh, block=block)
     t, out = _median(lambda: fn(scene, batch, state, nb, **kw, **extra), repeat)
     return t, int(out[3]), _memory(fn, scene, batch, state, nb, **kw, **extra)
 

@@ -36,6 +36,11 @@ def _take(fields: Fields, idx) -> Fields:
     return Fields(*(f[idx] for f in fields))
 
 
+# Public names of the two helpers above, for benchmarks that time the pair terms' parts.
+padded_fields = _padded  # per-particle Fields with the padding entry at index n
+take_fields = _take  # Fields gathered at the neighbour indices idx
+
+
 def _ghost_slots(scene: Scene, params: Params, x, nb: Neighbours):
     """The ghost bands (:func:`sphjax.pairs.bands`): (band [M], the particles whose images
     are each row's ghost neighbours (list + self) [M, K+1], the affine map of each row's

@@ -37,6 +37,7 @@ standard error is the one the union of the members would have.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import os
@@ -244,13 +245,28 @@ def merge(files):
     return out
 
 
+COMPILE_SECONDS = [0.0]  # tracing, lowering and XLA compilation since the first timed call
+
+
+def _on_duration(event: str, duration: float, **_) -> None:
+    if event.startswith("/jax/core/compile/"):
+        COMPILE_SECONDS[0] += duration
+
+
+@functools.cache
+def _listen() -> None:
+    """Count JAX's compile events into COMPILE_SECONDS from now on (once per process)."""
+    import jax
+
+    jax.monitoring.register_event_duration_secs_listener(_on_duration)
+
+
 def timed(f, *args):
     """(f(*args), wall seconds, seconds of it spent compiling)."""
-    from sphjax.run import _COMPILE_SECONDS
-
-    c0, t0 = _COMPILE_SECONDS[0], time.perf_counter()
+    _listen()
+    c0, t0 = COMPILE_SECONDS[0], time.perf_counter()
     out = f(*args)
-    return out, time.perf_counter() - t0, _COMPILE_SECONDS[0] - c0
+    return out, time.perf_counter() - t0, COMPILE_SECONDS[0] - c0
 
 
 def main(argv=None):

@@ -61,17 +61,18 @@ def trial(case, k, variant, out):
     import jax.numpy as jnp
 
     import sphjax as sj
-    from sphjax.cli import _parser
     from sphjax.io import read_result
     from sphjax.rezone import with_rezoning
-    from sphjax.sloshing import CaseOptions, build_case
+    from sphjax.sloshing import CaseOptions, add_case_arguments, build_case
     from sphjax.state import State
     from sphjax.tank import plan_case
 
     wall, ratio, periods = CASES[case]
     snaps = read_result(os.path.join(out, case + ".h5"))["snapshots"]
-    a = _parser().parse_args(["run", "--liquid", "oil", "--dx", str(DX), "--wall", wall,
-                              "--omega-ratio", str(ratio), "--periods", str(periods)])  # fmt: skip
+    p = argparse.ArgumentParser()
+    add_case_arguments(p, preset="accurate")  # the case options of `sphjax run`
+    a = p.parse_args(["--liquid", "oil", "--dx", str(DX), "--wall", wall,
+                      "--omega-ratio", str(ratio), "--periods", str(periods)])  # fmt: skip
     opts = CaseOptions.from_args(a)
     tc = build_case(opts)  # the defaults `sphjax run --liquid oil --dx 0.002` ran with
     scene, params = tc.scene, tc.params
