@@ -1,6 +1,7 @@
 """sphjax: differentiable weakly-compressible SPH for viscous shallow-depth sloshing."""
 
 from ._version import __version__ as __version__
+from .calibrate import FitResult as FitResult
 from .calibrate import Reference as Reference
 from .calibrate import calibrate as calibrate
 from .calibrate import load_reference as load_reference
@@ -10,13 +11,16 @@ from .config import ConfigError as ConfigError
 from .config import GhostPressure as GhostPressure
 from .config import Params as Params
 from .config import Scene as Scene
+from .config import Start as Start
 from .config import Viscosity as Viscosity
 from .config import Wall as Wall
 from .config import WallCondition as WallCondition
 from .ensemble import EnsembleObjective as EnsembleObjective
 from .grad import Objective as Objective
 from .integrate import dt_limits as dt_limits
+from .integrate import prime as prime
 from .integrate import stable_dt as stable_dt
+from .io import read_result as read_result
 from .kernels import Kernel as Kernel
 from .neighbours import allocate as allocate
 from .run import RunResult as RunResult

@@ -17,7 +17,7 @@ import sys
 import numpy as np
 
 from . import __version__, cli_calibrate, cli_sweep, compile_cache
-from .animate import animate
+from .animate import animate, frames_note
 from .case_file import COMMANDS as CASE_COMMANDS
 from .case_file import case_of, expand, write_case
 from .config import ConfigError, Start
@@ -300,6 +300,9 @@ def cmd_export(a) -> int:
 def cmd_animate(a) -> int:
     """One frame per snapshot; prints the animation's path."""
     print(animate(a.result, a.field, a.out, fps=a.fps))
+    note = frames_note(a.result)
+    if note:
+        print(f"note: {note}", file=sys.stderr)
     return 0
 
 

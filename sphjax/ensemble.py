@@ -8,10 +8,10 @@ runs that differ only in what an experiment does not control, here the particles
 perturbed by ``scale`` · dx (:func:`perturbed_states`). :class:`EnsembleObjective` evaluates
 ⟨L⟩ over M members advanced together (vmapped, one rebuild decision for the batch) and
 estimates its gradient in one of two ways. A rezoned scene forgets such a start within
-seconds (``benchmarks/start_memory.py``: each rezoning puts the members on the same nodes, and
-the viscosity damps their velocities' difference to rounding), so its members differ by what
-the flow's chaos grows from rounding, and where it grows nothing they give one loss
-(:meth:`EnsembleObjective.agreeing`).
+seconds (``benchmarks/studies/start_memory.py``: each rezoning puts the members on the same
+nodes, and the viscosity damps their velocities' difference to rounding), so its members
+differ by what the flow's chaos grows from rounding, and where it grows nothing they give
+one loss (:meth:`EnsembleObjective.agreeing`).
 
 - ``"perturbation"`` (the default; Gaussian smoothing, the estimator evolution strategies use
   on chaotic unrolled systems): each member runs at θ·e^(σξ) and θ·e^(−σξ) from its own start
@@ -27,7 +27,7 @@ the flow's chaos grows from rounding, and where it grows nothing they give one l
   sensitivity: only the effect of θ over the last window), ``"smooth"`` replaces each
   particle's tangent by its kernel average over its neighbours (meant to remove the
   particle-scale part where neighbours trading places make the chaos). Measured
-  (benchmarks/ensemble_gradient.py; docs/gradients.md): "smooth" does not contain the
+  (benchmarks/studies/ensemble_gradient.py; docs/gradients.md): "smooth" does not contain the
   growth (10¹¹ after 2 periods with 0.1-period windows); "reset" stays finite but is biased
   towards zero by about the window over the record's memory (30× too small over one period
   with 0.1-period windows). Kept for short records and for study; "none" is the exact
@@ -215,9 +215,10 @@ class EnsembleObjective:
       derivative of the trajectory. ⟨L⟩ is reported as the mean of the 2M runs.
     - ``"tangent"``: one run per member, forward-mode tangent with the filter
       ``filter``/``passes`` applied every ``window`` steps (a multiple of ``record_every``;
-      :func:`tangent_filter`). Measured in the sloshing tank (benchmarks/ensemble_gradient.py):
-      "smooth" does not contain the chaotic growth and "reset" is biased towards zero by
-      about the window over the record's memory; kept for short records and for study.
+      :func:`tangent_filter`). Measured in the sloshing tank
+      (benchmarks/studies/ensemble_gradient.py): "smooth" does not contain the chaotic
+      growth and "reset" is biased towards zero by about the window over the record's
+      memory; kept for short records and for study.
 
     ``evaluate(v)`` (the :class:`sphjax.objective.FitObjective` protocol) returns all of one
     evaluation as an :class:`sphjax.objective.Evaluation`: ⟨L⟩, the estimate of its
@@ -603,7 +604,7 @@ def agreeing(rows, losses, rtol: float = AGREEING) -> np.ndarray:
     """The parameter rows [k, d] among a gradient's runs' ``rows`` at which two or more
     members, from their different starts, gave one loss to ``rtol`` (the spread over their
     largest). There the runs forgot their starts and nothing later grew the rounding they
-    differ by (measured in the rezoned oil tank by ``benchmarks/start_memory.py``: each
+    differ by (measured in the rezoned oil tank by ``benchmarks/studies/start_memory.py``: each
     rezoning puts the members on the same lattice nodes and the viscosity damps what differs
     in their velocities, to rounding within about 2 s), so the loss does not depend on the
     start: the members' standard error is zero from those runs whatever their number."""

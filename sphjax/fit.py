@@ -467,11 +467,12 @@ def forgotten_starts(history: Sequence[dict], names: Sequence[str]) -> tuple[str
     return (
         f"at {len(hits)} of the fit's parameter values ({shown}) the members, from different "
         f"perturbed starts, gave one loss (to {AGREEING:g} of it): the runs forgot their "
-        "starts (a rezoned run does within seconds: benchmarks/start_memory.py) and nothing "
-        "later grew them apart, so the loss there does not depend on the start. The members' "
-        "standard errors (grad_*_se) are zero from those runs and more members add nothing: "
-        "a step there is a central difference of one run's loss over the parameter's e^(±σ), "
-        "and how the loss varies between those two values is what no standard error shows",
+        "starts (a rezoned run does within seconds: benchmarks/studies/start_memory.py) and "
+        "nothing later grew them apart, so the loss there does not depend on the start. The "
+        "members' standard errors (grad_*_se) are zero from those runs and more members add "
+        "nothing: a step there is a central difference of one run's loss over the parameter's "
+        "e^(±σ), and how the loss varies between those two values is what no standard error "
+        "shows",
     )
 
 

@@ -489,7 +489,7 @@ def test_a_resumed_ensemble_fit_skips_the_start_runs_and_keeps_the_enlarged_list
 
 def test_a_parameter_the_record_does_not_determine_is_reported():
     """The first iterations of two fits of m = μ/μ_liquid to the interFoam maxima at H/dx = 3
-    (`benchmarks/calibration_studies.py interfoam`, logged: loss and ∂L/∂ln m). Oil, rezoned
+    (`benchmarks/studies/calibration_studies.py interfoam`, logged: loss and ∂L/∂ln m). Oil, rezoned
     every 0.1 s: ∂L/∂ln m ≈ 2·10⁻⁴ on a loss of 0.73, so doubling μ moves the loss by 0.02 %
     and m only drifts at Adam's step (1 → 0.45 with the loss flat to 4 digits): reported.
     Glycerine: |∂L/∂ln m| up to 0.40 on a loss ≤ 0.09: determined, not reported."""

@@ -54,3 +54,15 @@ def test_calibrate_interfoam_notebook(tmp_path, monkeypatch):
     assert 0 < abs(math.log(ms[2] / ms[1])) <= 0.102 * (1 + 1e-3), ms
     assert fit.values["mu"] / mu0 == pytest.approx(ms[2], rel=1e-6)
     assert os.path.getsize(tmp_path / "sphjax-out" / "calibrate_interfoam.png") > 1000
+
+
+def test_tuned_liquid_damper_notebook(tmp_path, monkeypatch):
+    """The damper notebook at small size (H/dx = 3, 3 periods): the damper lowers the
+    structure's peak at ω = ω_s below the bare structure's, and each step of the design down
+    the forward-mode gradient from a viscous liquid lowers the band's amplification J."""
+    ns = _run("tuned_liquid_damper.ipynb", tmp_path, monkeypatch)
+    damped, bare = ns["damped"], ns["bare"]
+    assert damped[1] < 0.9 * bare[1], (damped, bare)
+    js = [j for _, j in ns["history"]]
+    assert all(b < a for a, b in zip(js, js[1:])), ns["history"]
+    assert os.path.getsize(tmp_path / "sphjax-out" / "tuned_liquid_damper.png") > 1000
