@@ -215,6 +215,7 @@ def cmd_run(a) -> int:
             resume=ck if o.resume else None,
             allow_unstable=c.allow_unstable,
             sensors=c.sensors,
+            probe_smoothing=c.probe_smoothing,
         )
     except SimulationError as e:
         progress.close()

@@ -320,6 +320,9 @@ def _mesh(runs: int, devices: int | None):
 def cmd_calibrate(a) -> int:
     o = CalibrateOptions.from_args(a)
     c = o.case
+    if c.probe_smoothing is not None:  # the fit's probes are its reference's, at ℓ = h
+        raise ConfigError("--probe-smoothing applies to run and sweep; a fit reads its "
+                          "probes as the reference was compared, with ℓ = h")  # fmt: skip
     split_cpu(cpu_devices(o.runs, o.devices))  # before JAX starts (the case's arrays)
     tc = build_case(c)
     scene, params = tc.scene, tc.params

@@ -336,6 +336,7 @@ def cmd_sweep(a) -> int:
         allow_unstable=c.allow_unstable,
         rezone_interval=tc.rezone_interval,
         steady_periods=o.steady_periods,
+        probe_smoothing=c.probe_smoothing,
     )
     meta = {
         "case": getattr(a, "case_record", None),

@@ -2,13 +2,19 @@
 
 The probe at x_p reports the liquid area per unit length under it,
 
-    d(x_p) = Σ_b V0 w(x_b − x_p),   w(s) ∝ exp(−s²/ℓ²) − e⁻⁹ for |s| < 3ℓ (ℓ = h, unit area),
+    d(x_p) = Σ_b V0 w(x_b − x_p),   w(s) ∝ exp(−s²/ℓ²) − e⁻⁹ for |s| < 3ℓ (unit area),
 
 with the particles mirrored across a side wall within 3ℓ of the probe, so that a flat layer of
 depth H reads exactly H right up to the wall. For a single-valued free surface this is the
 depth smoothed over ≈ ℓ; it is differentiable in the positions (no max, no threshold). With
 overturning or detached liquid it reports the liquid content of the column, not the highest
 point. Elevation above the still level: d − H.
+
+The smoothing length ℓ is h unless given (``smoothing``, ``--probe-smoothing``). A longer one
+averages over more particles, so the probe sees less of their discreteness (its noise), at
+the cost of smoothing the wave: a Fourier component of wavenumber k is read multiplied by
+about exp(−k² ℓ² / 4), 0.999 for the paper's first mode (k = π/L) at ℓ = 2 cm, and a steep
+crest is spread over ≈ 2ℓ.
 """
 
 from __future__ import annotations
@@ -34,9 +40,10 @@ def check_probes(scene: Scene, xs) -> None:
             raise ConfigError(f"probe at x = {x} m lies outside the tank [0, {scene.length}] m")
 
 
-def depth_at(scene: Scene, x, probe_x):
-    """Depth [m] at probe positions ``probe_x`` [P] from particle positions ``x`` [n, 2]."""
-    ell = scene.h
+def depth_at(scene: Scene, x, probe_x, smoothing: float | None = None):
+    """Depth [m] at probe positions ``probe_x`` [P] from particle positions ``x`` [n, 2],
+    smoothed over ℓ = ``smoothing`` [m] (default: the scene's h)."""
+    ell = scene.h if smoothing is None else smoothing
     px = jnp.asarray(probe_x, x.dtype)[:, None]
     xb = x[None, :, 0]
 

@@ -203,6 +203,14 @@ def _add_output_arguments(p, output: str):
         help="probe distances from the left wall [m], comma-separated",
     )
     p.add_argument(
+        "--probe-smoothing",
+        type=float,
+        default=None,
+        metavar="L",
+        help="the probes' smoothing length [m] (default: h; longer: less particle noise, a "
+        "wave smoothed over about 2L)",
+    )
+    p.add_argument(
         "--sensors",
         nargs="*",
         default=(),
@@ -341,6 +349,7 @@ class CaseOptions:
     rezone_interval: float | str | None = "auto"
     probes: tuple[float, ...] | None = DEFAULT_PROBES
     sensors: tuple = ()
+    probe_smoothing: float | None = None
     allow_unstable: bool = False
     output: str | None = None
     no_figures: bool = False
@@ -636,13 +645,15 @@ def run_case(
     resume=None,
     allow_unstable: bool = False,
     sensors=(),
+    probe_smoothing: float | None = None,
 ) -> CaseRun:
     """Run the swaying tank for ``periods`` excitation periods (each member of a batch its own
     periods, in the same number of steps) recording the elevation at ``probes`` and
     ``snapshots`` state snapshots with vorticity; Δt is ``dt_factor`` (≤ 1) times the stable
     step (:func:`sphjax.integrate.stable_dt`). ``rezone_interval`` [s]: rezone onto the
     lattice this often (:mod:`sphjax.rezone`). ``sensors``: (x, y) points of the tank frame
-    [m] where the wall pressure is recorded, besides the loads. ``checkpoint``/``resume``: as
+    [m] where the wall pressure is recorded, besides the loads. ``probe_smoothing``: the
+    probes' smoothing length ℓ [m] (default h: :mod:`sphjax.probes`). ``checkpoint``/``resume``: as
     :func:`sphjax.run` (a checkpoint after every snapshot). A blow-up raises
     :class:`sphjax.SimulationError` with ``.case``, the :class:`CaseRun` up to it."""
     probes = tuple(float(p) for p in probes)
@@ -656,7 +667,12 @@ def run_case(
     b = batch_size(params)
     sensors = tuple((float(x), float(y)) for x, y in sensors)
     check_sensors(scene, sensors)
-    observe = TankLoads(probes, sensors)
+    if probe_smoothing is not None and not (math.isfinite(probe_smoothing) and probe_smoothing > 0):
+        raise ConfigError(
+            f"--probe-smoothing {probe_smoothing:g} must be > 0 [m] (e.g. {4 * scene.dx:.3g}: "
+            "4 dx)"
+        )
+    observe = TankLoads(probes, sensors, probe_smoothing)
     fields_fn = _fields_fn(scene, b is not None)
 
     def snapshot(s, nb):

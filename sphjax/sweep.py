@@ -332,6 +332,7 @@ def run_sweep(
     rezone_interval: float | None = None,
     member_steps: str = "own",
     steady_periods: int | None = None,
+    probe_smoothing: float | None = None,
 ) -> SweepResult:
     """Run the batch ``params`` (from :func:`sweep_params` or :func:`sphjax.stack_params`) of
     the swaying tank ``scene``, recording the elevation at ``probes`` [m from the left wall]
@@ -349,7 +350,8 @@ def run_sweep(
     ``"common"`` (all take the longest member's count, each with its Δt shrunk to fit its
     duration). ``steady_periods``: the statistics (maxima, loads) over the last so many whole
     periods (default: all ``periods``), leaving a start-up transient out. Bad input is refused
-    before any compute (:class:`ConfigError`)."""
+    before any compute (:class:`ConfigError`). ``probe_smoothing``: the probes' ℓ [m]
+    (default h, :mod:`sphjax.probes`)."""
     t0 = time.perf_counter()
     b = batch_size(params)
     if b is None:
@@ -382,7 +384,7 @@ def run_sweep(
         ordered,
         n_steps=n_steps,
         dt=dt[order],
-        observe=TankLoads(probes),
+        observe=TankLoads(probes, (), probe_smoothing),
         record_every=record_every,
         chunk_steps=chunk,
         progress=on_chunk,

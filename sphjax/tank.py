@@ -154,12 +154,15 @@ class ProbeDepths:
     """The observable of the tank runs: ``{"depth": d}``, the liquid depth [m] at ``probes``
     (distances from the left wall [m], :func:`sphjax.probes.depth_at`). A value (hashable,
     equal for equal probes), so that the driver's compiled scan, keyed by its observable,
-    serves every run of a scene with these probes."""
+    serves every run of a scene with these probes. ``smoothing``: the probes' ℓ [m] (None:
+    the scene's h)."""
 
     probes: tuple[float, ...]
+    smoothing: float | None = None
 
     def __call__(self, scene, params, s):
-        return {"depth": depth_at(scene, s.x, jnp.asarray(self.probes, s.x.dtype))}
+        xp = jnp.asarray(self.probes, s.x.dtype)
+        return {"depth": depth_at(scene, s.x, xp, self.smoothing)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -174,10 +177,11 @@ class TankLoads:
 
     probes: tuple[float, ...]
     sensors: tuple[tuple[float, float], ...] = ()
+    smoothing: float | None = None  # the probes' ℓ [m] (None: the scene's h)
     needs_neighbours = True  # called with the neighbour list (sphjax.scan.Observe)
 
     def __call__(self, scene, params, s, nb):
-        out = ProbeDepths(self.probes)(scene, params, s)
+        out = ProbeDepths(self.probes, self.smoothing)(scene, params, s)
         loads = tank_loads(scene, params, s.x, s.v, s.delta, s.t, nb)  # one walls-only call
         out.update(loads)
         out.update(energy_terms(scene, params, s.x, s.v, s.delta, s.t, nb, loads))

@@ -57,3 +57,13 @@ def test_animate_says_what_a_smooth_animation_needs(tmp_path, capsys):
             assert "--snapshots 60" in err
         else:
             assert "note:" not in err
+
+
+def test_probe_smoothing_is_checked_before_compute(tmp_path, capsys):
+    from sphjax.cli import main
+
+    assert main(["run", *SMALL, "--probe-smoothing", "0", "--output", str(tmp_path / "x.h5")]) == 2
+    assert "--probe-smoothing 0 must be > 0 [m]" in capsys.readouterr().err
+    argv = ["calibrate", *SMALL[:8], "--reference", "r.csv", "--probe-smoothing", "0.02"]
+    assert main(argv) == 2
+    assert "--probe-smoothing applies to run and sweep" in capsys.readouterr().err

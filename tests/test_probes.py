@@ -76,3 +76,19 @@ def test_at_a_wall_the_probe_reads_the_even_extension(scene):
     x = _columns(scene, [10] * 40)
     got = np.asarray(depth_at(scene, x, jnp.asarray([0.0, 0.5 * dx, 2 * dx])))
     np.testing.assert_allclose(got, 10 * dx, rtol=TRUNC)
+
+
+def test_a_longer_smoothing_reads_the_wall_law_and_filters_the_lattice(scene):
+    """ℓ = 4h: the slope-1 profile at the wall reads H + s ℓ/√π with the longer ℓ (not h),
+    and the staircase's Nyquist ripple, passed with gain 2 exp(−π² ℓ²/(4 dx²)) (2e-3 at
+    ℓ = h), vanishes below float32 round-off."""
+    dx, ell = scene.dx, 4 * scene.h
+    x = _columns(scene, [10 + i for i in range(60)])
+    got = float(depth_at(scene, x, jnp.asarray([0.0]), smoothing=ell)[0])
+    want = (10 - 0.5) * dx + ell / math.sqrt(math.pi)
+    assert abs(got - want) < 2 * dx * dx / (ell * math.sqrt(math.pi) * 12), (got, want)
+    n_cols = round(scene.length / dx)
+    x = _columns(scene, [10 + i // 2 for i in range(n_cols)])
+    probes = np.linspace(30 * dx, scene.length - 30 * dx, 9)
+    got = np.asarray(depth_at(scene, x, jnp.asarray(probes), smoothing=ell))
+    np.testing.assert_allclose(got, (9.75 + (probes / dx - 0.5) / 2) * dx, rtol=TRUNC)
