@@ -31,6 +31,8 @@ __all__ = [
     "spline_coefficients",
     "DISPLACEMENTS",
     "ACCELERATIONS",
+    "parse_harmonics",
+    "harmonic_series",
 ]
 
 DISPLACEMENTS = ("x", "y", "roll_deg")
@@ -155,3 +157,48 @@ def read_motion_csv(path: str, option: str = "--motion-file") -> MotionSeries:
     dof_of = {"x": "sway", "ax": "sway", "y": "heave", "ay": "heave"}
     dofs = tuple(dof_of.get(c, "roll") for c in names)
     return MotionSeries(t[0], dt, uniform, dofs)
+
+
+HARMONIC_DOFS = {"x": ("sway", 1.0), "y": ("heave", 1.0), "roll_deg": ("roll", math.pi / 180)}
+
+
+def parse_harmonics(text: str) -> list[tuple[str, float, float, float]]:
+    """The terms of ``--harmonics`` ("DOF:AMPLITUDE@RATIO[@PHASE_DEG],…"; DOF x or y [m], or
+    roll_deg [°]; RATIO = ω/ω1): (dof, amplitude, ratio, phase [rad]) each, checked."""
+    example = "--harmonics x:0.01@1.0,x:0.003@2.1@90"
+    terms = []
+    for item in text.split(","):
+        dof, _, rest = item.strip().partition(":")
+        parts = rest.split("@")
+        try:
+            nums = [float(v) for v in parts]
+        except ValueError:
+            nums = []
+        if dof not in HARMONIC_DOFS or len(nums) not in (2, 3):
+            raise ConfigError(
+                f"--harmonics {item.strip()!r}: give DOF:AMPLITUDE@RATIO[@PHASE_DEG] with DOF "
+                f"one of {', '.join(HARMONIC_DOFS)} (e.g. {example})"
+            )
+        amp, ratio, phase = (*nums, 0.0)[:3]
+        if not (all(math.isfinite(v) for v in nums) and amp >= 0 and ratio > 0):
+            raise ConfigError(f"--harmonics {item.strip()!r}: the amplitude must be ≥ 0 and "
+                              f"the ratio ω/ω1 > 0 (e.g. {example})")  # fmt: skip
+        terms.append((dof, amp, ratio, math.radians(phase)))
+    return terms
+
+
+def harmonic_series(terms, omega1: float, t_end: float) -> MotionSeries:
+    """A sum of harmonics, q = Σ Q sin(r ω1 t + φ) per DOF (:func:`parse_harmonics`), sampled
+    128 times over its shortest period from 0 to past ``t_end`` [s], for :mod:`sphjax.motion`'s
+    spline. Its acceleration, the body force's, then errs by (2π/128)²/12 = 2e-4 of a term's
+    Q ω², and in float32 the rounding of the coefficients' second differences adds about
+    4 ε / (2π/128)² = 1e-4: denser samples would lower the first and raise the second."""
+    dt = 2 * math.pi / (max(r for _, _, r, _ in terms) * omega1) / 128
+    t = dt * np.arange(int(math.ceil(t_end / dt)) + 4)
+    values = np.zeros((3, len(t)))
+    rows = {"sway": 0, "heave": 1, "roll": 2}
+    for dof, amp, ratio, phase in terms:
+        name, scale = HARMONIC_DOFS[dof]
+        values[rows[name]] += scale * amp * np.sin(ratio * omega1 * t + phase)
+    dofs = tuple(d for d in ("sway", "heave", "roll") if np.any(values[rows[d]]))
+    return MotionSeries(0.0, dt, values, dofs)

@@ -29,9 +29,9 @@ from .loads import check_sensors
 from .probes import check_probes
 from .rezone import with_rezoning
 from .run import SimulationError, batch_size, chunk_bound, run
-from .series import read_motion_csv
+from .series import harmonic_series, parse_harmonics, read_motion_csv
 from .tank import TankLoads, excitation_period, period_maxima, plan_case, still_depth
-from .theory import LIQUIDS, liquid
+from .theory import LIQUIDS, liquid, omega1
 
 __all__ = [
     "add_case_arguments",
@@ -99,6 +99,12 @@ def add_motion_arguments(p):
         help="the tank's motion as a time series instead of the harmonic sway: columns t [s] "
         "and any of x, y [m], roll_deg (or the accelerations ax, ay [m/s²], roll_acc_deg); "
         "rolled about --pivot",
+    )  # fmt: skip
+    p.add_argument(
+        "--harmonics", default=None, metavar="DOF:A@RATIO[@PHASE],...",
+        help="the motion as a sum of harmonics instead of the single sway: terms DOF:A@RATIO "
+        "or DOF:A@RATIO@PHASE_DEG, DOF x or y [m] or roll_deg [°], RATIO = ω/ω1 (e.g. "
+        "x:0.01@1.0,x:0.003@2.1@90); rolled about --pivot",
     )  # fmt: skip
     p.add_argument("--heave-amplitude", type=float, default=0.0, help="heave amplitude [m]")
     p.add_argument(
@@ -329,6 +335,7 @@ class CaseOptions:
     pivot: str | None = None
     phase_deg: str = "0,0,0"
     motion_file: str | None = None
+    harmonics: str | None = None  # a sum of harmonic terms (sphjax.series.parse_harmonics)
     mass_ratio: float | None = None  # a structure under the tank (sphjax.damper)
     structure_frequency: float | None = None
     tuning: float | None = None
@@ -459,14 +466,23 @@ def _check_motion_options(o: CaseOptions, amplitude: float) -> None:
 
 
 def _with_motion_file(scene: Scene, params: Params, o: CaseOptions):
-    """The case driven by ``--motion-file`` (:func:`sphjax.series.read_motion_csv`) instead of
-    the harmonic motion: the DOFs the file gives, its spline coefficients."""
+    """The case driven by ``--motion-file`` (:func:`sphjax.series.read_motion_csv`) or
+    ``--harmonics`` (:func:`sphjax.series.harmonic_series`) instead of the harmonic motion:
+    the DOFs the series gives, its spline coefficients."""
+    given = "--motion-file" if o.harmonics is None else "--harmonics"
     if o.roll_deg or o.heave_amplitude:
         raise ConfigError(
-            "--motion-file replaces the harmonic motion: leave out --roll-deg and "
-            "--heave-amplitude (give the roll and heave as columns of the file)"
+            f"{given} replaces the harmonic motion: leave out --roll-deg and "
+            "--heave-amplitude (give the roll and heave as its terms)"
         )
-    series = read_motion_csv(o.motion_file)
+    if o.harmonics is not None and o.motion_file is not None:
+        raise ConfigError("give --harmonics or --motion-file, not both")
+    if o.harmonics is None:
+        series = read_motion_csv(o.motion_file)
+    else:
+        w1 = omega1(o.length, o.depth)
+        t_end = (o.periods or 1.0) * 2 * math.pi / (o.omega_ratio * w1)
+        series = harmonic_series(parse_harmonics(o.harmonics), w1, t_end)
     flags = {d: d in series.dofs for d in ("sway", "heave", "roll")}
     scene = scene.replace(motion_samples=series.values.shape[1], **flags)
     params = params.replace(series=series.coefficients(), series_t0=series.t0, series_dt=series.dt)
@@ -518,7 +534,7 @@ def build_case(o: CaseOptions) -> TankCase:
         pivot=pivot,
         **structure,
     )
-    if o.motion_file is not None:
+    if o.motion_file is not None or o.harmonics is not None:
         scene, params = _with_motion_file(scene, params, o)
     if o.ground_motion is not None:
         scene, params = ground_motion(scene, params, o.ground_motion)

@@ -77,6 +77,33 @@ def test_a_harmonic_sway_from_a_file_is_the_harmonic(tmp_path):
         assert abs(got - want) <= 2e-4 * a * w * w, (tt, got, want)
 
 
+def test_a_sum_of_harmonics_is_the_sum_of_the_motions():
+    """``--harmonics x:0.01@1.2,x:0.005@2.4@90,roll_deg:1@0.6``: the body force of the
+    tabulated sum is that of the three harmonic motions combined (the sways' accelerations
+    added, the roll rotating g − x''), within 1e-3 of the largest term's A ω² (the spline's
+    own error at 128 samples a period is 2e-4, float32's rounding of the coefficients' second
+    differences about 1e-4 more; measured 2e-4); bad terms are refused."""
+    base = dict(rows=3, omega_ratio=1.2, periods=2.0)
+    case = build_case(CaseOptions(**base, harmonics="x:0.01@1.2,x:0.005@2.4@90,roll_deg:1@0.6"))
+    assert case.scene.motion_samples > 0 and case.scene.sway and case.scene.roll
+    sways = [build_case(CaseOptions(**{**base, "omega_ratio": r}, amplitude=a, phase_deg=ph))
+             for r, a, ph in ((1.2, 0.01, "0,0,0"), (2.4, 0.005, "90,0,0"))]  # fmt: skip
+    roll = build_case(CaseOptions(**{**base, "omega_ratio": 0.6}, amplitude=0.0, roll_deg=1.0))
+    scale = 0.005 * float(sways[1].params.omega) ** 2
+    for tt in np.linspace(0.1, 4.0, 17):
+        gx = sum(float(motion.frame(c.scene, c.params, tt).force[0]) for c in sways)
+        th = float(motion.tank_pose(roll.scene, roll.params, tt)[1])
+        want = np.array([np.cos(th) * gx - np.sin(th) * 9.81, -np.sin(th) * gx - np.cos(th) * 9.81])
+        got = motion.frame(case.scene, case.params, tt)
+        np.testing.assert_allclose(np.asarray(got.force), want, atol=1e-3 * scale)
+        rate = float(motion.frame(roll.scene, roll.params, tt).rate)
+        assert abs(float(got.rate) - rate) <= 1e-3 * math.radians(1.0) * 0.6 * 2.4, tt
+    for bad, says in (("z:0.01@1", "DOF one of x, y, roll_deg"), ("x:0.01", "DOF:AMPLITUDE"),
+                      ("x:-1@1", "must be ≥ 0")):  # fmt: skip
+        with pytest.raises(ConfigError, match=says):
+            build_case(CaseOptions(**base, harmonics=bad))
+
+
 def test_a_file_of_zeros_leaves_a_still_tank_exactly_still(tmp_path):
     scene, params = scenes.sloshing_tank(rows=3, length=0.2, depth=0.03, height=0.1)
     rest = scene.replace(sway=False)
