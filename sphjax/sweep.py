@@ -188,6 +188,11 @@ def sweep_params(
     if vals.size == 0:
         raise ConfigError("omega ratios: give at least one ω/ω1")
     ratios = _as_list("omega ratios", vals, vals.size, positive=True)
+    if scene.motion_samples and len(set(ratios)) > 1:
+        raise ConfigError(
+            "the motion is a time series (--motion-file or --harmonics), which does not move "
+            "with ω: give one ω/ω1 (repeated, to sweep another list), or harmonic motion"
+        )
     n = len(ratios)
     amps = _as_list("amplitudes", amplitudes, n, positive=True)
     mu_l = _as_list("mus", mus, n, positive=True)

@@ -26,6 +26,7 @@ from sphjax.kernels import Kernel
 from sphjax.run import run
 from sphjax.series import read_motion_csv, spline_coefficients
 from sphjax.sloshing import CaseOptions, build_case
+from sphjax.sweep import sweep_params
 
 G = 9.81
 
@@ -98,6 +99,8 @@ def test_a_sum_of_harmonics_is_the_sum_of_the_motions():
         np.testing.assert_allclose(np.asarray(got.force), want, atol=1e-3 * scale)
         rate = float(motion.frame(roll.scene, roll.params, tt).rate)
         assert abs(float(got.rate) - rate) <= 1e-3 * math.radians(1.0) * 0.6 * 2.4, tt
+    with pytest.raises(ConfigError, match="does not move with ω"):  # a sweep would relabel it
+        sweep_params(case.scene, case.params, (1.0, 1.2))
     for bad, says in (("z:0.01@1", "DOF one of x, y, roll_deg"), ("x:0.01", "DOF:AMPLITUDE"),
                       ("x:-1@1", "must be ≥ 0")):  # fmt: skip
         with pytest.raises(ConfigError, match=says):
