@@ -1,0 +1,138 @@
+"""The first sloshing mode's period against resolution and amplitude.
+
+The paper's tank (L = 1 m, H = 0.06 m) with free-slip walls, glycerine, not swayed, starts
+flat with the first mode's linear velocity field at its maximum (the standing wave
+η = a cos(kx) sin(ω1 t), k = π/L: u = ∇φ, φ = (a ω1/k) cosh(ky)/sinh(kH) cos(kx)) and
+oscillates freely for 3 periods. The period is taken from the wall probe's zero crossings
+(a straight line through their times: half a period apart) and set against linear theory's
+T1 = 2π/√(g k tanh kH). The weakly nonlinear correction of Tadjbakhsh & Keller (1960),
+ω = ω1 [1 + (ka)² (9T⁻⁴ − 12T⁻² − 3 − 2T²)/64], T = tanh kH, is given beside: 0.04 % at
+a/H = 1 % here, 0.6 % at 4 %.
+
+    python benchmarks/period_error.py --rows 6 9 15 --json docs/period-error.json  # ≈ 25 min
+    python benchmarks/period_error.py --sound-speed-only --json docs/period-error.json
+    python benchmarks/period_error.py --report docs/period-error.json  # docs/model-notes.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from docs_tables import DOCS, add_arguments, markdown_table, meta, report, write_json  # noqa: E402
+
+from sphjax import initial_state, scenes  # noqa: E402
+from sphjax.config import WallCondition  # noqa: E402
+from sphjax.run import run  # noqa: E402
+from sphjax.tank import ProbeDepths  # noqa: E402
+from sphjax.theory import omega1  # noqa: E402
+
+LENGTH, DEPTH, RHO, MU = 1.0, 0.06, 1261.0, 0.934
+ROWS = (9, 15)
+AMPLITUDES = (0.005, 0.01, 0.04)  # a/H
+PERIODS = 3
+
+
+def nonlinear_ratio(a: float) -> float:
+    """ω/ω1 of Tadjbakhsh & Keller's standing wave of amplitude a [m]."""
+    k = math.pi / LENGTH
+    t = math.tanh(k * DEPTH)
+    return 1 + (k * a) ** 2 * (9 / t**4 - 12 / t**2 - 3 - 2 * t**2) / 64
+
+
+def period_case(rows: int, a_over_h: float, sound_speed_factor: float = 20.0) -> dict:
+    scene, params = scenes.sloshing_tank(
+        length=LENGTH, depth=DEPTH, rows=rows, rho0=RHO, mu=MU, amplitude=0.0, omega=1.0,
+        wall_condition=WallCondition.FREE_SLIP,
+    )  # fmt: skip
+    params = params.replace(c_s=sound_speed_factor * math.sqrt(9.81 * DEPTH))
+    scene = scene.replace(sway=False)
+    s = initial_state(scene, params)
+    k, w1, a = math.pi / LENGTH, omega1(LENGTH, DEPTH), a_over_h * DEPTH
+    x, y = np.asarray(s.x[:, 0], np.float64), np.asarray(s.x[:, 1], np.float64)
+    amp = a * w1 / math.sinh(k * DEPTH)
+    u = -amp * np.cosh(k * y) * np.sin(k * x)
+    v = amp * np.sinh(k * y) * np.cos(k * x)
+    s = dataclasses.replace(s, v=np.stack([u, v], axis=1).astype(s.v.dtype))
+    period = 2 * math.pi / w1
+    res = run(scene, params, t_end=PERIODS * period, record_every=10, state=s,
+              observe=ProbeDepths((0.0,)))  # fmt: skip
+    t = np.asarray(res.records["t"], np.float64)
+    eta = np.asarray(res.records["depth"], np.float64)[:, 0]
+    eta = eta - np.mean(eta[t > period / 2])
+    i = np.flatnonzero(np.sign(eta[:-1]) != np.sign(eta[1:]))
+    tc = t[i] - eta[i] * (t[i + 1] - t[i]) / (eta[i + 1] - eta[i])
+    half = np.polyfit(np.arange(len(tc)), tc, 1)[0]
+    measured = 2 * half
+    return dict(rows=rows, a_over_h=a_over_h, c_s_factor=sound_speed_factor, dx=scene.dx,
+                steps=res.n_steps,
+                crossings=len(tc), period=measured, linear=period,
+                error=measured / period - 1, nonlinear=1 / nonlinear_ratio(a) - 1,
+                peak=float(np.max(np.abs(eta))))  # fmt: skip
+
+
+def period_table(cases) -> str:
+    rows = [[c["rows"], f"{100 * c['a_over_h']:g} %", f"{c['period']:.4f}",
+             f"{c['linear']:.4f}", f"{100 * c['error']:+.2f} %", f"{100 * c['nonlinear']:+.3f} %",
+             f"{c['peak'] * 1e3:.2f}"] for c in cases]  # fmt: skip
+    cols = ["H/dx", "a/H", "T measured [s]", "T1 linear [s]", "error", "nonlinear shift",
+            "peak η at the wall [mm]"]  # fmt: skip
+    return markdown_table(
+        "The free first mode's period (free-slip, glycerine) against linear theory, with "
+        "Tadjbakhsh & Keller's nonlinear shift of the period:", cols, rows)  # fmt: skip
+
+
+def sound_speed_table(cases) -> str:
+    rows = [[f"{c['c_s_factor']:g}", c["rows"], f"{100 * c['a_over_h']:g} %",
+             f"{100 * c['error']:+.2f} %"] for c in cases]  # fmt: skip
+    return markdown_table("The same error against the sound speed c_s = F √(gH):",
+                          ["F", "H/dx", "a/H", "error"], rows)  # fmt: skip
+
+
+RENDER = {"period": period_table, "sound_speed": sound_speed_table}
+SOUND_SPEED_FACTORS = (10.0, 20.0, 40.0)
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else argv
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rows", type=int, nargs="*", default=list(ROWS))
+    ap.add_argument(
+        "--sound-speed-only", action="store_true",
+        help="only the c_s cases (H/dx = 6, a/H = 1 %%), added to --json's file",
+    )  # fmt: skip
+    add_arguments(ap, os.path.join(DOCS, "model-notes.md"))
+    a = ap.parse_args(argv)
+    if a.report:
+        report(a.report, a.page, "period_error", RENDER)
+        return 0
+    if a.sound_speed_only:
+        cs = [period_case(6, 0.01, f) for f in SOUND_SPEED_FACTORS]
+        print(sound_speed_table(cs))
+        if a.json:
+            with open(a.json) as f:
+                data = json.load(f)
+            write_json(a.json, {**data, "sound_speed": cs,
+                                "sound_speed_command": meta("period_error", argv)["command"]})
+        return 0
+    cases = []
+    for rows in a.rows:
+        for amp in AMPLITUDES:
+            cases.append(period_case(rows, amp))
+            print(cases[-1], flush=True)
+            if a.json:  # each case kept as it finishes
+                write_json(a.json, dict(meta("period_error", argv, **vars(a)), period=cases))
+    print(period_table(cases))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
