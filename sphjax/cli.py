@@ -194,6 +194,20 @@ def _run_summary(c, o, scene, params, case, snaps) -> dict:
     }
 
 
+def _write_until(output, scene, params, e: SimulationError, ck: str) -> None:
+    """A run that blew up: what it recorded before, written to ``output``; raises the error
+    again, naming the file (and the checkpoint, if one was kept)."""
+    r = e.case
+    meta = {"error": str(e), "steps": r.steps, "sphjax_version": __version__,
+            "rerun_steps": r.result.rerun_steps, "rerun_share": r.result.rerun_share,
+            "longest_chunk_steps": r.result.longest_chunk}  # fmt: skip
+    write_result(output, scene, params, records=r.records(), snapshots=r.snapshots, meta=meta)
+    raise SimulationError(
+        f"{e}\n  written: {output} (the run up to step {r.steps})"
+        + (f"; checkpoint: {ck}" if os.path.exists(ck) else "")
+    ) from None
+
+
 def cmd_run(a) -> int:
     o = RunOptions.from_args(a)
     c = o.case
@@ -220,26 +234,7 @@ def cmd_run(a) -> int:
     except SimulationError as e:
         progress.close()
         if e.case is not None and e.case.steps > 0:
-            r = e.case
-            write_result(
-                c.output,
-                scene,
-                params,
-                records=r.records(),
-                snapshots=r.snapshots,
-                meta={
-                    "error": str(e),
-                    "steps": r.steps,
-                    "sphjax_version": __version__,
-                    "rerun_steps": r.result.rerun_steps,
-                    "rerun_share": r.result.rerun_share,
-                    "longest_chunk_steps": r.result.longest_chunk,
-                },
-            )
-            raise SimulationError(
-                f"{e}\n  written: {c.output} (the run up to step {r.steps})"
-                + (f"; checkpoint: {ck}" if os.path.exists(ck) else "")
-            ) from None
+            _write_until(c.output, scene, params, e, ck)
         raise
     progress.close()
     t, eta, snaps = case.t, case.eta, dict(case.snapshots)
