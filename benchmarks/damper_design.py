@@ -35,7 +35,7 @@ import optax
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from docs_tables import DOCS, add_arguments, markdown_table, meta, report, write_json  # noqa: E402
+from docs_tables import DOCS, add_arguments, markdown_table, report_or_measure  # noqa: E402
 
 from sphjax import scenes  # noqa: E402
 from sphjax.config import Start  # noqa: E402
@@ -210,9 +210,12 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="H/dx = 3, 3 grid values, 2 steps")
     add_arguments(ap, os.path.join(DOCS, "damper.md"))
     a = ap.parse_args(argv)
-    if a.report:
-        report(a.report, a.page, "damper_design", RENDER)
-        return 0
+    report_or_measure("damper_design", a, argv, RENDER, measure)
+    return 0
+
+
+def measure(a) -> dict:
+    """The grid, the two descents and the linear reference (module docstring)."""
     rows, values, steps = (3, (0.15, 0.4, 1.0), 2) if a.quick else (a.rows, GRID, STEPS)
     obs = objectives(rows, values[0])
     grid = []
@@ -221,11 +224,7 @@ def main(argv=None):
         print(f"grid μ_l = {mu:.4g} Pa s: J = {grid[-1]['J']:.4f}", flush=True)
     ends = (values[0], values[-1])
     descents = [dict(start=s, path=descend(obs, s, ends, steps)) for s in ends]
-    entry = dict(rows=rows, grid=grid, descents=descents, linear=linear_reference())
-    print(design_table(entry))
-    if a.json:
-        write_json(a.json, dict(meta("damper_design", argv, **vars(a)), design=entry))
-    return 0
+    return dict(rows=rows, grid=grid, descents=descents, linear=linear_reference())
 
 
 if __name__ == "__main__":

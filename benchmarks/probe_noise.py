@@ -30,7 +30,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from docs_tables import DOCS, add_arguments, markdown_table, meta, report, write_json  # noqa: E402
+from docs_tables import DOCS, add_arguments, markdown_table, report_or_measure  # noqa: E402
 
 from sphjax import scenes  # noqa: E402
 from sphjax.config import Start  # noqa: E402
@@ -132,13 +132,8 @@ def main(argv=None):
     ap.add_argument("--rows", type=int, default=15)
     add_arguments(ap, os.path.join(DOCS, "model-notes.md"))
     a = ap.parse_args(argv)
-    if a.report:
-        report(a.report, a.page, "probe_noise", RENDER)
-        return 0
-    entry = dict(still=still(a.rows), wave=wave(a.rows))
-    print(noise_table(entry))
-    if a.json:
-        write_json(a.json, dict(meta("probe_noise", argv, **vars(a)), probe_noise=entry))
+    measure = lambda a: dict(still=still(a.rows), wave=wave(a.rows))
+    report_or_measure("probe_noise", a, argv, RENDER, measure)
     return 0
 
 
