@@ -105,6 +105,12 @@ def _add_member_lists(p) -> None:
         help="a tank on a structure: the liquid-to-structure mass ratio per member (0: the "
         "bare structure, without its damper; a repeated ω/ω1 sweeps μ alone)",
     )
+    p.add_argument(
+        "--tunings",
+        default=None,
+        help="a tank on a structure: the tuning ratio ω1/ω_s per member (a repeated ω/ω1 "
+        "sweeps the tuning alone)",
+    )
 
 
 def _add_duration_arguments(p) -> None:
@@ -219,7 +225,7 @@ class SweepOptions:
     amplitudes: tuple[float, ...] | None
     mus: tuple[float, ...] | None
     alphas: tuple[float, ...] | None
-    motion: dict  # rolls [rad], heaves [m], pivot_heights [m], mass_ratios: tuples or None
+    motion: dict  # rolls [rad], heaves [m], pivot_heights [m], mass_ratios, tunings: or None
     duration: str
     member_steps: str
     records_per_period: int
@@ -260,15 +266,17 @@ class SweepOptions:
         motion = {"rolls": floats(a.roll_degs, "--roll-degs"),
                   "heaves": floats(a.heave_amplitudes, "--heave-amplitudes"),
                   "pivot_heights": floats(a.pivot_heights, "--pivot-heights"),
-                  "mass_ratios": floats(a.mass_ratios, "--mass-ratios")}  # fmt: skip
+                  "mass_ratios": floats(a.mass_ratios, "--mass-ratios"),
+                  "tunings": floats(a.tunings, "--tunings")}  # fmt: skip
         given = {"omega_ratio": ratios[0]}
         if motion["rolls"] is not None:  # the case rolls: as its first member
             given["roll_deg"] = motion["rolls"][0]
             motion["rolls"] = tuple(math.radians(v) for v in motion["rolls"])
         if motion["heaves"] is not None:
             given["heave_amplitude"] = motion["heaves"][0]
-        if motion["mass_ratios"] is not None and a.mass_ratio is None:  # on a structure
-            given["mass_ratio"] = max(motion["mass_ratios"]) or 0.01
+        on_structure = motion["mass_ratios"] is not None or motion["tunings"] is not None
+        if on_structure and a.mass_ratio is None:  # the case is on a structure
+            given["mass_ratio"] = max(motion["mass_ratios"] or [0.0]) or 0.01
         if a.preset is None and a.rows is None and a.dx is None:
             given["rows"] = QUICK_ROWS
         if alphas is not None and a.alpha is None:

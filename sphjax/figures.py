@@ -160,18 +160,22 @@ def structure_response_figure(data: dict, path) -> str | None:
     """The response curves of a tank on a structure (a sweep's ``stats/structure_x``,
     ``structure_acc`` [B]): the structure's mean per-period maximum |X| [mm] and the tank's
     absolute acceleration [m/s²] against ω/ω1, one curve per mass ratio (μ = 0: the bare
-    structure, without the damper). Returns ``path``, or None for a sweep without one."""
+    structure, without the damper) and structure frequency. Returns ``path``, or None for a
+    sweep without one."""
     st = data["stats"]
     if "structure_x" not in st:
         return None
     ratio = np.asarray(data["members"]["omega_ratio"])
     mu = np.asarray(data["params"]["mass_ratio"])
+    ws = np.asarray(data["params"]["structure_omega"])
     fig = Figure(figsize=(8.0, 3.4))
     axes = fig.subplots(1, 2)
-    for m in np.unique(mu):
-        sel = np.flatnonzero(mu == m)
+    for m, w in sorted({(float(a), float(b)) for a, b in zip(mu, ws)}):
+        sel = np.flatnonzero((mu == m) & (ws == w))
         sel = sel[np.argsort(ratio[sel])]
         label = "bare structure" if m == 0 else f"μ = {m:g}"
+        if len(np.unique(ws)) > 1:
+            label += f", ω_s = {w:.3g} rad/s"
         axes[0].plot(ratio[sel], np.asarray(st["structure_x"])[sel] * 1e3, "o-", label=label)
         axes[1].plot(ratio[sel], np.asarray(st["structure_acc"])[sel], "o-", label=label)
     axes[0].set_ylabel("structure |X|, per-period max [mm]")

@@ -169,6 +169,7 @@ def sweep_params(
     heaves=None,
     pivot_heights=None,
     mass_ratios=None,
+    tunings=None,
     omega1: float | None = None,
 ) -> Params:
     """The batch of a sweep: ``params`` with ω = ω/ω1 · ω1 for each of ``omega_ratios`` and,
@@ -177,7 +178,8 @@ def sweep_params(
     amplitude Θ [rad], the heave amplitude [m] and the pivot's height above the floor [m] of
     a scene that rolls or heaves (a frequency repeated sweeps one of these alone), and the
     mass ratio μ of a tank on a structure (0: the bare structure, the liquid's load left
-    out: the structure with and without its damper in one batch).
+    out: the structure with and without its damper in one batch) and its tuning ratio
+    ω1/ω_s (ω1 the tank's first mode: ``structure_omega`` = ω1 / tuning).
 
     ω1 defaults to the first mode of the scene's tank (eq. 1, from its length and still
     depth). ``mus`` needs a scene with a physical viscosity, ``alphas`` one with artificial
@@ -208,10 +210,7 @@ def sweep_params(
             "(use artificial viscosity: --alpha, or viscosity=Viscosity.ARTIFICIAL)"
         )
     motion = _motion_lists(scene, n, rolls, heaves, pivot_heights)
-    mass = _as_list("mass ratios", mass_ratios, n, positive=False)
-    if mass is not None and not scene.structure:
-        raise ConfigError("mass ratios: the tank is not on a structure (give --mass-ratio)")
-    motion.append(("mass_ratio", mass))
+    motion += _structure_lists(scene, n, mass_ratios, tunings)
     w1 = first_mode(scene.length, still_depth(scene)) if omega1 is None else float(omega1)
     members = []
     for i, r in enumerate(ratios):
@@ -223,6 +222,19 @@ def sweep_params(
             ch["pivot"] = (float(params.pivot[0]), ch["pivot"])
         members.append(params.replace(**ch))
     return stack_params(members)
+
+
+def _structure_lists(scene: Scene, n: int, mass_ratios, tunings):
+    """(field, values) of the structure's lists of :func:`sweep_params`: the mass ratios, and
+    the tunings as the structure's ω_s = ω1 / tuning (ω1 the tank's first mode)."""
+    mass = _as_list("mass ratios", mass_ratios, n, positive=False)
+    tune = _as_list("tunings", tunings, n, positive=True)
+    if (mass is not None or tune is not None) and not scene.structure:
+        raise ConfigError("mass ratios, tunings: the tank is not on a structure (give "
+                          "--mass-ratio)")  # fmt: skip
+    w1 = first_mode(scene.length, still_depth(scene))
+    return [("mass_ratio", mass),
+            ("structure_omega", None if tune is None else [w1 / t for t in tune])]  # fmt: skip
 
 
 def _motion_lists(scene: Scene, n: int, rolls, heaves, pivot_heights):
@@ -496,6 +508,7 @@ def summary(sw: SweepResult) -> dict:
             "roll": float(np.asarray(p.roll)[i]),
             "heave": float(np.asarray(p.heave)[i]),
             "mass_ratio": float(np.asarray(p.mass_ratio)[i]),
+            "structure_omega": float(np.asarray(p.structure_omega)[i]),
             "pivot": [float(v) for v in np.asarray(p.pivot)[i]],
             "loads": {key: float(v[i]) for key, v in sw.loads.items()},
             "probes": {

@@ -38,6 +38,7 @@ from sphjax.loads import wall_loads
 from sphjax.motion import structure_force
 from sphjax.run import run
 from sphjax.structure import bind, liquid_force, structure_energy
+from sphjax.sweep import sweep_params
 from sphjax.theory import coupled_frequencies, omega1
 
 G = 9.81
@@ -318,3 +319,11 @@ def test_a_sweep_with_and_without_the_damper(tmp_path, capsys):
     assert 0 < damped["structure_x"] < bare["structure_x"], (damped, bare)
     assert damped["zeta_added"] > 0 and math.isnan(bare["zeta_added"])
     assert (tmp_path / "w-structure.png").stat().st_size > 0
+    scene, params = scenes.sloshing_tank(length=0.12, depth=0.03, height=0.1, rows=3,
+                                         structure=True, mass_ratio=0.02)  # fmt: skip
+    batch = sweep_params(scene, params, (1.0, 1.0), tunings=(0.9, 1.1), mass_ratios=(0.02, 0))
+    np.testing.assert_allclose(np.asarray(batch.structure_omega) * (0.9, 1.1), omega1(0.12, 0.03),
+                               rtol=1e-6)  # fmt: skip
+    np.testing.assert_allclose(np.asarray(batch.mass_ratio), (0.02, 0.0))
+    with pytest.raises(ConfigError, match="tunings: the tank is not on a structure"):
+        sweep_params(*scenes.sloshing_tank(rows=3), (1.0,), tunings=(1.0,))
