@@ -17,7 +17,7 @@ import numpy as np
 
 from .config import MASS_RATIO_MAX, ConfigError, Params, Scene
 from .series import read_motion_csv
-from .tank import period_maxima, still_depth
+from .tank import period_stats, still_depth
 from .theory import omega1
 
 __all__ = ["add_structure_arguments", "structure_options", "ground_motion", "structure_summary"]
@@ -119,14 +119,6 @@ def ground_motion(scene: Scene, params: Params, path: str):
     return scene, params
 
 
-def _stats(t, series, period):
-    maxima, mean, std = period_maxima(t, np.abs(np.asarray(series)), float(period))
-    whole = len(maxima) > 0
-    return {"per_period_max": [float(m) for m in maxima],
-            "mean": float(mean) if whole else None, "std": float(std) if whole else None,
-            "max": float(np.max(np.abs(series))) if len(series) else None}  # fmt: skip
-
-
 def structure_summary(scene: Scene, params: Params, t, structure, period: float) -> dict:
     """The structure's response: per-period maxima of |X| [m] (relative to the ground) and of
     |x_g'' + X''| [m/s²] (the absolute acceleration a floor feels), with the structure's
@@ -141,8 +133,8 @@ def structure_summary(scene: Scene, params: Params, t, structure, period: float)
         "tuning": omega1(scene.length, still_depth(scene)) / ws,
         "damping_ratio": float(params.structure_damping),
         "mass_ratio": float(params.mass_ratio),
-        "displacement": _stats(t, s[:, 0], period),
-        "acceleration": _stats(t, acc, period),
+        "displacement": period_stats(t, np.abs(s[:, 0]), period),
+        "acceleration": period_stats(t, np.abs(acc), period),
     }
     f0 = float(params.structure_force)
     if f0 and out["displacement"]["mean"] is not None:

@@ -30,7 +30,7 @@ from .probes import check_probes
 from .rezone import with_rezoning
 from .run import SimulationError, batch_size, chunk_bound, run
 from .series import harmonic_series, parse_harmonics, read_motion_csv
-from .tank import TankLoads, excitation_period, period_maxima, plan_case, still_depth
+from .tank import TankLoads, excitation_period, period_stats, plan_case, still_depth
 from .theory import LIQUIDS, liquid, omega1
 
 __all__ = [
@@ -768,13 +768,7 @@ def load_summary(t, loads: dict, period: float, sway=None) -> dict:
     would dissipate E_d at this motion) and ζ_eq = c_eq / (2 M ω), relative to the whole
     liquid's mass."""
 
-    def stats(series):
-        maxima, mean, std = period_maxima(t, np.asarray(series), float(period))
-        whole = len(maxima) > 0
-        return {"per_period_max": [float(m) for m in maxima],
-                "mean": float(mean) if whole else None, "std": float(std) if whole else None,
-                "max": float(np.max(series)) if len(series) else None}  # fmt: skip
-
+    stats = lambda series: period_stats(t, series, period)  # noqa: E731
     if "force" not in loads:
         return {}
     f = np.asarray(loads["force"])
@@ -797,14 +791,4 @@ def probe_summary(t, eta, period: float, probes) -> dict:
     """Per probe (keyed by its distance from the wall in m): the per-period maxima of the
     elevation, their mean and standard deviation (the paper's statistic, §VI-B; None when
     the record is shorter than one period) and the largest elevation of the record."""
-    out = {}
-    for j, xp in enumerate(probes):
-        maxima, mean, std = period_maxima(t, eta[:, j], float(period))
-        whole = len(maxima) > 0
-        out[f"{xp:g}"] = {
-            "per_period_max": [float(m) for m in maxima],
-            "mean": float(mean) if whole else None,
-            "std": float(std) if whole else None,
-            "max": float(np.max(eta[:, j])) if len(eta) else None,
-        }
-    return out
+    return {f"{xp:g}": period_stats(t, eta[:, j], period) for j, xp in enumerate(probes)}

@@ -31,6 +31,7 @@ __all__ = [
     "WINDOW_TOLERANCE",
     "period_windows",
     "period_maxima",
+    "period_stats",
 ]
 
 
@@ -235,3 +236,14 @@ def period_maxima(t, eta, period: float, n_periods: int | None = None):
     if len(maxima) == 0:
         return maxima, np.nan, np.nan
     return maxima, maxima.mean(axis=0), maxima.std(axis=0)
+
+
+def period_stats(t, series, period: float) -> dict:
+    """A record's summary as the commands print it: the per-period maxima of ``series`` [T]
+    (:func:`period_maxima`), their mean and standard deviation (None when the record covers
+    no whole period) and the record's largest value (None when it is empty)."""
+    maxima, mean, std = period_maxima(t, np.asarray(series), float(period))
+    whole = len(maxima) > 0
+    return {"per_period_max": [float(m) for m in maxima],
+            "mean": float(mean) if whole else None, "std": float(std) if whole else None,
+            "max": float(np.max(series)) if len(series) else None}  # fmt: skip
