@@ -114,9 +114,7 @@ def ground_motion(scene: Scene, params: Params, path: str):
             f"--ground-motion {path}: the ground moves the structure horizontally; give the "
             f"column x (or ax) only, not {', '.join(d for d in series.dofs if d != 'sway')}"
         )
-    scene = scene.replace(motion_samples=series.values.shape[1], sway=True)
-    params = params.replace(series=series.coefficients(), series_t0=series.t0, series_dt=series.dt)
-    return scene, params
+    return series.drive(scene, params)
 
 
 def structure_summary(scene: Scene, params: Params, t, structure, period: float) -> dict:

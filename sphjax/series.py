@@ -54,6 +54,14 @@ class MotionSeries:
         """The spline coefficients [3, S + 2] of the samples (:func:`spline_coefficients`)."""
         return np.stack([spline_coefficients(v) for v in self.values])
 
+    def drive(self, scene, params):
+        """(scene, params) moved by this series instead of their harmonic motion: the DOFs it
+        gives switched on (the others off), its spline coefficients traced."""
+        flags = {d: d in self.dofs for d in ("sway", "heave", "roll")}
+        scene = scene.replace(motion_samples=self.values.shape[1], **flags)
+        params = params.replace(series=self.coefficients(), series_t0=self.t0, series_dt=self.dt)
+        return scene, params
+
 
 def spline_coefficients(y: np.ndarray) -> np.ndarray:
     """B-spline coefficients c [S + 2] (c_{−1} … c_S) of the natural cubic spline through

@@ -483,10 +483,7 @@ def _with_motion_file(scene: Scene, params: Params, o: CaseOptions):
         w1 = omega1(o.length, o.depth)
         t_end = (o.periods or 1.0) * 2 * math.pi / (o.omega_ratio * w1)
         series = harmonic_series(parse_harmonics(o.harmonics), w1, t_end)
-    flags = {d: d in series.dofs for d in ("sway", "heave", "roll")}
-    scene = scene.replace(motion_samples=series.values.shape[1], **flags)
-    params = params.replace(series=series.coefficients(), series_t0=series.t0, series_dt=series.dt)
-    return scene, params
+    return series.drive(scene, params)
 
 
 def build_case(o: CaseOptions) -> TankCase:

@@ -38,10 +38,7 @@ def _csv(path, header, rows):
 
 def _driven(scene, params, series):
     """``scene``/``params`` driven by ``series`` instead of their harmonic motion."""
-    flags = {d: d in series.dofs for d in ("sway", "heave", "roll")}
-    scene = scene.replace(motion_samples=series.values.shape[1], **flags)
-    params = params.replace(series=series.coefficients(), series_t0=series.t0, series_dt=series.dt)
-    return scene, params
+    return series.drive(scene, params)
 
 
 def test_the_spline_through_the_samples():
