@@ -33,11 +33,16 @@ _E9 = math.exp(-9.0)
 _NORM = math.sqrt(math.pi) * math.erf(3.0) - 6.0 * _E9
 
 
-def check_probes(scene: Scene, xs) -> None:
-    """Refuse probes outside the tank (before any compute)."""
+def check_probes(scene: Scene, xs, smoothing: float | None = None) -> None:
+    """Refuse probes outside the tank, and a smoothing length that is not > 0 (before any
+    compute)."""
     for x in xs:
         if not (0.0 <= float(x) <= scene.length):
             raise ConfigError(f"probe at x = {x} m lies outside the tank [0, {scene.length}] m")
+    if smoothing is not None and not (math.isfinite(smoothing) and smoothing > 0):
+        raise ConfigError(
+            f"--probe-smoothing {smoothing:g} must be > 0 [m] (e.g. {4 * scene.dx:.3g}: 4 dx)"
+        )
 
 
 def depth_at(scene: Scene, x, probe_x, smoothing: float | None = None):

@@ -670,7 +670,7 @@ def run_case(
     :func:`sphjax.run` (a checkpoint after every snapshot). A blow-up raises
     :class:`sphjax.SimulationError` with ``.case``, the :class:`CaseRun` up to it."""
     probes = tuple(float(p) for p in probes)
-    check_probes(scene, probes)
+    check_probes(scene, probes, probe_smoothing)
     if snapshots < 1:
         raise ConfigError(f"snapshots={snapshots} must be ≥ 1")
     n_steps, dt, record_every = plan_case(scene, params, periods, records_per_period, dt_factor)
@@ -680,11 +680,6 @@ def run_case(
     b = batch_size(params)
     sensors = tuple((float(x), float(y)) for x, y in sensors)
     check_sensors(scene, sensors)
-    if probe_smoothing is not None and not (math.isfinite(probe_smoothing) and probe_smoothing > 0):
-        raise ConfigError(
-            f"--probe-smoothing {probe_smoothing:g} must be > 0 [m] (e.g. {4 * scene.dx:.3g}: "
-            "4 dx)"
-        )
     observe = TankLoads(probes, sensors, probe_smoothing)
     fields_fn = _fields_fn(scene, b is not None)
 

@@ -378,7 +378,7 @@ def run_sweep(
     probes = tuple(float(p) for p in probes)
     if not probes:
         raise ConfigError("give at least one probe distance [m]")
-    check_probes(scene, probes)
+    check_probes(scene, probes, probe_smoothing)
     check_run(scene, params, allow_unstable=allow_unstable)
     if mesh == "auto":
         mesh = device_mesh() if len(jax.devices()) > 1 else None
