@@ -28,9 +28,14 @@
 #include <cstdint>
 #include <cstring>
 #include <mutex>
+#include <type_traits>
 #include <vector>
 
 #include "xla/ffi/api/ffi.h"
+
+#if defined(__AVX512F__)
+#include <immintrin.h>
+#endif
 
 namespace ffi = xla::ffi;
 
@@ -43,12 +48,13 @@ constexpr double kWendlandNorm = 7.0 / (4.0 * kPi);
 constexpr int kScalars = 15;
 constexpr int kFamily = 11;
 
-// exp(x) for x <= 0, in a form the compiler vectorises: Cody-Waite reduction to
+// exp(x) for x <= 0, in a form the compiler vectorises (nearbyint, not floor, which blocks
+// GCC's vectoriser): Cody-Waite reduction to
 // |r| <= ln2/2 and Cephes's polynomial (float) or rational (double) approximation, within a
 // few units in the last place of std::exp. Arguments below the cutoff give 0-ish (masked).
 inline float exp_neg(float x) {
   x = std::max(x, -80.0f);
-  const float n = std::floor(x * 1.44269504088896341f + 0.5f);
+  const float n = std::nearbyint(x * 1.44269504088896341f);
   float r = x - n * 0.693359375f;
   r = r - n * -2.12194440e-4f;
   float p = 1.9875691500e-4f;
@@ -66,7 +72,7 @@ inline float exp_neg(float x) {
 
 inline double exp_neg(double x) {
   x = std::max(x, -700.0);
-  const double n = std::floor(x * 1.4426950408889634073599 + 0.5);
+  const double n = std::nearbyint(x * 1.4426950408889634073599);
   double r = x - n * 6.93145751953125e-1;
   r = r - n * 1.42860682030941723212e-6;
   const double rr = r * r;
@@ -252,14 +258,60 @@ Coef<T> coefficients(const T* sc, int kernel, bool hydro, bool diffusion, bool p
   return c;
 }
 
+// The vector part of fluid_slots (no periodic wrap): slots [0, k0) of row a tested 16
+// (float) or 8 (double) at a time, the neighbours' x and y gathered, the slots that pass
+// compressed into sel [m]; k0, the first slot left to the scalar loop (0 without AVX-512).
+template <typename T>
+inline int64_t fluid_slots_simd(const Src<T>& s, const int32_t* row, int64_t K, int64_t a,
+                                T xa, T ya, T cut2, int32_t* sel, int64_t& m) {
+  int64_t k0 = 0;
+#if defined(__AVX512F__)
+  if constexpr (std::is_same_v<T, float>) {
+    const __m512 vxa = _mm512_set1_ps(xa), vya = _mm512_set1_ps(ya), vcut = _mm512_set1_ps(cut2);
+    const __m512i va = _mm512_set1_epi32(static_cast<int32_t>(a));
+    for (; k0 + 16 <= K; k0 += 16) {
+      const __m512i b = _mm512_loadu_si512(row + k0);
+      const __m512i off = _mm512_slli_epi32(b, 3);
+      const __m512 rx = _mm512_sub_ps(vxa, _mm512_i32gather_ps(off, s.f, 4));
+      const __m512 ry = _mm512_sub_ps(vya, _mm512_i32gather_ps(off, s.f + 1, 4));
+      const __m512 r2 = _mm512_fmadd_ps(rx, rx, _mm512_mul_ps(ry, ry));
+      const __mmask16 in =
+          _mm512_cmp_ps_mask(r2, vcut, _CMP_LT_OQ) & _mm512_cmpgt_epi32_mask(b, va);
+      _mm512_mask_compressstoreu_epi32(sel + m, in, b);
+      m += __builtin_popcount(in);
+    }
+  } else if constexpr (std::is_same_v<T, double>) {
+    const __m512d vxa = _mm512_set1_pd(xa), vya = _mm512_set1_pd(ya), vcut = _mm512_set1_pd(cut2);
+    const __m256i va = _mm256_set1_epi32(static_cast<int32_t>(a));
+    for (; k0 + 8 <= K; k0 += 8) {
+      const __m256i b = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(row + k0));
+      const __m256i off = _mm256_slli_epi32(b, 3);
+      const __m512d rx = _mm512_sub_pd(vxa, _mm512_i32gather_pd(off, s.f, 8));
+      const __m512d ry = _mm512_sub_pd(vya, _mm512_i32gather_pd(off, s.f + 1, 8));
+      const __m512d r2 = _mm512_fmadd_pd(rx, rx, _mm512_mul_pd(ry, ry));
+      const __mmask8 in =
+          _mm512_cmp_pd_mask(r2, vcut, _CMP_LT_OQ) & _mm256_cmpgt_epi32_mask(b, va);
+      _mm256_mask_compressstoreu_epi32(sel + m, in, b);
+      m += __builtin_popcount(in);
+    }
+  }
+#else
+  (void)s; (void)row; (void)K; (void)a; (void)xa; (void)ya; (void)cut2; (void)sel; (void)m;
+#endif
+  return k0;
+}
+
 // The slots of row a [K] whose neighbour lies above a and within the support, compacted into
 // sel without branches (which the slots' order would make unpredictable); their number.
 template <typename T, int KERNEL>
 inline int64_t fluid_slots(const Coef<T>& c, const Src<T>& s, const int32_t* row, int64_t K,
                            int64_t a, T xa, T ya, int32_t* sel) {
   const T sup2 = KERNEL == 0 ? T(9) : T(4);  // the support, in q^2
-  int64_t m = 0;
-  for (int64_t k = 0; k < K; ++k) {
+  int64_t m = 0, k0 = 0;
+  if constexpr (std::is_floating_point_v<T>) {
+    if (c.length == T(0)) k0 = fluid_slots_simd(s, row, K, a, xa, ya, sup2 / c.inv_h2, sel, m);
+  }
+  for (int64_t k = k0; k < K; ++k) {
     const int32_t b = row[k];  // the pad (n) lies outside every support
     T rx = xa - s.x(b);
     rx = rx - c.length * nearbyint(rx * c.inv_length);
@@ -287,6 +339,48 @@ inline int64_t image_slots(const Coef<T>& c, const Src<T>& s, const T* fm, const
   return m;
 }
 
+// Rows with fewer interacting fluid pairs than this evaluate them one at a time: a vector
+// loop gains only over longer rows (measured: the Gaussian's 20-25 pairs a row gain, the
+// Wendland C2's 10 lose).
+constexpr int64_t kVectorPairs = 16;
+
+// The fluid pairs of row a's compacted slots sel [m] (floating T), in one vector loop (the
+// sources' fields gathered): their terms summed into own, and kept in out [6, K + 16] to be
+// subtracted from each source after the loop. sel has room for K + 16 slots.
+template <typename T, int KERNEL, int VISC, bool ROT>
+inline void fluid_pairs_simd(const Coef<T>& c, const Src<T>& s, int32_t* sel, int64_t m,
+                             int32_t pad, T xa, T ya, T ua, T va, T pa, T ia, T da, T* out, Terms<T>& own,
+                             Terms<T>* acc) {
+  // The slots padded with the pad particle (outside every support: its terms are 0) to
+  // whole vectors, so that no pair is left to a scalar remainder loop.
+  constexpr int64_t lanes = 64 / sizeof(T);
+  const int64_t mp = (m + lanes - 1) / lanes * lanes;
+  for (int64_t k = m; k < mp; ++k) sel[k] = pad;
+  T* __restrict ogx = out;  // out's columns: gx, gy, mx, my, fvr, fdyn, each mp long
+  T* __restrict ogy = ogx + mp;
+  T* __restrict omx = ogy + mp;
+  T* __restrict omy = omx + mp;
+  T* __restrict ofv = omy + mp;
+  T* __restrict ofd = ofv + mp;
+  const T* __restrict f = s.f;
+  T sgx = 0, sgy = 0, smx = 0, smy = 0, sfv = 0, sfd = 0;
+#pragma omp simd reduction(+ : sgx, sgy, smx, smy, sfv, sfd)
+  for (int64_t k = 0; k < mp; ++k) {
+    const int32_t o = 8 * sel[k];  // 32-bit: gathers 16 floats at once (P < 2^28)
+    Terms<T> t;
+    pair<T, KERNEL, VISC, ROT>(c, xa, ya, ua, va, pa, ia, da, f[o], f[o + 1], f[o + 2],
+                               f[o + 3], f[o + 4], f[o + 5], f[o + 6], t);
+    ogx[k] = t.gx; ogy[k] = t.gy; omx[k] = t.mx; omy[k] = t.my; ofv[k] = t.fvr; ofd[k] = t.fdyn;
+    sgx += t.gx; sgy += t.gy; smx += t.mx; smy += t.my; sfv += t.fvr; sfd += t.fdyn;
+  }
+  own.gx += sgx; own.gy += sgy; own.mx += smx; own.my += smy; own.fvr += sfv; own.fdyn += sfd;
+  for (int64_t k = 0; k < m; ++k) {
+    Terms<T>& b = acc[sel[k]];
+    b.gx -= ogx[k]; b.gy -= ogy[k]; b.fvr += ofv[k]; b.fdyn -= ofd[k];
+    if (VISC == 3) { b.mx -= omx[k]; b.my -= omy[k]; }
+  }
+}
+
 // Rows begin..end of one member into acc [n] (zeroed by the caller). Each fluid pair is
 // evaluated once, from the row of its lower index, and added to both particles: the list
 // holds every pair within the support in both rows (a pair in one row only lies beyond
@@ -298,8 +392,9 @@ void rows(const T* fields, const int32_t* idx, const T* fams, const T* sc, Terms
   const bool fluid = !sh.walls_only;
   const T r_band = sc[10];
   const int64_t K = sh.K, n = sh.N;
-  std::vector<int32_t> sel_store(static_cast<size_t>(K + 1));
+  std::vector<int32_t> sel_store(static_cast<size_t>(K + 16));  // room for whole vectors
   int32_t* sel = sel_store.data();
+  std::vector<T> out(static_cast<size_t>(6 * (K + 16)));  // fluid_pairs_simd's terms
   for (int64_t a = begin; a < end; ++a) {
     const T xa = s.x(a), ya = s.y(a), ua = s.u(a), va = s.v(a), pa = s.pt(a), ia = s.inv(a),
             da = s.d(a);
@@ -308,7 +403,15 @@ void rows(const T* fields, const int32_t* idx, const T* fams, const T* sc, Terms
     // The slots that interact, compacted without branches (which the slots' order would
     // make unpredictable), then evaluated: each pair once, from its lower index's row.
     int64_t m = fluid ? fluid_slots<T, KERNEL>(c, s, row, K, a, xa, ya, sel) : 0;
-    for (int64_t k = 0; k < m; ++k) {
+    int64_t k0 = 0;
+    if constexpr (std::is_floating_point_v<T>) {
+      if (m >= kVectorPairs) {
+        fluid_pairs_simd<T, KERNEL, VISC, ROT>(c, s, sel, m, static_cast<int32_t>(n), xa, ya, ua,
+                                               va, pa, ia, da, out.data(), own, acc);
+        k0 = m;
+      }
+    }
+    for (int64_t k = k0; k < m; ++k) {
       const int32_t b = sel[k];
       Terms<T> t;
       pair<T, KERNEL, VISC, ROT>(c, xa, ya, ua, va, pa, ia, da, s.x(b), s.y(b), s.u(b), s.v(b),
@@ -724,8 +827,9 @@ void rows_bar(const T* fields, const int32_t* idx, const T* fams, const T* sc,
   const T r_band = sc[10];
   const int64_t K = sh.K, n = sh.N;
   const T *cx = ct, *cy = ct + n, *cd = ct + 2 * n;
-  std::vector<int32_t> sel_store(static_cast<size_t>(K + 1));
+  std::vector<int32_t> sel_store(static_cast<size_t>(K + 16));  // room for whole vectors
   int32_t* sel = sel_store.data();
+  std::vector<T> out(static_cast<size_t>(6 * (K + 16)));  // fluid_pairs_simd's terms
   for (int64_t a = begin; a < end; ++a) {
     const T xa = s.x(a), ya = s.y(a), ua = s.u(a), va = s.v(a), pa = s.pt(a), ia = s.inv(a),
             da = s.d(a);

@@ -95,7 +95,9 @@ BACKEND = os.environ.get("SPHJAX_PAIRS", "auto")
 THREADS = int(os.environ.get("SPHJAX_PAIR_THREADS", "0"))
 FIELDS = ("x", "y", "u", "v", "pterm", "inv", "delta", "p")  # columns of the fields array
 _SOURCE = Path(__file__).with_name("_pairs.cc")
-_FLAGS = ["-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno"]
+# -fopenmp-simd: the `omp simd` loops only (vector reductions), no OpenMP runtime.
+_FLAGS = ["-O3", "-march=native", "-fopenmp-simd", "-std=c++17", "-shared", "-fPIC",
+          "-fno-math-errno"]  # fmt: skip
 _VISCOSITY = {Viscosity.NONE: 0, Viscosity.CLEARY: 1, Viscosity.ARTIFICIAL: 2, Viscosity.MORRIS: 3}
 _KERNEL = {Kernel.GAUSSIAN: 0, Kernel.WENDLAND_C2: 1}
 
@@ -193,8 +195,10 @@ def _compile(cmds: list[list[str]]) -> None:
              for c in cmds]  # fmt: skip
     errors = [(c, p.communicate()[1], p.returncode) for c, p in zip(cmds, procs, strict=True)]
     for cmd, err, code in errors:
-        if code != 0:
-            raise RuntimeError(f"{' '.join(cmd)} failed:\n{err[-2000:]}")
+        if code != 0:  # the compiler's errors first: its warnings can run to pages
+            lines = err.splitlines()
+            first = [ln for ln in lines if "error" in ln][:10] or lines[-20:]
+            raise RuntimeError(f"{' '.join(cmd)} failed:\n" + "\n".join(first)[-2000:])
 
 
 def build() -> Path:
