@@ -186,12 +186,18 @@ def _run_summary(c, o, scene, params, case, snaps) -> dict:
         "output": c.output,
         "probes": probe_summary(t, eta, case.period, probes),
         "loads": load_summary(t, case.loads, case.period, _sway(scene, params, c)),
-        **({"structure": structure_summary(scene, params, t, case.loads["structure"],
-                                           case.period)} if scene.structure else {}),  # fmt: skip
+        **_structure_summary(scene, params, t, case),
         "displacement_thickness_mid_tank": [
             None if not np.isfinite(d) else float(d) for d in snaps["displacement_thickness"]
         ],
     }
+
+
+def _structure_summary(scene, params, t, case) -> dict:
+    """The structure's summary under "structure", when the tank rides one; else nothing."""
+    if not scene.structure:
+        return {}
+    return {"structure": structure_summary(scene, params, t, case.loads["structure"], case.period)}
 
 
 def _write_until(output, scene, params, e: SimulationError, ck: str) -> None:
@@ -252,8 +258,10 @@ def cmd_run(a) -> int:
         params,
         records=case.records(),
         snapshots=snaps,
-        meta={**{k: v for k, v in summary.items() if k not in ("probes", "loads")},
-              "case": getattr(a, "case_record", None)},  # fmt: skip
+        meta={
+            **{k: v for k, v in summary.items() if k not in ("probes", "loads")},
+            "case": getattr(a, "case_record", None),
+        },
     )
     os.remove(ck)
     if not c.no_figures:

@@ -207,7 +207,10 @@ def _check_case(scene: Scene, params: Params, reference: Reference, names) -> No
 
 def _duration(reference: Reference, options: FitOptions, period: float) -> float:
     """The run's duration [s]: ``t_end``, or the reference's last time or last period,
-    refused when the reference's series outlasts it or ends before ``fit_from``."""
+    refused when the reference is empty, or its series outlasts it or ends before
+    ``fit_from``."""
+    if len(reference.t) == 0:
+        raise ConfigError(f"{reference.path}: the reference holds no rows; give one with data")
     t_last = float(reference.t[-1])
     t_end = options.t_end
     if t_end is None:

@@ -149,6 +149,9 @@ def test_refusals_come_before_any_compute(tmp_path, monkeypatch):
         calibrate(scene, params, ref, names=("mu",))
     with pytest.raises(ConfigError, match="beyond the run's t_end"):
         calibrate(scene, params, ref, t_end=0.02)
+    empty = dataclasses.replace(ref, t=ref.t[:0], values=ref.values[:0])
+    with pytest.raises(ConfigError, match="holds no rows"):
+        calibrate(scene, params, empty)
 
 
 def test_the_settings_are_refused_once_naming_field_value_and_fix(tmp_path):
