@@ -8,6 +8,7 @@ import math
 import os
 import pathlib
 
+import numpy as np
 import pytest
 
 NOTEBOOKS = pathlib.Path(__file__).resolve().parent.parent / "notebooks"
@@ -54,6 +55,29 @@ def test_calibrate_interfoam_notebook(tmp_path, monkeypatch):
     assert 0 < abs(math.log(ms[2] / ms[1])) <= 0.102 * (1 + 1e-3), ms
     assert fit.values["mu"] / mu0 == pytest.approx(ms[2], rel=1e-6)
     assert os.path.getsize(tmp_path / "sphjax-out" / "calibrate_interfoam.png") > 1000
+
+
+def test_joint_interfoam_notebook(tmp_path, monkeypatch):
+    """The joint-fit notebook at small size (H/dx = 3, 2 periods, one pair of runs per
+    record, 2 iterations from m = 2): it fits μ to the two interFoam records at once, each
+    record reported with its loss and share of every step (the shares summing to 1), then
+    sweeps the response curve at the start, the fitted m and m e^(±s) in one batch, whose
+    members are in the order the figure reads them, and draws it."""
+    ns = _run("joint_interfoam.ipynb", tmp_path, monkeypatch)
+    fit, mu0 = ns["fit"], ns["mu0"]
+    assert [p.label for p in fit.parts] == ["interFoam 1.0", "interFoam 1.1"]
+    assert all(math.isfinite(p.loss) and math.isfinite(p.loss_initial) for p in fit.parts)
+    for e in fit.history[:-1]:
+        assert e["ref0_share"] + e["ref1_share"] == pytest.approx(1.0, abs=1e-6), e
+    assert fit.history[0]["mu"] / mu0 == pytest.approx(2.0, rel=1e-6)
+    sweep, ms, ratios = ns["sweep"], ns["ms"], ns["RATIOS"]
+    want_ratio = [r for r in ratios for _ in ms]
+    want_mu = [m * mu0 for _ in ratios for m in ms]
+    np.testing.assert_allclose(sweep.omega_ratio, want_ratio, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(sweep.params.mu), want_mu, rtol=1e-5)
+    assert ns["curve"].shape == (len(ratios), len(ms), 3)
+    assert np.all(np.isfinite(ns["curve"]))
+    assert os.path.getsize(tmp_path / "sphjax-out" / "joint_interfoam.png") > 1000
 
 
 def test_tuned_liquid_damper_notebook(tmp_path, monkeypatch):
