@@ -33,6 +33,7 @@ particles outside the tank, the share of re-run work, the longest chunk and the 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -581,9 +582,9 @@ def _sloshing_state(out: str):
     scene = with_rezoning(case.scene, case.rezone_interval, dt)
     snaps = read_result(os.path.join(out, "no-slip-1.2-kernel.h5"))["snapshots"]
     s0 = initial_state(scene, case.params)
-    state = s0.__class__(**{**{f: getattr(s0, f) for f in ("t_err", "step", "dvdt", "ddelta")},
-                            "x": snaps["x"][-1], "v": snaps["v"][-1],
-                            "delta": snaps["delta"][-1], "t": snaps["t"][-1]})  # fmt: skip
+    state = dataclasses.replace(
+        s0, x=snaps["x"][-1], v=snaps["v"][-1], delta=snaps["delta"][-1], t=snaps["t"][-1]
+    )
     return scene, case.params, dt, state
 
 
