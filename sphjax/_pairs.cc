@@ -27,6 +27,7 @@
 #include <condition_variable>
 #include <cstdint>
 #include <cstring>
+#include <limits>
 #include <mutex>
 #include <type_traits>
 #include <vector>
@@ -987,6 +988,116 @@ ffi::Error pairs_vjp_impl(ffi::ThreadPool pool, ffi::AnyBuffer fields, ffi::AnyB
   return ffi::Error::Success();
 }
 
+// ---- The neighbour list: a cell list built in one pass (sphjax.pairs.rebuild_list) ----
+//
+// For positions x [B, n, 2]: each particle's row [K] of the particles within the cutoff
+// r_c (squared distance ≤ r_c² (1 + 64 eps), the periodic x wrapped), in cell order, padded
+// with n; and the longest row's true length (more than K: the list overflowed, and the
+// rows hold their first K). The cells are r_c or wider over the domain with a margin of
+// 2 r_c beyond its walls (sphjax.neighbours' grid); a particle outside them, or not finite,
+// lists nothing and is listed by none (the driver reports a blow-up).
+template <typename T>
+void cell_list(const T* x, int64_t n, int64_t K, double rc, double length, double height,
+               bool periodic, int32_t* idx, int32_t& longest) {
+  const double m = periodic ? 0.0 : 2.0 * rc;
+  const double x0 = -m, lx = length + 2.0 * m, y0 = -2.0 * rc, ly = height + 4.0 * rc;
+  const int64_t ncx = std::max<int64_t>(1, static_cast<int64_t>(lx / rc));
+  const int64_t ncy = std::max<int64_t>(1, static_cast<int64_t>(ly / rc));
+  const double cw = lx / double(ncx), ch = ly / double(ncy);
+  std::vector<int64_t> cell(static_cast<size_t>(n));
+  std::vector<int64_t> start(static_cast<size_t>(ncx * ncy + 2), 0);
+  for (int64_t i = 0; i < n; ++i) {
+    double px = double(x[2 * i]) - x0, py = double(x[2 * i + 1]) - y0;
+    if (periodic) px -= lx * std::floor(px / lx);
+    const bool on = std::isfinite(px) && std::isfinite(py) && px >= 0 && px < lx && py >= 0 &&
+                    py < ly;
+    cell[i] = on ? std::min<int64_t>(int64_t(py / ch), ncy - 1) * ncx +
+                       std::min<int64_t>(int64_t(px / cw), ncx - 1)
+                 : ncx * ncy;  // the bucket after the last cell, which no search visits
+    ++start[cell[i] + 1];
+  }
+  for (int64_t c = 0; c <= ncx * ncy; ++c) start[c + 1] += start[c];
+  std::vector<int32_t> order(static_cast<size_t>(n));
+  {
+    std::vector<int64_t> fill(start.begin(), start.end() - 1);
+    for (int64_t i = 0; i < n; ++i) order[fill[cell[i]]++] = static_cast<int32_t>(i);
+  }
+  // The positions in cell order, so that a row of cells is one contiguous run.
+  std::vector<T> sx(static_cast<size_t>(n)), sy(static_cast<size_t>(n));
+  for (int64_t k = 0; k < n; ++k) {
+    sx[k] = x[2 * order[k]];
+    sy[k] = x[2 * order[k] + 1];
+  }
+  const T cut2 = T(rc * rc * (1.0 + 64.0 * std::numeric_limits<T>::epsilon()));
+  const T len = T(length), inv_len = periodic ? T(1.0 / length) : T(0);
+  std::vector<int32_t> buf(static_cast<size_t>(n) + 1);  // a row's candidates that pass
+  int32_t most = 0;
+  for (int64_t i = 0; i < n; ++i) {
+    int32_t* row = idx + i * K;
+    int64_t count = 0;
+    const int64_t ci = cell[i];
+    if (ci < ncx * ncy) {
+      const int64_t cy = ci / ncx, cx = ci % ncx;
+      // The runs of sorted indices to test: per row of cells, the columns cx-1..cx+1 as one
+      // run, or (periodic) each distinct column alone.
+      int64_t runs[18], nr = 0;
+      for (int64_t r = std::max<int64_t>(cy - 1, 0); r <= std::min<int64_t>(cy + 1, ncy - 1);
+           ++r) {
+        if (!periodic) {
+          const int64_t lo = std::max<int64_t>(cx - 1, 0), hi = std::min<int64_t>(cx + 1, ncx - 1);
+          runs[nr++] = start[r * ncx + lo];
+          runs[nr++] = start[r * ncx + hi + 1];
+          continue;
+        }
+        int64_t cols[3], nc = 0;  // a short periodic domain has fewer than three
+        for (int64_t d = -1; d <= 1; ++d) {
+          const int64_t c = (cx + d + ncx) % ncx;
+          bool seen = false;
+          for (int64_t e = 0; e < nc; ++e) seen = seen || cols[e] == c;
+          if (!seen) cols[nc++] = c;
+        }
+        for (int64_t e = 0; e < nc; ++e) {
+          runs[nr++] = start[r * ncx + cols[e]];
+          runs[nr++] = start[r * ncx + cols[e] + 1];
+        }
+      }
+      const T xi = x[2 * i], yi = x[2 * i + 1];
+      const int32_t self = static_cast<int32_t>(i);
+      for (int64_t q = 0; q < nr; q += 2) {
+        for (int64_t k = runs[q]; k < runs[q + 1]; ++k) {  // branchless: kept or overwritten
+          T dx = xi - sx[k];
+          dx = dx - len * std::nearbyint(dx * inv_len);
+          const T dy = yi - sy[k];
+          buf[count] = order[k];
+          count += (dx * dx + dy * dy <= cut2) & (order[k] != self);
+        }
+      }
+    }
+    const int64_t kept = std::min<int64_t>(count, K);
+    std::copy(buf.begin(), buf.begin() + kept, row);
+    std::fill(row + kept, row + K, static_cast<int32_t>(n));
+    most = std::max<int32_t>(most, static_cast<int32_t>(count));
+  }
+  longest = most;
+}
+
+template <typename T>
+ffi::Error list_impl(ffi::AnyBuffer x, ffi::Result<ffi::AnyBuffer> idx,
+                     ffi::Result<ffi::AnyBuffer> longest, double cutoff, double length,
+                     double height, bool periodic) {
+  auto xd = x.dimensions();
+  auto id = idx->dimensions();
+  if (xd.size() < 2 || xd.back() != 2 || id.size() < 2 || id[id.size() - 2] != xd[xd.size() - 2])
+    return ffi::Error::InvalidArgument("sphjax list: positions [..., n, 2], rows [..., n, K]");
+  const int64_t n = xd[xd.size() - 2], K = id.back(), B = batch_of(x, 2);
+  const T* X = reinterpret_cast<const T*>(x.untyped_data());
+  int32_t* I = reinterpret_cast<int32_t*>(idx->untyped_data());
+  int32_t* L = reinterpret_cast<int32_t*>(longest->untyped_data());
+  for (int64_t b = 0; b < B; ++b)
+    cell_list<T>(X + b * 2 * n, n, K, cutoff, length, height, periodic, I + b * n * K, L[b]);
+  return ffi::Error::Success();
+}
+
 }  // namespace
 
 // Every handler's context and first inputs (fields, idx, fams, scalars), and its
@@ -999,8 +1110,8 @@ ffi::Error pairs_vjp_impl(ffi::ThreadPool pool, ffi::AnyBuffer fields, ffi::AnyB
       .Attr<bool>("diffusion").Attr<bool>("periodic").Attr<bool>("rolling")    \
       .Attr<bool>("walls_only").Attr<int64_t>("threads")
 
-// SPHJAX_PART (0, 1, 2) compiles one family of handlers alone (values, adjoint, tangent), so
-// that sphjax.pairs.build compiles the three in parallel; without it, all three.
+// SPHJAX_PART (0, 1, 2, 3) compiles one family of handlers alone (values, adjoint, tangent,
+// the neighbour list), so that sphjax.pairs.build compiles them in parallel; without it, all.
 #if !defined(SPHJAX_PART) || SPHJAX_PART == 0
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SphjaxPairsF32, pairs_impl<float>,
                               ffi::Ffi::Bind().SPHJAX_INPUTS.Ret<ffi::AnyBuffer>()
@@ -1026,4 +1137,14 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(SphjaxPairsVjpF64, pairs_vjp_impl<double>, SPHJAX_
 #if !defined(SPHJAX_PART) || SPHJAX_PART == 2
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SphjaxPairsJvpF32, pairs_jvp_impl<float>, SPHJAX_JVP_BINDING);
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SphjaxPairsJvpF64, pairs_jvp_impl<double>, SPHJAX_JVP_BINDING);
+#endif
+
+// The neighbour list (part 3): positions in; rows and the longest row's length out.
+#define SPHJAX_LIST_BINDING                                                      \
+  ffi::Ffi::Bind().Arg<ffi::AnyBuffer>().Ret<ffi::AnyBuffer>().Ret<ffi::AnyBuffer>() \
+      .Attr<double>("cutoff").Attr<double>("length").Attr<double>("height")      \
+      .Attr<bool>("periodic")
+#if !defined(SPHJAX_PART) || SPHJAX_PART == 3
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SphjaxListF32, list_impl<float>, SPHJAX_LIST_BINDING);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SphjaxListF64, list_impl<double>, SPHJAX_LIST_BINDING);
 #endif

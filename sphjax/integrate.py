@@ -29,7 +29,8 @@ import jax.numpy as jnp
 from .config import Params, Scene, Viscosity, Wall
 from .forces import concentration, rates_and_bands
 from .motion import max_body_force
-from .neighbours import Neighbours, needs_rebuild, rebuild
+from .neighbours import Neighbours, needs_rebuild
+from .pairs import rebuild_list
 from .rezone import rezone
 from .state import State
 from .structure import acceleration, bind
@@ -185,7 +186,7 @@ def step(scene: Scene, params: Params, state: State, nb: Neighbours, dt, *, batc
     if batched:
         need = jnp.any(need)
     nb = jax.lax.cond(
-        need, lambda n: each(lambda x, m: rebuild(scene, x, m))(x1, n), lambda n: n, nb
+        need, lambda n: each(lambda x, m: rebuild_list(scene, x, m))(x1, n), lambda n: n, nb
     )
     state, nb = each(lambda p, s, x, v, d, n, h: kick(scene, p, s, x, v, d, n, h))(
         params, state, x1, vh, dh, nb, dt
@@ -207,6 +208,6 @@ def rezoned(scene: Scene, params: Params, state, nb):
     positions and the rates evaluated there: (state, nb)."""
     p = bind(scene, params, state.structure)
     x, v, d = rezone(scene, p, state.x, state.v, state.delta, state.t)
-    nb = rebuild(scene, x, nb)
+    nb = rebuild_list(scene, x, nb)
     s = dataclasses.replace(state, x=x, v=v, delta=d)
     return prime_checked(scene, params, s, nb)

@@ -21,6 +21,11 @@ Layout and policy (measured: ``benchmarks/bench_engine.py``):
 - The list is built with radius support + skin. A rebuild is due when some particle has moved
   more than skin/2 since the last one; under ``jax.vmap`` the batched driver takes that
   decision once for the whole batch, outside the vmap.
+- Where the pair kernel runs, the run's rebuilds take the compiled cell list instead
+  (:func:`sphjax.pairs.rebuild_list`): rows of exactly the particles within the cutoff, in
+  cell order, 4-5× faster to build than this one on the oil case's 15 000 particles. This
+  build stays the reference, sizes every list (:func:`allocate`, :func:`enlarged`) and runs
+  wherever the kernel does not.
 - Overflow (list width, a cell's bisection depth, or a ghost band) is data:
   ``Neighbours.overflowed``. The run driver checks it between chunks and re-runs an
   overflowed chunk with larger capacities.

@@ -57,6 +57,7 @@ import warnings
 from pathlib import Path
 from typing import NamedTuple
 
+import equinox as eqx
 import jax
 import jax.extend as jex
 import jax.numpy as jnp
@@ -67,6 +68,7 @@ from .blocks import in_blocks
 from .config import GhostPressure, Scene, Viscosity
 from .equations import Fields, body_head, pair_sums
 from .kernels import Kernel
+from .neighbours import Neighbours, rebuild
 from .walls import band_geometry, band_mask, image_map, images
 
 __all__ = [
@@ -186,7 +188,7 @@ def _library_path() -> Path:
     return _cache_dir() / f"pairs-{key.hexdigest()[:16]}.so"
 
 
-_PARTS = 3  # the handler families of _pairs.cc (SPHJAX_PART): values, adjoint, tangent
+_PARTS = 4  # the handler families of _pairs.cc (SPHJAX_PART): values, adjoint, tangent, list
 
 
 def _compile(cmds: list[list[str]]) -> None:
@@ -236,6 +238,8 @@ def _load():
                 ("sphjax_pairs_vjp_f64", "SphjaxPairsVjpF64"),
                 ("sphjax_pairs_jvp_f32", "SphjaxPairsJvpF32"),
                 ("sphjax_pairs_jvp_f64", "SphjaxPairsJvpF64"),
+                ("sphjax_list_f32", "SphjaxListF32"),
+                ("sphjax_list_f64", "SphjaxListF64"),
             ):
                 jax.ffi.register_ffi_target(
                     name, jax.ffi.pycapsule(getattr(lib, sym)), platform="cpu"
@@ -483,3 +487,27 @@ def pair_forces(scene: Scene, capacity, fields, idx, fams, scal, *, kernel=None,
     if kernel:
         return _kernel_forces(scene, tuple(capacity), fields, idx, fams, scal, walls_only)
     return pair_forces_reference(scene, tuple(capacity), fields, idx, fams, scal, walls_only)
+
+
+def rebuild_list(scene: Scene, x, nb: Neighbours) -> Neighbours:
+    """:func:`sphjax.neighbours.rebuild` (the list rebuilt for ``x`` at its capacity,
+    jittable, overflow recorded), by the compiled cell list where the pair kernel runs
+    (:func:`use_kernel`), else by the XLA build. The compiled rows hold exactly the particles
+    within the cutoff, in cell order; the XLA build's hold them and a few beyond, so a list
+    is as long as either needs."""
+    if not use_kernel():
+        return rebuild(scene, x, nb)
+    x = jax.lax.stop_gradient(x)
+    lead = x.shape[:-2]
+    call = jax.ffi.ffi_call(
+        _target("sphjax_list", x.dtype),
+        (jax.ShapeDtypeStruct(nb.idx.shape, jnp.int32), jax.ShapeDtypeStruct(lead, jnp.int32)),
+        vmap_method="broadcast_all",
+    )
+    idx, longest = call(x, cutoff=float(scene.cutoff), length=float(scene.length),
+                        height=float(scene.height), periodic=bool(scene.periodic_x))  # fmt: skip
+    return eqx.tree_at(
+        lambda m: (m.idx, m.reference_position, m.longest),
+        nb,
+        (idx.astype(nb.idx.dtype), x, jnp.maximum(nb.longest, longest)),
+    )

@@ -241,13 +241,14 @@ def test_the_perturbation_estimate_follows_central_differences_of_the_ensemble_l
     """Over 2 periods of the short tank (≈ 9000 steps, past the point where one member's
     exact tangent has grown by orders of magnitude): the perturbation estimate of
     d⟨L⟩/dlog μ (6 pairs, σ = 0.1) has the sign of paired central differences of ⟨L⟩ on
-    starts of their own (8 pairs, log step 0.2) and lies within 3 combined standard errors
-    of it."""
+    starts of their own (12 pairs, log step 0.2) and lies within 3 combined standard errors
+    of it. (With 8 pairs the reference resolved its slope by 2.97 standard errors only, on
+    the compiled neighbour list's trajectories: the draws are chaos's.)"""
     scene, params = tank
     period = 2 * math.pi / float(params.omega)
     kw = dict(names=("mu",), t_end=2 * period, observe=_observe, record_every=40)
     mu = float(params.mu)
-    ref = EnsembleObjective(scene, params, _loss, members=8, seed=1000, **kw)
+    ref = EnsembleObjective(scene, params, _loss, members=12, seed=1000, **kw)
     h = 0.2
     d = (ref.values([mu * math.exp(h)]) - ref.values([mu * math.exp(-h)])) / (2 * h)
     fd, fd_se = float(d.mean()), float(d.std(ddof=1) / math.sqrt(len(d)))

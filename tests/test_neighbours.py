@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -340,3 +341,60 @@ def test_cell_overflow_is_data(jittered):
     assert not bool(allocate(scene, x).overflowed)
     shallow = allocate(scene, x, cell_depth=1)
     assert shallow.cell_depth == 1 and bool(shallow.overflowed)
+
+
+def _cutoff_pairs(scene, x):
+    """Every ordered pair (a, b), a ≠ b, within the list's cutoff (support + skin), with the
+    periodic x wrapped: what a compiled list's rows hold exactly."""
+    d = x[:, None, :] - x[None, :, :]
+    if scene.periodic_x:
+        d[..., 0] -= scene.length * np.round(d[..., 0] / scene.length)
+    near = np.sum(d * d, axis=-1) <= scene.cutoff**2 * (1 - 1e-6)
+    np.fill_diagonal(near, False)
+    return near
+
+
+@pytest.mark.parametrize("case", ["tank", "channel"])
+def test_compiled_list_holds_every_pair_within_the_cutoff(case, jittered):
+    """The compiled cell list (``pairs.rebuild_list``, where the pair kernel runs) lists in
+    each row exactly the particles within the cutoff: all of them, none twice, not itself,
+    nothing beyond the cutoff but rounding, across the periodic seam as well; its rows are
+    the XLA build's, less the slots the XLA build holds beyond the cutoff; and under vmap
+    each member gets its own list. A list too short reports its longest row (overflow)."""
+    from sphjax import pairs
+
+    if not pairs.kernel_available():
+        pytest.skip("no compiled kernel here")
+    scene, _ = _tank() if case == "tank" else _channel()
+    x = jittered(scene, 0.3, seed=5)
+    if case == "channel":
+        x = _on_seam(scene, x, seed=5)
+    n = x.shape[0]
+    nb = allocate(scene, jnp.asarray(x))
+    nb = eqx.tree_at(lambda m: m.longest, nb, jnp.zeros_like(nb.longest))  # this build's own
+    build = jax.jit(lambda y, m: pairs.rebuild_list(scene, y, m))
+    got = build(jnp.asarray(x, jnp.float32), nb)
+    listed = _listed(got, n)
+    near = _cutoff_pairs(scene, x.astype(np.float64))
+    assert near.any()
+    d = x[:, None, :] - x[None, :, :]
+    if scene.periodic_x:
+        d[..., 0] -= scene.length * np.round(d[..., 0] / scene.length)
+    beyond = listed & (np.sum(d * d, axis=-1) > scene.cutoff**2 * (1 + 1e-5))
+    assert not beyond.any(), "the compiled list holds a pair beyond the cutoff"
+    assert np.array_equal(listed & near, near), "a pair within the cutoff is missing"
+    _assert_complete(scene, x, got)
+    xla = _listed(rebuild(scene, jnp.asarray(x, jnp.float32), nb), n)
+    assert not (listed & ~xla).any(), "the compiled list holds a pair the XLA build lacks"
+    assert int(got.longest) == int(listed.sum(axis=1).max())
+    # vmapped over two members with different positions: each its own rows
+    x2 = np.stack([x, jittered(scene, 0.3, seed=6) if case == "tank" else x[::-1].copy()])
+    both = jax.vmap(lambda y: pairs.rebuild_list(scene, y, nb))(jnp.asarray(x2, jnp.float32))
+    for m in range(2):
+        one = build(jnp.asarray(x2[m], jnp.float32), nb)
+        assert np.array_equal(np.asarray(both.idx[m]), np.asarray(one.idx))
+    # a list too short keeps its first slots and reports the longest row's true length
+    short = eqx.tree_at(lambda m: m.idx, nb, nb.idx[:, :8])
+    cut = build(jnp.asarray(x, jnp.float32), short)
+    assert bool(cut.list_overflow) and int(cut.longest) == int(got.longest)
+    assert np.array_equal(np.asarray(cut.idx), np.asarray(got.idx)[:, :8])
