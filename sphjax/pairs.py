@@ -205,7 +205,7 @@ def _compile(cmds: list[list[str]]) -> None:
 
 def build() -> Path:
     """Compile ``_pairs.cc`` (when no build of this source is cached) and return its path:
-    its three handler families compiled side by side, then linked. Raises ``RuntimeError``
+    its four handler families compiled side by side, then linked. Raises ``RuntimeError``
     naming what is missing."""
     out = _library_path()
     if out.exists():
