@@ -350,8 +350,8 @@ constexpr int64_t kVectorPairs = 16;
 // subtracted from each source after the loop. sel has room for K + 16 slots.
 template <typename T, int KERNEL, int VISC, bool ROT>
 inline void fluid_pairs_simd(const Coef<T>& c, const Src<T>& s, int32_t* sel, int64_t m,
-                             int32_t pad, T xa, T ya, T ua, T va, T pa, T ia, T da, T* out, Terms<T>& own,
-                             Terms<T>* acc) {
+                             int32_t pad, T xa, T ya, T ua, T va, T pa, T ia, T da, T* out,
+                             Terms<T>& own, Terms<T>* acc) {
   // The slots padded with the pad particle (outside every support: its terms are 0) to
   // whole vectors, so that no pair is left to a scalar remainder loop.
   constexpr int64_t lanes = 64 / sizeof(T);
