@@ -371,8 +371,12 @@ inline void fluid_pairs_simd(const Coef<T>& c, const Src<T>& s, int32_t* sel, in
     Terms<T> t;
     pair<T, KERNEL, VISC, ROT>(c, xa, ya, ua, va, pa, ia, da, f[o], f[o + 1], f[o + 2],
                                f[o + 3], f[o + 4], f[o + 5], f[o + 6], t);
-    ogx[k] = t.gx; ogy[k] = t.gy; omx[k] = t.mx; omy[k] = t.my; ofv[k] = t.fvr; ofd[k] = t.fdyn;
-    sgx += t.gx; sgy += t.gy; smx += t.mx; smy += t.my; sfv += t.fvr; sfd += t.fdyn;
+    ogx[k] = t.gx; ogy[k] = t.gy; ofv[k] = t.fvr; ofd[k] = t.fdyn;
+    sgx += t.gx; sgy += t.gy; sfv += t.fvr; sfd += t.fdyn;
+    if (VISC == 3) {  // Morris's terms (zero for the other viscosities)
+      omx[k] = t.mx; omy[k] = t.my;
+      smx += t.mx; smy += t.my;
+    }
   }
   own.gx += sgx; own.gy += sgy; own.mx += smx; own.my += smy; own.fvr += sfv; own.fdyn += sfd;
   for (int64_t k = 0; k < m; ++k) {
@@ -1112,13 +1116,15 @@ ffi::Error list_impl(ffi::AnyBuffer x, ffi::Result<ffi::AnyBuffer> idx,
 
 // SPHJAX_PART (0, 1, 2, 3) compiles one family of handlers alone (values, adjoint, tangent,
 // the neighbour list), so that sphjax.pairs.build compiles them in parallel; without it, all.
+// A family is its implementation in float and in double, bound alike.
+#define SPHJAX_FAMILY(NAME, IMPL, BINDING)                                       \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(NAME##F32, IMPL<float>, BINDING);                \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(NAME##F64, IMPL<double>, BINDING)
+
+// The sums: the sums out.
+#define SPHJAX_BINDING ffi::Ffi::Bind().SPHJAX_INPUTS.Ret<ffi::AnyBuffer>().SPHJAX_ATTRIBUTES
 #if !defined(SPHJAX_PART) || SPHJAX_PART == 0
-XLA_FFI_DEFINE_HANDLER_SYMBOL(SphjaxPairsF32, pairs_impl<float>,
-                              ffi::Ffi::Bind().SPHJAX_INPUTS.Ret<ffi::AnyBuffer>()
-                                  .SPHJAX_ATTRIBUTES);
-XLA_FFI_DEFINE_HANDLER_SYMBOL(SphjaxPairsF64, pairs_impl<double>,
-                              ffi::Ffi::Bind().SPHJAX_INPUTS.Ret<ffi::AnyBuffer>()
-                                  .SPHJAX_ATTRIBUTES);
+SPHJAX_FAMILY(SphjaxPairs, pairs_impl, SPHJAX_BINDING);
 #endif
 
 // The adjoint: the cotangent of out in; those of fields, fams and scalars out.
@@ -1126,8 +1132,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(SphjaxPairsF64, pairs_impl<double>,
   ffi::Ffi::Bind().SPHJAX_INPUTS.Arg<ffi::AnyBuffer>().Ret<ffi::AnyBuffer>()     \
       .Ret<ffi::AnyBuffer>().Ret<ffi::AnyBuffer>().SPHJAX_ATTRIBUTES
 #if !defined(SPHJAX_PART) || SPHJAX_PART == 1
-XLA_FFI_DEFINE_HANDLER_SYMBOL(SphjaxPairsVjpF32, pairs_vjp_impl<float>, SPHJAX_VJP_BINDING);
-XLA_FFI_DEFINE_HANDLER_SYMBOL(SphjaxPairsVjpF64, pairs_vjp_impl<double>, SPHJAX_VJP_BINDING);
+SPHJAX_FAMILY(SphjaxPairsVjp, pairs_vjp_impl, SPHJAX_VJP_BINDING);
 #endif
 
 // The tangent: the tangents of fields, fams and scalars in; that of out out.
@@ -1135,16 +1140,14 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(SphjaxPairsVjpF64, pairs_vjp_impl<double>, SPHJAX_
   ffi::Ffi::Bind().SPHJAX_INPUTS.Arg<ffi::AnyBuffer>().Arg<ffi::AnyBuffer>()     \
       .Arg<ffi::AnyBuffer>().Ret<ffi::AnyBuffer>().SPHJAX_ATTRIBUTES
 #if !defined(SPHJAX_PART) || SPHJAX_PART == 2
-XLA_FFI_DEFINE_HANDLER_SYMBOL(SphjaxPairsJvpF32, pairs_jvp_impl<float>, SPHJAX_JVP_BINDING);
-XLA_FFI_DEFINE_HANDLER_SYMBOL(SphjaxPairsJvpF64, pairs_jvp_impl<double>, SPHJAX_JVP_BINDING);
+SPHJAX_FAMILY(SphjaxPairsJvp, pairs_jvp_impl, SPHJAX_JVP_BINDING);
 #endif
 
-// The neighbour list (part 3): positions in; rows and the longest row's length out.
+// The neighbour list: positions in; rows and the longest row's length out.
 #define SPHJAX_LIST_BINDING                                                      \
   ffi::Ffi::Bind().Arg<ffi::AnyBuffer>().Ret<ffi::AnyBuffer>().Ret<ffi::AnyBuffer>() \
       .Attr<double>("cutoff").Attr<double>("length").Attr<double>("height")      \
       .Attr<bool>("periodic")
 #if !defined(SPHJAX_PART) || SPHJAX_PART == 3
-XLA_FFI_DEFINE_HANDLER_SYMBOL(SphjaxListF32, list_impl<float>, SPHJAX_LIST_BINDING);
-XLA_FFI_DEFINE_HANDLER_SYMBOL(SphjaxListF64, list_impl<double>, SPHJAX_LIST_BINDING);
+SPHJAX_FAMILY(SphjaxList, list_impl, SPHJAX_LIST_BINDING);
 #endif

@@ -45,7 +45,15 @@ from .blocks import in_blocks
 from .config import Scene
 from .walls import band_mask, images
 
-__all__ = ["Neighbours", "allocate", "list_sizes", "needs_rebuild", "rebuild", "brute_force_pairs"]
+__all__ = [
+    "Neighbours",
+    "allocate",
+    "list_sizes",
+    "needs_rebuild",
+    "rebuild",
+    "rebuilt",
+    "brute_force_pairs",
+]
 
 CAPACITY_MULTIPLIER = 1.25  # list slots: 1.25 × the longest list at allocation
 STRIPS_PER_CUTOFF = 6  # strip height r_c / 6: slots ≈ 1.13 × the circle's (measured)
@@ -375,12 +383,18 @@ def needs_rebuild(scene: Scene, x, nb: Neighbours):
 
 def rebuild(scene: Scene, x, nb: Neighbours) -> Neighbours:
     """Rebuild the list for ``x`` at its current capacity (jittable; overflow is recorded)."""
-    idx, longest, fullest = _build(scene, x, nb.width, nb.cell_depth)
+    return rebuilt(nb, x, *_build(scene, x, nb.width, nb.cell_depth))
+
+
+def rebuilt(nb: Neighbours, x, idx, longest, fullest=0) -> Neighbours:
+    """``nb`` with the rows ``idx`` built for ``x``: its longest list and fullest cell the
+    largest of any build so far (a build that uses no cells gives ``fullest`` 0)."""
     return eqx.tree_at(
         lambda m: (m.idx, m.reference_position, m.longest, m.fullest),
         nb,
-        (idx, x, jnp.maximum(nb.longest, longest), jnp.maximum(nb.fullest, fullest)),
-    )
+        (idx.astype(nb.idx.dtype), x, jnp.maximum(nb.longest, longest),
+         jnp.maximum(nb.fullest, fullest)),
+    )  # fmt: skip
 
 
 def brute_force_pairs(scene: Scene, x) -> set[tuple[int, int]]:

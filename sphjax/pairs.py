@@ -57,7 +57,6 @@ import warnings
 from pathlib import Path
 from typing import NamedTuple
 
-import equinox as eqx
 import jax
 import jax.extend as jex
 import jax.numpy as jnp
@@ -68,7 +67,7 @@ from .blocks import in_blocks
 from .config import GhostPressure, Scene, Viscosity
 from .equations import Fields, body_head, pair_sums
 from .kernels import Kernel
-from .neighbours import Neighbours, rebuild
+from .neighbours import Neighbours, rebuild, rebuilt
 from .walls import band_geometry, band_mask, image_map, images
 
 __all__ = [
@@ -506,8 +505,4 @@ def rebuild_list(scene: Scene, x, nb: Neighbours) -> Neighbours:
     )
     idx, longest = call(x, cutoff=float(scene.cutoff), length=float(scene.length),
                         height=float(scene.height), periodic=bool(scene.periodic_x))  # fmt: skip
-    return eqx.tree_at(
-        lambda m: (m.idx, m.reference_position, m.longest),
-        nb,
-        (idx.astype(nb.idx.dtype), x, jnp.maximum(nb.longest, longest)),
-    )
+    return rebuilt(nb, x, idx, longest)
