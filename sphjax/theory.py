@@ -1,5 +1,5 @@
 """Closed forms of the paper (§II, §IV): liquids, ω1, Re, We, stability and Blasius; the
-linear sloshing force on a swayed tank; and the linear tank on a structure (a tuned liquid
+linear sloshing force on a swayed tank and moment on a rolled one; and the linear tank on a structure (a tuned liquid
 damper) with its equivalent tuned-mass damper and Den Hartog's optimum.
 
 Table I liquids (SI): ρ [kg/m³], μ [Pa s], σ [N/m]. Characteristic length H (the still
@@ -24,6 +24,7 @@ __all__ = [
     "min_particles",
     "blasius_thickness",
     "sway_force_factor",
+    "roll_moment",
     "sloshing_mass",
     "coupled_frequencies",
     "structure_response",
@@ -127,6 +128,63 @@ def sway_force_factor(length: float, depth: float, omega: float, g: float = G, m
         wm2 = g * k * th
         total += 8.0 * th * omega**2 / (m * m * math.pi**2 * k * depth * (wm2 - omega**2))
     return total
+
+
+def _sech(x: float) -> float:
+    """1/cosh x without overflow."""
+    e = math.exp(-abs(x))
+    return 2.0 * e / (1.0 + e * e)
+
+
+def _csch(x: float) -> float:
+    """1/sinh x (x > 0) without overflow."""
+    e = math.exp(-x)
+    return 2.0 * e / (1.0 - e * e)
+
+
+def roll_moment(length: float, depth: float, pivot_y: float, omega: float, g: float = G,
+                modes: int = 200) -> float:  # fmt: skip
+    """m(ω) [m⁴/s² per rad]: the moment about the pivot that the liquid exerts on a tank
+    rolled as θ = Θ sin(ωt) (counter-clockwise) about a pivot on its centre line, ``pivot_y``
+    above the floor, in linear potential theory at steady state: M = ρ m(ω) Θ sin(ωt) per
+    metre of span, in phase with θ (the theory has no quadrature).
+
+    With x from the tank's centre, y from the floor and p = ``pivot_y``, the laboratory's
+    potential over the still domain is φ = θ' [−x (y − p)] + Σ_n sin(k_n x) Y_n(y, t),
+    k_n = (2n − 1)π/L: the rigid rotation's potential (which meets the side walls' normal
+    velocity −θ' (y − p)) and the antisymmetric modes, Y_n = A_n cosh(k_n y)/cosh(k_n H)
+    + B_n cosh(k_n (H − y))/sinh(k_n H). The floor's condition ∂φ/∂y = θ' x fixes
+    B_n = −2 X_n θ'/k_n, X_n = 4 (−1)^(n+1)/(k_n² L) the sine coefficients of x; the free
+    surface's φ_tt + g φ_y = 0 at y = H gives
+
+        A_n'' + ω_n² A_n = X_n [θ''' (H − p + 2/(k_n sinh k_n H)) + g θ'],
+        ω_n² = g k_n tanh(k_n H).
+
+    The moment on the tank is the weight's moment about the pivot less the rate of change of
+    the liquid's angular momentum about it, M = −ρ g ∫x dA − dL/dt, with d/dt ∫x dA = ∫φ_x dA
+    and L = ρ ∫(x φ_y − (y − p) φ_x) dA, each integral over the still domain in closed form.
+    As ω → 0 it is the static moment of the weight whose surface stays level,
+    g L H (L²/(12H) + H/2 − p) (the modes' sum gives the wedge's L³/12); for a pivot far
+    below (p → −∞), m/p² → ω² L H κ(ω), the swayed tank's force
+    (:func:`sway_force_factor`) times the lever. The first ``modes`` modes are summed."""
+    L, H, p, w2 = length, depth, pivot_y, omega * omega
+    # the rigid rotation's potential: ∫φ_x dA / θ', L / (ρ θ')
+    mom = -L * (H * H / 2 - p * H)
+    ang = L * (((H - p) ** 3 + p**3) / 3 - H * L * L / 12)
+    for j in range(modes):
+        k = (2 * j + 1) * math.pi / L
+        kh = k * H
+        sign = 1.0 if j % 2 == 0 else -1.0
+        xn = 4.0 * sign / (k * k * L)
+        th, sech, csch, half = math.tanh(kh), _sech(kh), _csch(kh), math.tanh(kh / 2)
+        a = xn * (g - w2 * (H - p + 2.0 * csch / k)) / (g * k * th - w2)
+        b = -2.0 * xn / k
+        int_y = a * th / k + b / k  # ∫ Y dy / θ'
+        int_yy = a * (H * th / k - (1.0 - sech) / (k * k)) + b * half / (k * k)  # ∫ y Y dy
+        jump = a * (1.0 - sech) - b * half  # Y(H) − Y(0)
+        mom += 2.0 * sign * int_y
+        ang += 2.0 * sign * (jump / (k * k) - (int_yy - p * int_y))
+    return -g * mom + w2 * ang
 
 
 def sloshing_mass(length: float, depth: float, mode: int = 1) -> float:
