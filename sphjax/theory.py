@@ -1,6 +1,7 @@
 """Closed forms of the paper (§II, §IV): liquids, ω1, Re, We, stability and Blasius; the
-linear sloshing force on a swayed tank and moment on a rolled one; and the linear tank on a structure (a tuned liquid
-damper) with its equivalent tuned-mass damper and Den Hartog's optimum.
+linear sloshing force on a swayed tank and moment on a rolled one; and the linear tank on a
+structure (a tuned liquid damper) with its equivalent tuned-mass damper and Den Hartog's
+optimum.
 
 Table I liquids (SI): ρ [kg/m³], μ [Pa s], σ [N/m]. Characteristic length H (the still
 depth) and velocity √(gH) (paper §II-B).

@@ -27,7 +27,7 @@ from sphjax.motion import body_force_field, frame
 from sphjax.neighbours import allocate
 from sphjax.run import run
 from sphjax.tank import TankLoads, plan_case
-from sphjax.theory import omega1, sway_force_factor
+from sphjax.theory import omega1, roll_moment, sway_force_factor
 
 G = 9.81
 
@@ -177,28 +177,50 @@ def test_sway_force_against_linear_theory():
     assert abs(kappa - want) <= 0.02 * want, (kappa, want)
 
 
+def _roll_component(length, depth, rows, theta, ratio, ramp, periods, pivot_y=0.0, **kw):
+    """(in-phase moment [N m/m], ρ0, ω) of a free-slip tank rolled about a pivot on its centre
+    line, ``pivot_y`` above the floor, at ω/ω1 = ``ratio``, ramped over ``ramp`` periods: the
+    moment's component at ω over the ``periods`` after the ramp (least squares, beside the
+    free first mode)."""
+    w1 = omega1(length, depth)
+    w = ratio * w1
+    scene, params = scenes.sloshing_tank(
+        length=length, depth=depth, height=3 * depth, rows=rows, amplitude=0.0, roll=theta,
+        omega=w, pivot=(length / 2, pivot_y), wall_condition=WallCondition.FREE_SLIP,
+        start="ramp", ramp_periods=ramp, **kw,
+    )  # fmt: skip
+    n, dt, every = plan_case(scene, params, ramp + periods, 400, 1.0)
+    res = run(scene, params, n_steps=n, dt=dt, record_every=every, observe=TankLoads((0.1,)))
+    t = np.asarray(res.records["t"], np.float64)
+    m = np.asarray(res.records["moment"], np.float64)
+    keep = t > ramp * 2 * np.pi / w
+    cols = [np.sin(w * t), np.cos(w * t), np.ones_like(t), np.sin(w1 * t), np.cos(w1 * t)]
+    coef, *_ = np.linalg.lstsq(np.stack(cols, axis=1)[keep], m[keep], rcond=None)
+    return coef[0], float(params.rho0), w
+
+
 def test_roll_moment_at_low_frequency_is_the_static_one():
     """Rolled slowly (ω/ω1 = 0.1, Θ = 2° about the floor's centre, ramped over half a
     period), the liquid keeps its surface level in the laboratory, and its moment on the
     tank is the static moment of its weight, whose centroid moves by the wedge's L²θ/(12H)
     and the rotation's (H/2 − p_y)θ: M = W (L²/(12 H) + H/2 − p_y) θ, W = ρ g L H. The
     moment's component in phase with θ over the next period within 3 % (measured −1.4 %; the
-    slosh's own (ω/ω1)² response adds about +1 % to the wedge's part)."""
-    length, depth = 0.2, 0.02
-    w1 = omega1(length, depth)
-    w, theta = 0.1 * w1, np.radians(2.0)
-    scene, params = scenes.sloshing_tank(
-        length=length, depth=depth, height=0.06, rows=5, amplitude=0.0, roll=theta, omega=w,
-        pivot=(0.1, 0.0), wall_condition=WallCondition.FREE_SLIP, start="ramp",
-        ramp_periods=0.5,
-    )  # fmt: skip
-    n, dt, every = plan_case(scene, params, 1.5, 400, 1.0)
-    res = run(scene, params, n_steps=n, dt=dt, record_every=every, observe=TankLoads((0.1,)))
-    t = np.asarray(res.records["t"], np.float64)
-    m = np.asarray(res.records["moment"], np.float64)
-    keep = t > np.pi / w
-    cols = [np.sin(w * t), np.cos(w * t), np.ones_like(t), np.sin(w1 * t), np.cos(w1 * t)]
-    coef, *_ = np.linalg.lstsq(np.stack(cols, axis=1)[keep], m[keep], rcond=None)
-    weight = float(params.rho0) * G * length * depth
-    want = weight * (length**2 / (12 * depth) + depth / 2) * theta
-    assert abs(coef[0] - want) <= 0.03 * want, (coef[0], want)
+    slosh's own response adds +1.0 % to it in linear theory, :func:`roll_moment`)."""
+    length, depth, theta = 0.2, 0.02, np.radians(2.0)
+    a, rho, _ = _roll_component(length, depth, 5, theta, 0.1, 0.5, 1.0)
+    want = rho * G * length * depth * (length**2 / (12 * depth) + depth / 2) * theta
+    assert abs(a - want) <= 0.03 * want, (a, want)
+
+
+def test_roll_moment_against_linear_theory():
+    """Rolled at ω/ω1 = 0.7 about a pivot 2H below the floor's centre, as a ship's tank is
+    (Θ = 0.5°, 8 rows, μ = 0.1 Pa s so that the first mode is lightly damped, ramped over 2
+    periods), the moment's component in phase with θ over the next 2 periods against linear
+    potential theory's ρ m(ω) Θ (:func:`sphjax.theory.roll_moment`), of which the slosh and
+    the frame's Euler force make half beside the static moment: within 3 % (measured −0.7 %;
+    −2.2 % about the floor's centre over 3 periods, where a first mode as fast as this
+    resolution's makes about −2 %). Without the Euler force it is −11 %."""
+    length, depth, theta, py = 0.2, 0.02, np.radians(0.5), -0.04
+    a, rho, w = _roll_component(length, depth, 8, theta, 0.7, 2, 2, pivot_y=py, mu=0.1)
+    want = rho * roll_moment(length, depth, py, w) * theta
+    assert abs(a - want) <= 0.03 * want, (a, want)
