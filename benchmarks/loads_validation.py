@@ -13,6 +13,10 @@
    floor's centre and 0.1 m below it: the moment's component in phase with θ against the
    static moment of the weight, W (L²/(12H) + H/2 − p_y) Θ (the surface level in the
    laboratory).
+3b. **Roll moment over frequency.** Rolled by small Θ (linear waves) at ω/ω1 away from the
+   resonances, ramped in over 2 periods, about a pivot 0.1 m below the floor's centre (and
+   on it): the moment's component at ω over the next 3 periods (fitted as the force is)
+   against linear potential theory's ρ m(ω) Θ (:func:`sphjax.theory.roll_moment`).
 4. **The energy budget** of the paper's glycerine case (A = 0.03 m, ω/ω1 = 1.2, no-slip, from
    tank rest, 3 periods) with each kernel: per period the closure error
    Δ(K + E) − ∫ (P_f − D) dt against the drive's work, the dissipated energy and the tank's
@@ -22,7 +26,10 @@
     python benchmarks/loads_validation.py --report docs/loads.json   # the tables into docs/loads.md
 
 ``--rows`` sets H/dx (default 12, the accurate preset); ``--quick`` runs H/dx = 6 and three
-frequencies.
+frequencies; ``--only NAME`` measures one table (its JSON then holds that one, and
+``--report`` rewrites that region alone):
+
+    python benchmarks/loads_validation.py --only roll_frequency --json docs/loads-roll.json
 """
 
 from __future__ import annotations
@@ -46,11 +53,12 @@ from sphjax.config import WallCondition  # noqa: E402
 from sphjax.loads import wall_pressure  # noqa: E402
 from sphjax.run import run  # noqa: E402
 from sphjax.tank import TankLoads, plan_case  # noqa: E402
-from sphjax.theory import G, omega1, sway_force_factor  # noqa: E402
+from sphjax.theory import G, omega1, roll_moment, sway_force_factor  # noqa: E402
 
 LENGTH, DEPTH, RHO, MU = 1.0, 0.06, 1261.0, 0.934
 RATIOS = (0.3, 0.5, 0.7, 1.4, 2.0)
 QUICK_RATIOS = (0.5, 0.7, 1.4)
+ROLL_RATIOS = (0.5, 0.7, 1.4, 2.0)
 RAMP, FIT = 2, 3  # periods of ramp, then periods fitted
 RECORDS_PER_PERIOD = 400
 
@@ -99,25 +107,52 @@ def sway_case(ratio: float, rows: int) -> dict:
     )  # fmt: skip
 
 
-def roll_case(pivot_y: float, rows: int, ratio: float = 0.1) -> dict:
+def roll_angle_for(ratio: float) -> float:
+    """Θ [degrees] of a roll at ω/ω1: the tilted floor drives the first mode as a sway of
+    g Θ / ω² would, so Θ is smaller than A/L by far for waves as linear (0.1° near the first
+    mode, 0.2° beyond)."""
+    return 0.1 if 0.6 < ratio < 1.6 else 0.2
+
+
+def roll_case(pivot_y: float, rows: int, ratio: float = 0.1, degrees: float = 2.0,
+              ramp: float = 0.5, fit: float = 1.0) -> dict:  # fmt: skip
+    """The moment's component at ω (in phase with θ, and in quadrature) of the tank rolled by
+    ``degrees`` at ω/ω1 = ``ratio`` about (L/2, ``pivot_y``), over ``fit`` periods after a
+    ramp of ``ramp``, against the static moment and linear theory."""
     w1 = omega1(LENGTH, DEPTH)
-    omega, theta = ratio * w1, math.radians(2.0)
+    omega, theta = ratio * w1, math.radians(degrees)
     scene, params = scenes.sloshing_tank(
         length=LENGTH, depth=DEPTH, rows=rows, rho0=RHO, mu=MU, amplitude=0.0, roll=theta,
         omega=omega, pivot=(LENGTH / 2, pivot_y), wall_condition=WallCondition.FREE_SLIP,
-        start="ramp", ramp_periods=0.5,
+        start="ramp", ramp_periods=ramp,
     )  # fmt: skip
-    n, dt, every = plan_case(scene, params, 1.5, RECORDS_PER_PERIOD, 1.0)
+    n, dt, every = plan_case(scene, params, ramp + fit, RECORDS_PER_PERIOD, 1.0)
     t0 = time.perf_counter()
     res = run(scene, params, n_steps=n, dt=dt, record_every=every, observe=TankLoads((0.5,)))
     wall = time.perf_counter() - t0
     t = np.asarray(res.records["t"], np.float64)
     m = np.asarray(res.records["moment"], np.float64)
-    a, b = fit_component(t[t > math.pi / omega], m[t > math.pi / omega], omega, w1)
-    want = RHO * G * LENGTH * DEPTH * (LENGTH**2 / (12 * DEPTH) + DEPTH / 2 - pivot_y) * theta
-    return dict(omega_ratio=ratio, pivot_y=pivot_y, rows=rows, moment_theory=want,
-                moment_sph=a, quadrature=b, error=a / want - 1.0, steps=int(res.n_steps),
+    keep = t > ramp * 2 * math.pi / omega
+    a, b = fit_component(t[keep], m[keep], omega, w1)
+    static = RHO * G * LENGTH * DEPTH * (LENGTH**2 / (12 * DEPTH) + DEPTH / 2 - pivot_y) * theta
+    linear = RHO * roll_moment(LENGTH, DEPTH, pivot_y, omega) * theta
+    return dict(omega_ratio=ratio, pivot_y=pivot_y, degrees=degrees, rows=rows,
+                moment_theory=static, moment_linear=linear, moment_sph=a, quadrature=b,
+                error=a / static - 1.0, error_linear=a / linear - 1.0, steps=int(res.n_steps),
                 wall_s=wall)  # fmt: skip
+
+
+def roll_frequency_cases(rows: int) -> list[dict]:
+    """The roll over frequency about the pivot below the floor, a second amplitude at
+    ω/ω1 = 0.7, and two frequencies about the floor's centre."""
+    plan = [(-0.1, r, roll_angle_for(r)) for r in ROLL_RATIOS]
+    plan += [(-0.1, 0.7, 2 * roll_angle_for(0.7)), (0.0, 0.7, roll_angle_for(0.7)),
+             (0.0, 1.4, roll_angle_for(1.4))]  # fmt: skip
+    out = []
+    for py, r, deg in plan:
+        out.append(roll_case(py, rows, r, deg, RAMP, FIT))
+        print(json.dumps(out[-1]), flush=True)
+    return out
 
 
 def energy_case(rows: int, kernel: str) -> dict:
@@ -190,6 +225,20 @@ def roll_table(cases) -> str:
     return markdown_table("The roll moment's amplitude at Θ = 2°:", cols, rows)
 
 
+def roll_frequency_table(cases) -> str:
+    rows = [
+        [f"{c['omega_ratio']:g}", f"{c['pivot_y']:g}", f"{c['degrees']:g}",
+         f"{c['moment_theory']:.4g}", f"{c['moment_linear']:.4g}", f"{c['moment_sph']:.4g}",
+         f"{100 * c['error_linear']:+.1f} %", f"{c['quadrature'] / abs(c['moment_linear']):+.3f}",
+         c["rows"], c["steps"], f"{c['wall_s']:.0f}"]
+        for c in cases
+    ]  # fmt: skip
+    cols = ["ω/ω1", "pivot y [m]", "Θ [°]", "static M [N m/m]", "linear theory [N m/m]",
+            "sphjax [N m/m]", "error", "quadrature / theory", "H/dx", "steps",
+            "wall [s]"]  # fmt: skip
+    return markdown_table("The roll moment's component in phase with θ:", cols, rows)
+
+
 def energy_table(cases) -> str:
     rows = [
         [c["kernel"], c["rows"], p["period"], f"{p['dissipated']:.3f}", f"{p['tank_work']:.3f}",
@@ -202,7 +251,24 @@ def energy_table(cases) -> str:
 
 
 RENDER = {"sway": sway_table, "hydrostatic": hydrostatic_table, "roll": roll_table,
-          "energy": energy_table}  # fmt: skip
+          "roll_frequency": roll_frequency_table, "energy": energy_table}  # fmt: skip
+
+
+def measure(name: str, rows: int, quick: bool):
+    """One table's entry, measured at H/dx = ``rows``."""
+    if name == "sway":
+        out = []
+        for r in QUICK_RATIOS if quick else RATIOS:
+            out.append(sway_case(r, rows))
+            print(json.dumps(out[-1]), flush=True)
+        return out
+    if name == "hydrostatic":
+        return hydrostatic_case(rows)
+    if name == "roll":
+        return [roll_case(py, rows) for py in (0.0, -0.1)]
+    if name == "roll_frequency":
+        return roll_frequency_cases(rows)
+    return [energy_case(rows, k) for k in ("gaussian", "wendland-c2")]
 
 
 def main(argv=None):
@@ -210,24 +276,19 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rows", type=int, default=12)
     ap.add_argument("--quick", action="store_true", help="H/dx = 6, three frequencies")
+    ap.add_argument("--only", choices=sorted(RENDER), default=None, help="measure one table")
     add_arguments(ap, os.path.join(DOCS, "loads.md"))
     a = ap.parse_args(argv)
     if a.report:
         report(a.report, a.page, "loads_validation", RENDER)
         return 0
     rows = 6 if a.quick else a.rows
-    sway = []
-    for r in QUICK_RATIOS if a.quick else RATIOS:
-        sway.append(sway_case(r, rows))
-        print(json.dumps(sway[-1]), flush=True)
-    hydro = hydrostatic_case(rows)
-    roll = [roll_case(py, rows) for py in (0.0, -0.1)]
-    print(roll_table(roll), flush=True)
-    energy = [energy_case(rows, k) for k in ("gaussian", "wendland-c2")]
-    print(sway_table(sway), hydrostatic_table(hydro), energy_table(energy), sep="\n", flush=True)
+    out = {}
+    for name in [a.only] if a.only else list(RENDER):
+        out[name] = measure(name, rows, a.quick)
+        print(RENDER[name](out[name]), flush=True)
     if a.json:
-        write_json(a.json, dict(meta("loads_validation", argv, **vars(a)), sway=sway,
-                                hydrostatic=hydro, roll=roll, energy=energy))  # fmt: skip
+        write_json(a.json, dict(meta("loads_validation", argv, **vars(a)), **out))
     return 0
 
 
