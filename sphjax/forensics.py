@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import functools
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -14,7 +15,7 @@ from .config import Params, Scene
 from .scan import simulate_jit
 from .state import State
 
-__all__ = ["causes", "blown_up", "locate", "diagnose"]
+__all__ = ["causes", "blown_up", "locate", "diagnose", "diagnose_members"]
 
 
 def causes(scene: Scene, x, v, d, xp=np):
@@ -70,3 +71,18 @@ def diagnose(scene: Scene, state: State, when: str, b) -> str | None:
                 f"{member}particle {where[-1]} at {x[tuple(where)]}"
             )
     return None
+
+
+def diagnose_members(scene: Scene, state: State, when: str, among) -> dict[int, str]:
+    """{member: message} of the members of a batch ``state`` [B, ...] that have blown up
+    (:func:`causes`), looked at among ``among`` [B] (bool) only: each message as
+    :func:`diagnose` words it, naming the member."""
+    x, v, d = (np.asarray(a) for a in (state.x, state.v, state.delta))
+    bad = np.zeros(x.shape[0], bool)
+    for _, b in causes(scene, x, v, d):
+        bad |= np.any(b, axis=-1)
+    out = {}
+    for i in np.flatnonzero(bad & np.asarray(among, bool)):
+        one = jax.tree.map(lambda a, i=i: np.asarray(a)[i], state)
+        out[int(i)] = diagnose(scene, one, when, None).replace("): ", f"): member {i}, ", 1)
+    return out

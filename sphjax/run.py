@@ -22,6 +22,7 @@ from .checkpoint import save as _save_checkpoint
 from .checks import check_run
 from .config import ConfigError, Params, Scene, batch_size
 from .forensics import diagnose as _diagnose
+from .forensics import diagnose_members as _diagnose_members
 from .forensics import locate as _locate
 from .integrate import stable_dt
 from .neighbours import Neighbours, allocate, enlarged
@@ -91,8 +92,10 @@ class RunResult:
     longest_chunk: the most steps one chunk advanced; compile_time: seconds of wall_time spent
     tracing and compiling (JAX's compile events during the run); snapshots: what
     ``snapshot`` returned every ``snapshot_every`` steps, stacked on axis 0 (empty without
-    ``snapshot``); member_steps: the steps each member took when ``run`` was given them
-    (else None: every member took ``n_steps``).
+    ``snapshot``); member_steps: the steps each member took when ``run`` was given them or
+    held members that blew up (``on_blowup="hold"``; else None: every member took
+    ``n_steps``); blown: {member: the blow-up's message} of the members held after a
+    blow-up (``on_blowup="hold"``; their ``member_steps`` the step they were held at).
     """
 
     state: State
@@ -108,6 +111,7 @@ class RunResult:
     longest_chunk: int = 0
     compile_time: float = 0.0
     member_steps: np.ndarray | None = None
+    blown: dict = dataclasses.field(default_factory=dict)
 
     @property
     def rerun_share(self) -> float:
@@ -189,6 +193,7 @@ def run(
     mesh: jax.sharding.Mesh | None = None,
     member_block: int | None = None,
     member_steps=None,
+    on_blowup: str = "raise",
 ) -> RunResult:
     """Run ``scene`` with ``params`` (one set, or a batch from :func:`stack_params`).
 
@@ -219,6 +224,19 @@ def run(
     multiple of ``record_every`` and at most the run's ``n_steps``); a member that has taken
     its steps is held, and its later records are NaN. In blocks of one a held member costs
     nothing, so members of different durations need not all take the longest one's steps.
+    ``on_blowup`` (a batch only): ``"raise"`` (default) raises :class:`SimulationError` at
+    the first blow-up of any member; ``"hold"`` holds a member that blew up instead, as a
+    member that has taken its ``member_steps`` is held: the chunk where it blew up is re-run
+    from its start with that member kept at the chunk's start (its last sane state, its
+    records from there NaN; ``RunResult.blown`` names it and the blow-up, ``member_steps``
+    the step it was held at), and the other members go on. A held member's state never
+    reaches the others: its lists' overflow and sizes are its carry's, and in blocks of one
+    (the CPU default of the ensembles) the others' records are bit for bit those of a batch
+    without it; in a vmapped block it is still stepped from its held state, its results
+    discarded, and shares the block's rebuild decision (the others the same to rounding).
+    A blown member that also overflowed its list is held, its list not enlarged (a
+    clustering member's list is no size for the others). Not with ``checkpoint`` or
+    ``resume``.
     """
     t0, compiled0 = time.perf_counter(), _COMPILE_SECONDS[0]
     b = batch_size(params)
@@ -236,7 +254,10 @@ def run(
         snapshot_every=snapshot_every,
         checkpoint_every=checkpoint_every,
         member_steps=member_steps,
+        on_blowup=on_blowup,
     )
+    if plan.hold and (checkpoint is not None or resume is not None):
+        raise ConfigError("on_blowup='hold' writes no checkpoint and resumes none: drop one")
     advance = chunk_runner(b, mesh, member_block)
     driver = _Driver(scene, params, plan, observe, advance, t0=t0, compiled0=compiled0)
     if resume is not None:
@@ -288,6 +309,7 @@ class RunPlan:
     checkpoint_every: int
     batch: int | None
     member_steps: np.ndarray | None = None
+    hold: bool = False
 
     @classmethod
     def make(
@@ -305,6 +327,7 @@ class RunPlan:
         snapshot_every,
         checkpoint_every,
         member_steps=None,
+        on_blowup="raise",
     ) -> RunPlan:
         """The plan of :func:`run`'s arguments (refused as :func:`run` documents)."""
         n_steps, dt = choose_dt(scene, params, t_end, n_steps, dt, dt_factor, allow_unstable_dt)
@@ -324,6 +347,7 @@ class RunPlan:
         b = batch_size(params)
         if member_steps is not None:
             member_steps = _checked_member_steps(member_steps, b, n_steps, record_every)
+        _check_on_blowup(on_blowup, b, n_steps, record_every)
         return cls(
             n_steps=n_steps,
             dt=dt,
@@ -333,6 +357,7 @@ class RunPlan:
             checkpoint_every=checkpoint_every,
             batch=b,
             member_steps=member_steps,
+            hold=on_blowup == "hold",
         )
 
     @property
@@ -361,6 +386,25 @@ class RunPlan:
     def checkpoint_due(self, n_chunks: int, done: int) -> bool:
         """Is a checkpoint written after the ``n_chunks``-th chunk, ``done`` steps in?"""
         return n_chunks % self.checkpoint_every == 0 or done == self.n_steps
+
+
+ON_BLOWUP = ("raise", "hold")
+
+
+def _check_on_blowup(on_blowup, b, n_steps, record_every) -> None:
+    """Refuse an ``on_blowup`` that is not one of :data:`ON_BLOWUP`, or ``"hold"`` where a
+    member cannot be held: one system, or a tail shorter than one record."""
+    if on_blowup not in ON_BLOWUP:
+        raise ConfigError(f"on_blowup={on_blowup!r} must be one of {ON_BLOWUP}")
+    if on_blowup == "raise":
+        return
+    if b is None:
+        raise ConfigError("on_blowup='hold' applies to a batch (params from stack_params)")
+    if n_steps % record_every:
+        raise ConfigError(
+            f"on_blowup='hold' needs n_steps={n_steps} to be a multiple of record_every="
+            f"{record_every}: give n_steps={n_steps + record_every - n_steps % record_every}"
+        )
 
 
 def _checked_member_steps(member_steps, b, n_steps, record_every) -> np.ndarray:
@@ -401,6 +445,12 @@ class _Driver:
         self.enlargements = self.rerun_steps = self.longest_chunk = 0
         self.records: list = []
         self.snapshots: list = []
+        # the steps each member takes: its member_steps, or where it was held after a blow-up
+        steps = plan.member_steps
+        if plan.hold and steps is None:
+            steps = np.full(plan.batch, plan.n_steps, np.int64)
+        self.steps = None if steps is None else np.array(steps, np.int64)
+        self.blown: dict[int, str] = {}
 
     def broadcast(self, nb: Neighbours) -> Neighbours:
         """One system's list, as every member's in a batch."""
@@ -461,18 +511,20 @@ class _Driver:
         # end), is advanced by the one program of a full chunk with its first k/record_every
         # records active; others (a tail shorter than a record) by a program of their own.
         plan = self.plan
-        own = plan.member_steps is not None
+        own = self.steps is not None
         masked = record_every == plan.record_every and (own or self.advance is simulate_jit)
         full = min(plan.chunk_steps, plan.n_steps - plan.n_steps % record_every)
-        extra = {}
-        if masked:
-            active = np.int32(k // record_every)
-            if own:  # each member's records left, at most the chunk's
-                left = (plan.member_steps - self.done) // record_every
-                active = np.clip(left, 0, active).astype(np.int32)
-            extra = dict(active_records=active)
 
-        def attempt():
+        def active():
+            if not masked:
+                return {}
+            n = np.int32(k // record_every)
+            if own:  # each member's records left, at most the chunk's
+                left = (self.steps - self.done) // record_every
+                n = np.clip(left, 0, n).astype(np.int32)
+            return dict(active_records=n)
+
+        def once():
             out = self.advance(
                 self.scene,
                 self.params,
@@ -483,7 +535,7 @@ class _Driver:
                 observe=self.observe,
                 record_every=record_every,
                 batched=self.plan.batched,
-                **extra,
+                **active(),
             )
             state, nb, rec, count = _gathered(out)
             if masked and k < full:  # the active records only (on the host: no program)
@@ -491,6 +543,12 @@ class _Driver:
                 cut = (slice(None), slice(0, m)) if plan.batched else slice(0, m)
                 rec = jax.tree.map(lambda a, cut=cut: np.asarray(a)[cut], rec)
             return state, nb, rec, count
+
+        def attempt():  # re-run, the members that blew up held, until none does
+            out = once()
+            while plan.hold and self.hold_blown(out[0], k):
+                out = once()
+            return out
 
         def overflowed(out):
             over = bool(jnp.any(out[1].overflowed))
@@ -509,6 +567,18 @@ class _Driver:
         )  # fmt: skip
         return out
 
+    def hold_blown(self, state: State, k: int) -> bool:
+        """Hold the members still running that have blown up in ``state``, ``k`` steps
+        after the carry (from the carry on: their steps end at ``done``, their blow-up in
+        ``blown``), counting the chunk as re-run. Whether any was."""
+        when = f"between steps {self.done} and {self.done + k}"
+        new = _diagnose_members(self.scene, state, when, self.steps > self.done)
+        for i, message in new.items():
+            self.steps[i] = self.done
+            self.blown[i] = message
+        self.rerun_steps += k if new else 0
+        return bool(new)
+
     def check(self, state: State, k: int) -> None:
         """Raise :class:`SimulationError` if ``state``, ``k`` steps after the carry, has blown
         up, naming the first bad step (the chunk re-run from the carry to find it)."""
@@ -516,7 +586,7 @@ class _Driver:
         problem = _diagnose(self.scene, state, f"between steps {done} and {done + k}", b)
         if problem:
             self.rerun_steps += k
-            left = None if self.plan.member_steps is None else self.plan.member_steps - done
+            left = None if self.steps is None else self.steps - done
             located = _locate(
                 self.scene, self.params, self.state, self.nb, self.dt, k, done, b, left
             )
@@ -531,8 +601,8 @@ class _Driver:
         self.state, self.nb = state, nb
         if record_every == self.plan.record_every:
             rec = jax.device_get(rec)
-            if self.plan.member_steps is not None:  # a held member's records: NaN
-                rec = _held_as_nan(rec, self.plan.member_steps, self.done, record_every)
+            if self.steps is not None:  # a held member's records: NaN
+                rec = _held_as_nan(rec, self.steps, self.done, record_every)
             self.records.append(rec)
         self.rebuilds += int(count)
         self.done += k
@@ -552,7 +622,8 @@ class _Driver:
             rerun_steps=self.rerun_steps,
             longest_chunk=self.longest_chunk,
             compile_time=_COMPILE_SECONDS[0] - self.compiled0,
-            member_steps=self.plan.member_steps,
+            member_steps=None if self.steps is None else self.steps.copy(),
+            blown=dict(self.blown),
         )
 
     def checkpoint(self) -> Checkpoint:

@@ -126,3 +126,48 @@ def test_chunk_bound_keeps_whole_records():
     k = chunk_bound(15_000, 500)
     assert k % 500 == 0 and 0 < k * 15_000 <= CHUNK_PARTICLE_STEPS
     assert chunk_bound(15_000, 500, members=16) == 500  # one record at least
+
+
+@pytest.mark.parametrize("block", [1, None])
+def test_members_that_blow_up_are_held_and_the_others_go_on(tank, block):
+    """``on_blowup="hold"``: of a batch of four, member 1 (Δt 8× the stable step: its list
+    overflows on the way, at step ~12) and member 3 (4×: at step ~41) blow up and are held
+    at the start of their chunk, their records NaN from there; members 0 and 2 end as the
+    batch of the two alone does (bit for bit in blocks of one, to rounding vmapped), with
+    the same lists: neither the blown members' NaN positions nor their overflow reach them
+    (no enlargement)."""
+    scene, params = tank
+    limit = float(sj.stable_dt(scene, params))
+    obs = lambda sc, p, s: {"ymax": jnp.max(s.x[:, 1]), "x": s.x}
+    kw = dict(n_steps=120, record_every=20, chunk_steps=20, observe=obs, member_block=block,
+              allow_unstable_dt=True)  # fmt: skip
+    other = params.replace(alpha=2 * params.alpha)
+    four = sj.stack_params([params, params, other, params])
+    res = sj.run(scene, four, dt=[limit, 8 * limit, limit, 4 * limit], on_blowup="hold", **kw)
+    two = sj.run(scene, sj.stack_params([params, other]), dt=[limit, limit], **kw)
+    assert sorted(res.blown) == [1, 3]
+    assert re.match(r"blow-up: .* between steps 40 and 60 .*: member 3, particle \d+", res.blown[3])
+    np.testing.assert_array_equal(res.member_steps, [120, 0, 120, 40])
+    y = res.records["ymax"]
+    assert np.all(np.isnan(y[1])) and np.all(np.isfinite(y[3, :2])) and np.all(np.isnan(y[3, 2:]))
+    assert np.all(np.isfinite(y[[0, 2]])) and np.isfinite(np.asarray(res.state.x)).all()
+    sane, alone = res.records["x"][[0, 2]], two.records["x"]
+    if block == 1:
+        np.testing.assert_array_equal(sane, alone)
+    else:  # a held member still shares its block's rebuild decision
+        np.testing.assert_allclose(sane, alone, rtol=0, atol=1e-6)
+    assert res.n_retries == two.n_retries == 0
+    assert res.neighbours.width == two.neighbours.width
+
+
+def test_on_blowup_is_checked_before_compute(tank, tmp_path):
+    scene, params = tank
+    batch = sj.stack_params([params, params])
+    with pytest.raises(sj.ConfigError, match="on_blowup='skip' must be one of"):
+        sj.run(scene, batch, n_steps=20, on_blowup="skip")
+    with pytest.raises(sj.ConfigError, match="applies to a batch"):
+        sj.run(scene, params, n_steps=20, on_blowup="hold")
+    with pytest.raises(sj.ConfigError, match="give n_steps=40"):
+        sj.run(scene, batch, n_steps=30, record_every=20, on_blowup="hold")
+    with pytest.raises(sj.ConfigError, match="writes no checkpoint"):
+        sj.run(scene, batch, n_steps=20, on_blowup="hold", checkpoint=tmp_path / "c.h5")
