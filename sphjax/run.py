@@ -581,8 +581,12 @@ class _Driver:
 
     def check(self, state: State, k: int) -> None:
         """Raise :class:`SimulationError` if ``state``, ``k`` steps after the carry, has blown
-        up, naming the first bad step (the chunk re-run from the carry to find it)."""
+        up, naming the first bad step (the chunk re-run from the carry to find it). Holding
+        blown members (``on_blowup="hold"``), none that still runs is: nothing to check (a
+        held member may be bad from the start on)."""
         done, b = self.done, self.plan.batch
+        if self.plan.hold:
+            return
         problem = _diagnose(self.scene, state, f"between steps {done} and {done + k}", b)
         if problem:
             self.rerun_steps += k
