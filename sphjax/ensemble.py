@@ -53,7 +53,7 @@ from .integrate import prime
 from .kernels import kernel_w
 from .neighbours import Neighbours, allocate, enlarged, list_sizes
 from .objective import Evaluation
-from .retry import retry_overflow
+from .retry import SimulationError, retry_overflow
 from .run import chunk_bound, run, simulate
 from .scan import resolve_member_block, simulate_members
 from .state import State, initial_state
@@ -71,6 +71,9 @@ __all__ = [
     "agreeing",
     "standard_error",
     "spread",
+    "MAX_BLOWN_SHARE",
+    "check_blown_share",
+    "dropped_members",
 ]
 
 FILTERS = ("none", "reset", "smooth")
@@ -182,6 +185,46 @@ def tangent_filter(scene: Scene, every: int, mode: str = "smooth", passes: int =
     return between
 
 
+# The largest share of an evaluation's pairs (members, forward) that may blow up and be left
+# out of it (EnsembleObjective.max_blown_share): more, or fewer than 2 pairs left, and the
+# evaluation raises.
+MAX_BLOWN_SHARE = 0.5
+
+
+def check_blown_share(value) -> float:
+    """``value`` as a float, refused (:class:`ConfigError` naming the field, the value and a
+    fix) unless in [0, 1): the share of an evaluation's pairs that may blow up."""
+    try:
+        ok = math.isfinite(float(value)) and 0 <= float(value) < 1
+    except (TypeError, ValueError):
+        ok = False
+    if not ok or isinstance(value, bool):
+        raise ConfigError(
+            f"max_blown_share={value!r} must be in [0, 1): the share of the pairs that may "
+            f"blow up and be left out (e.g. {MAX_BLOWN_SHARE}; 0: any blow-up ends the call)"
+        )
+    return float(value)
+
+
+def dropped_members(blown: dict, members: int, share: float, what: str) -> dict[int, str]:
+    """{member: message} of the members (pairs) left out of an evaluation of ``members``
+    whose runs ``blown`` ({run: message}, from :func:`sphjax.run.run` with
+    ``on_blowup="hold"``; run j is member j mod ``members``) blew up. More than ``share``
+    of them, or fewer than 2 left, raise :class:`sphjax.run.SimulationError` naming ``what``
+    blew up (the first blow-up's message with it)."""
+    out: dict[int, str] = {}
+    for j in sorted(blown):
+        out.setdefault(j % members, blown[j])
+    left = members - len(out)
+    if out and (len(out) > share * members or left < 2):
+        first = next(iter(out.values()))
+        raise SimulationError(
+            f"{len(out)} of the {members} {what} blew up (members {sorted(out)}), more than "
+            f"max_blown_share={share:g} of them or fewer than 2 left: {first}"
+        )
+    return out
+
+
 ESTIMATORS = ("perturbation", "tangent")
 ENSEMBLE_LOSSES = ("members", "mean")
 
@@ -233,8 +276,19 @@ class EnsembleObjective:
     The forward runs (``values``, and the gradients of "perturbation") advance in chunks of
     ``chunk_steps`` steps (default: :func:`sphjax.run.chunk_bound` of all the runs
     together) through :func:`sphjax.run.run`: a chunk whose lists overflow is re-run alone,
-    from its start, with larger lists, and a blow-up raises
-    :class:`sphjax.run.SimulationError` naming its step, member and particle;
+    from its start, with larger lists. A run that blows up is held there
+    (``on_blowup="hold"`` of :func:`sphjax.run.run`: the other runs go on as they would
+    without it) and its member left out of the call: with "perturbation" its pair (both of
+    its runs, as the estimate pairs them; all 2d of them with ``ensemble_loss="mean"``), so
+    that the estimate, its spread and ⟨L⟩ are those of the pairs left; forward, the member
+    itself. The evaluation's ``dropped`` names the members left out ({member: the blow-up's
+    message, which names the run's index in the call's batch}) and its ``records``,
+    ``losses``, ``rows`` and ``grads`` hold the others alone. More than
+    ``max_blown_share`` of the members (default 0.5), or fewer than 2 left, raise
+    :class:`sphjax.run.SimulationError` naming them and the first blow-up; with
+    ``max_blown_share=0`` any blow-up raises, naming its step, run and particle. (The
+    "tangent" estimator's runs are one program, not checked: a blow-up there gives a
+    non-finite estimate.)
     ``progress(done, total)`` is called after each chunk (steps of the call's runs, from 0
     again in each call: :class:`sphjax.progress.Progress` draws it). ``reruns``
     counts the list enlargements so far (each re-runs one chunk; with "tangent", whose runs
@@ -280,9 +334,11 @@ class EnsembleObjective:
     misfit_scale: float = 1.0
     chunk_steps: int | None = None
     progress: Callable[[int, int], None] | None = None
+    max_blown_share: float = MAX_BLOWN_SHARE
 
     def __post_init__(self):
         self.names = _check_names(self.params, self.names)
+        self.max_blown_share = check_blown_share(self.max_blown_share)
         if self.mesh is not None and len(self.mesh.axis_names) != 1:
             raise ConfigError(f"mesh must have one axis (the runs), not {self.mesh.axis_names}")
         self._block = resolve_member_block(self.member_block)
@@ -403,21 +459,24 @@ class EnsembleObjective:
 
     def _perturbations(self, scored, mean_square):
         """(rows, estimate) of the perturbation estimator: ``rows(values)``, the parameter
-        rows [runs, d] of a gradient's runs, and ``estimate(values, records)``, (the runs'
-        losses, the members' estimates [M, d], the objective) from their records."""
+        rows [runs, d] of a gradient's runs, and ``estimate(values, records, xi)``, (the runs'
+        losses, the members' estimates [M', d], the objective) from the records of the runs
+        of the M' members whose directions are ``xi`` [M', d] (all M, or those left after a
+        blow-up), in the runs' order."""
         names, m, sigma, misfit = self.names, self.members, self.sigma, self.misfit
-        xi = jnp.asarray(self.directions, self.params.dtype)
+        dirs = jnp.asarray(self.directions, self.params.dtype)
 
-        def perturbation(values, records):
+        def perturbation(values, records, xi):
+            m = xi.shape[0]
             losses, value = scored(records)
             lp, lm = losses[:m], losses[m:]
             glog = ((lp - lm) / (2 * sigma))[:, None] * xi  # [M, d]: d⟨L⟩/dlog θ, per pair
             return losses, glog / values[None], value
 
-        def perturbation_of_mean(values, records):
+        def perturbation_of_mean(values, records, xi):
             # Each parameter in turn at θ e^(±σ), all M members there from their own starts:
             # central differences of the loss of the members' mean misfit.
-            d = len(names)
+            d, m = len(names), xi.shape[0]
             mis = jax.vmap(misfit)(records)
             mis = mis.reshape((2, d, m) + mis.shape[1:])
             ends = mean_square(jnp.mean(mis, axis=2), 2)  # [2, d]: up, down
@@ -435,7 +494,8 @@ class EnsembleObjective:
         def rows(values):
             """The parameter rows [runs, d] of a gradient's runs, in their records' order."""
             if not self.pooled:
-                return jnp.concatenate([values[None] * jnp.exp(s * sigma * xi) for s in (1, -1)])
+                return jnp.concatenate([values[None] * jnp.exp(s * sigma * dirs)
+                                        for s in (1, -1)])  # fmt: skip
             d = len(names)
             ends = values[None] * jnp.exp(sigma * jnp.concatenate([jnp.eye(d), -jnp.eye(d)]))
             return jnp.repeat(ends, m, axis=0)  # [2dM, d]: each row's M members together
@@ -480,13 +540,15 @@ class EnsembleObjective:
         d = 1 if shard is None else shard.size
         return shard, block if block is not None and (b // d) % block == 0 else None
 
-    def _forward(self, pvals) -> tuple[dict, dict]:
-        """(records, counts) of forward runs with parameter rows ``pvals`` [B, d], B a
+    def _forward(self, pvals) -> tuple[dict, dict, dict]:
+        """(records, counts, blown) of forward runs with parameter rows ``pvals`` [B, d], B a
         multiple of M, the members' starts repeated: by :func:`sphjax.run.run` in chunks of
         ``chunk_steps``, so that a chunk whose lists overflow is re-run alone with larger ones
-        (counted in ``reruns``, and kept for the later calls) and a blow-up is named at its
-        chunk (:class:`sphjax.run.SimulationError`). ``counts``: the call's ``reruns``,
-        ``rerun_steps`` and ``rebuilds``."""
+        (counted in ``reruns``, and kept for the later calls). A run that blows up is held
+        (``on_blowup="hold"``: the others go on, unaffected) and named in ``blown`` ({run:
+        message}); with ``max_blown_share`` 0 it raises :class:`sphjax.run.SimulationError`
+        naming its chunk. ``counts``: the call's ``reruns``, ``rerun_steps`` and
+        ``rebuilds``."""
         pvals = jnp.asarray(pvals)
         b = pvals.shape[0]
         pb, nb0 = self._batch(pvals, self._nb1)
@@ -498,6 +560,7 @@ class EnsembleObjective:
             observe=self.observe, record_every=self.record_every, state=states,
             neighbours=nb0, chunk_steps=chunk, mesh=shard, member_block=blk,
             allow_unstable=self.allow_unstable, progress=self.progress,
+            on_blowup="hold" if self.max_blown_share > 0 else "raise",
         )  # fmt: skip
         if res.n_retries:  # later calls start from the enlarged list
             self.reruns += res.n_retries
@@ -505,7 +568,17 @@ class EnsembleObjective:
             self._nb1 = allocate(self.scene, self.starts.x[0], **list_sizes(one))
         counts = dict(reruns=int(res.n_retries), rerun_steps=int(res.rerun_steps),
                       rebuilds=int(res.n_rebuilds))  # fmt: skip
-        return res.records, counts
+        return res.records, counts, res.blown
+
+    def _survivors(self, blown: dict, runs: int, what: str):
+        """(the runs left [k], the members left [M'], the members left out {member:
+        message}) of ``runs`` runs whose ``blown`` ones ({run: message}) leave their member
+        out (:func:`dropped_members`, refused beyond ``max_blown_share``)."""
+        m = self.members
+        dropped = dropped_members(blown, m, self.max_blown_share, what)
+        kept = np.asarray([i for i in range(m) if i not in dropped], np.int64)
+        left = np.asarray([j for j in range(runs) if j % m not in dropped], np.int64)
+        return left, kept, dropped
 
     def first_list(self) -> Neighbours:
         """One member's list as the objective holds it now (enlarged by any overflow)."""
@@ -532,12 +605,16 @@ class EnsembleObjective:
         With ``gradient``: the estimate of its derivative (``grad``, the mean of the members'
         ``grads``) from the runs (2M with "perturbation", the θ·e^(σξ) runs first; with
         ``ensemble_loss="mean"`` 2dM, parameter by parameter, up then down), their records,
-        ``rows`` and ``losses``, and the estimate's ``spread`` (:func:`spread`)."""
+        ``rows`` and ``losses``, and the estimate's ``spread`` (:func:`spread`). The members
+        whose runs blew up are left out (``dropped``; see the class)."""
         v = self.vector(values)
-        d = len(self.names)
+        d, dropped = len(self.names), {}
+        take = lambda tree, idx: jax.tree.map(lambda a: np.asarray(a)[idx], tree)
         if not gradient:
             rows = jnp.broadcast_to(v, (self.members, d))
-            rec, counts = self._forward(rows)
+            rec, counts, blown = self._forward(rows)
+            left, _, dropped = self._survivors(blown, self.members, "members")
+            rec, rows = take(rec, left), np.asarray(rows)[left]
             losses, value = self._score(rec)
             g = None
         elif self.estimator == "tangent":
@@ -546,8 +623,11 @@ class EnsembleObjective:
             rows = jnp.broadcast_to(v, (self.members, d))
         else:
             rows = self._rows(v)
-            rec, counts = self._forward(rows)
-            losses, g, value = self._estimate(v, rec)
+            rec, counts, blown = self._forward(rows)
+            left, kept, dropped = self._survivors(blown, rows.shape[0], "pairs")
+            rec, rows = take(rec, left), np.asarray(rows)[left]
+            xi = jnp.asarray(self.directions[kept], self.params.dtype)
+            losses, g, value = self._estimate(v, rec, xi)
         rows, losses = np.asarray(rows, np.float64), np.asarray(losses, np.float64)
         grads = None if g is None else np.asarray(g, np.float64)
         mean = None if g is None else dict(zip(self.names, grads.mean(axis=0).tolist()))
@@ -555,6 +635,7 @@ class EnsembleObjective:
             float(value), rec, mean, at_values=not gradient or self.estimator == "tangent",
             lists=list_sizes(self._nb1), losses=losses, rows=rows, grads=grads,
             spread={} if g is None else spread(losses, grads, rows, self.names), **counts,
+            dropped=dropped,
         )  # fmt: skip
 
     # -- the last evaluation's outputs, for callers of values / value / value_and_grad -----

@@ -35,6 +35,9 @@ class Evaluation:
     allocates its own), which a resumed fit starts from. An ensemble's ``losses`` [runs]
     (the runs' own), ``rows`` [runs, d] (their parameters) and ``grads`` [M, d] (the
     members' estimates), and ``spread``: what a history entry says of the estimate's noise.
+    ``dropped``: {member: the blow-up's message} of an ensemble's members (pairs) left out
+    because a run of theirs blew up; ``records``, ``losses``, ``rows`` and ``grads`` then
+    hold the members left alone, and ``value`` and ``grad`` are theirs.
     """
 
     value: float
@@ -49,10 +52,13 @@ class Evaluation:
     rows: np.ndarray | None = None
     grads: np.ndarray | None = None
     spread: dict = dataclasses.field(default_factory=dict)
+    dropped: dict = dataclasses.field(default_factory=dict)
 
     def notes(self) -> dict:
         """What a fit's history entry adds: ``reruns`` (and ``rerun_steps`` where counted)
-        when a list overflowed, ``rebuilds`` where counted, and the ``spread``."""
+        when a list overflowed, ``rebuilds`` where counted, the ``spread``, and where members
+        were left out after a blow-up, ``dropped`` (how many), ``dropped_members`` (which)
+        and ``blowups`` (the blow-ups' messages)."""
         out = {}
         if self.reruns:
             out["reruns"] = self.reruns
@@ -61,6 +67,10 @@ class Evaluation:
         if self.rebuilds is not None:
             out["rebuilds"] = self.rebuilds
         out.update(self.spread)
+        if self.dropped:
+            out["dropped"] = len(self.dropped)
+            out["dropped_members"] = sorted(self.dropped)
+            out["blowups"] = [self.dropped[i] for i in sorted(self.dropped)]
         return out
 
 

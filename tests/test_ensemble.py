@@ -15,12 +15,19 @@ import pytest
 
 from sphjax import scenes
 from sphjax.config import ConfigError
-from sphjax.ensemble import EnsembleObjective, _smooth, perturbed_states, tangent_filter
+from sphjax.ensemble import (
+    EnsembleObjective,
+    _smooth,
+    dropped_members,
+    perturbed_states,
+    standard_error,
+    tangent_filter,
+)
 from sphjax.grad import Objective
 from sphjax.integrate import prime
 from sphjax.neighbours import allocate
 from sphjax.probes import depth_at
-from sphjax.run import simulate
+from sphjax.run import SimulationError, simulate
 from sphjax.state import initial_state
 
 # A short tank (0.3 m, H/dx = 3: 45 particles) swayed at its first mode: cheap, and its
@@ -235,6 +242,69 @@ def test_estimator_options_are_checked(tank):
         EnsembleObjective(scene, params, _loss, estimator="adjoint", **kw)
     with pytest.raises(ConfigError, match="sigma=0"):
         EnsembleObjective(scene, params, _loss, sigma=0.0, **kw)
+
+
+def _spoilt(ens, members):
+    """``ens``'s starts with particle 3 of each of ``members`` at a non-finite position: both
+    runs of those members are blown up from their start (and their NaN positions go into
+    their neighbour lists' builds)."""
+    x = np.array(ens.starts.x)
+    x[list(members), 3] = np.nan
+    ens.starts = dataclasses.replace(ens.starts, x=jnp.asarray(x))
+
+
+def test_a_pair_that_blows_up_is_left_out_of_the_estimate(tank):
+    """Member 1 of four blows up (both its runs): the evaluation holds its runs and goes on,
+    and its estimate is that of the three pairs left alone (their runs bit for bit those of
+    the evaluation where none blew up, their estimates and standard error over them), and
+    says which was left out; a forward evaluation's loss is the mean of the three others."""
+    scene, params = tank
+    kw = dict(names=("mu",), n_steps=300, dt=2e-4, observe=_observe, record_every=20, members=4)
+    ens = EnsembleObjective(scene, params, _loss, **kw)
+    clean, clean_fwd = ens.evaluate(), ens.evaluate(gradient=False)
+    assert clean.dropped == {} and "dropped" not in clean.notes()
+    _spoilt(ens, [1])
+    ev = ens.evaluate()
+    keep, runs = [0, 2, 3], [0, 2, 3, 4, 6, 7]  # the pairs left, and their runs (up, down)
+    assert sorted(ev.dropped) == [1] and ev.dropped[1].startswith("blow-up: non-finite")
+    np.testing.assert_array_equal(ev.grads, clean.grads[keep])
+    np.testing.assert_array_equal(ev.losses, clean.losses[runs])
+    np.testing.assert_array_equal(ev.rows, clean.rows[runs])
+    np.testing.assert_array_equal(ev.records["depth"], clean.records["depth"][runs])
+    assert ev.grad["mu"] == pytest.approx(float(clean.grads[keep].mean()), rel=1e-12)
+    assert ev.value == pytest.approx(float(clean.losses[runs].mean()), rel=1e-6)
+    se = standard_error(clean.losses[runs], clean.grads[keep], ("mu",))["mu"]
+    assert ev.spread["grad_mu_se"] == pytest.approx(se, rel=1e-12)
+    notes = ev.notes()
+    assert (notes["dropped"], notes["dropped_members"]) == (1, [1])
+    assert notes["blowups"] == [ev.dropped[1]]
+    fwd = ens.evaluate(gradient=False)
+    assert sorted(fwd.dropped) == [1] and fwd.records["depth"].shape[0] == 3
+    np.testing.assert_array_equal(fwd.losses, clean_fwd.losses[keep])
+    assert fwd.value == pytest.approx(float(clean_fwd.losses[keep].mean()), rel=1e-6)
+
+
+def test_too_many_blown_pairs_still_raise_and_the_share_is_checked(tank):
+    """Beyond ``max_blown_share`` of the pairs, or with fewer than 2 left, the evaluation
+    raises as a blow-up did before (with 0, the run's own message: at its step); the share
+    is refused outside [0, 1) before any compute."""
+    scene, params = tank
+    kw = dict(names=("mu",), n_steps=300, dt=2e-4, observe=_observe, record_every=20, members=4)
+    for bad in (1.0, -0.1, True, "half", math.nan):
+        with pytest.raises(ConfigError, match=rf"max_blown_share={bad!r} must be in \[0, 1\)"):
+            EnsembleObjective(scene, params, _loss, max_blown_share=bad, **kw)
+    ens = EnsembleObjective(scene, params, _loss, max_blown_share=0.25, **kw)
+    _spoilt(ens, [1, 2])
+    says = r"2 of the 4 pairs blew up \(members \[1, 2\]\), more than max_blown_share=0.25"
+    with pytest.raises(SimulationError, match=says):
+        ens.evaluate()
+    ens.max_blown_share = 0.0  # any blow-up ends the call, as the run reports it
+    with pytest.raises(SimulationError, match=r"blow-up: non-finite .*: member 1, particle 3"):
+        ens.evaluate()
+    assert dropped_members({5: "why"}, 4, 0.5, "pairs") == {1: "why"}  # run 5: member 1
+    assert dropped_members({}, 1, 0.5, "pairs") == {}
+    with pytest.raises(SimulationError, match="fewer than 2 left: why"):
+        dropped_members({0: "why"}, 2, 0.5, "pairs")
 
 
 def test_the_perturbation_estimate_follows_central_differences_of_the_ensemble_loss(tank):
