@@ -33,7 +33,7 @@ from .fit import (
     loss_function,
     undetermined,
 )
-from .fit_io import gradient_note, plot_fit, rerun_note, write_fit
+from .fit_io import dropped_note, gradient_note, plot_fit, rerun_note, write_fit
 from .joint import JointPart, JointPlan, JointReference, fit_joint
 from .reference import Reference, load_reference
 
@@ -55,6 +55,7 @@ __all__ = [
     "fit",
     "gradient_note",
     "rerun_note",
+    "dropped_note",
     "undetermined",
     "forgotten_starts",
     "FITTABLE",
@@ -97,6 +98,7 @@ def calibrate(
     resume: bool = False,
     ensemble_loss: str = "members",
     run_progress: Callable[[int, int], None] | None = None,
+    max_blown_share: float = 0.5,
 ) -> FitResult:
     """Fit ``names`` (from α, μ, ω, A, c_s) of ``params`` to ``reference`` by Adam.
 
@@ -135,6 +137,14 @@ def calibrate(
     losses of those runs (``run_losses``) and, with two members or more, the standard error
     over the members of each gradient estimate (``grad_<name>_se``, in the units of
     ``grad_<name>``): whether an iteration's step follows the loss or the members' noise.
+    With an ensemble, a run that blows up does not end the fit: its member's pair is left
+    out of that iteration's estimate (the gradient and its standard error are the mean over
+    the pairs left, the loss the mean of their runs; a forward evaluation leaves the member
+    out of the loss), and the entry says so in ``dropped`` (how many), ``dropped_members``
+    (which) and ``blowups`` (the messages; :func:`dropped_note` on the command's lines).
+    More than ``max_blown_share`` of the pairs blown (default 0.5), or fewer than 2 left,
+    and the iteration raises :class:`sphjax.run.SimulationError` as any blow-up did before;
+    ``max_blown_share=0``: any blow-up does.
     ``rezone_interval`` [s]: rezone onto the lattice this often
     (:mod:`sphjax.rezone`).
     ``checkpoint``: a path written (atomically) after every iteration with what resuming

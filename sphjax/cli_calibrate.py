@@ -28,6 +28,7 @@ import jax
 from .calibrate import (
     JointReference,
     calibrate,
+    dropped_note,
     gradient_note,
     load_reference,
     plot_fit,
@@ -161,6 +162,15 @@ def _add_estimator_arguments(c) -> None:
         help="tangent estimator: window [excitation periods] after which the tangent is reset",
     )
     c.add_argument("--seed", type=int, default=0, help="ensemble: the starts' seed")
+    c.add_argument(
+        "--max-blown-share",
+        type=float,
+        default=0.5,
+        metavar="S",
+        help="ensemble: the share of an iteration's pairs that may blow up and be left out "
+        "of its estimate (more, or fewer than 2 pairs left, ends the fit; 0: any blow-up "
+        "does; default 0.5)",
+    )
     c.add_argument(
         "--devices",
         type=int,
@@ -326,6 +336,7 @@ def _fit_options(a, case: CaseOptions) -> FitOptions:
             mode=a.mode, allow_unstable=case.allow_unstable, estimator=a.estimator,
             members=a.members, sigma=a.sigma, window_periods=a.window_periods, seed=a.seed,
             average_last=a.average_last, ensemble_loss=a.ensemble_loss,
+            max_blown_share=a.max_blown_share,
         )  # fmt: skip
     except FitOptionError as e:
         raise ConfigError(e.spelled(_option)) from None
@@ -348,7 +359,8 @@ def iteration_log(names, iterations: int, enabled: bool, stream=None, labels=Non
             took = format_seconds(time.perf_counter() - bar.t0)
             print(
                 f"  iter {entry['iteration']:3d}  loss {entry['loss']:.6g}  {vals}"
-                f"{gradient_note(entry, names)}  ({took}, ETA {eta}{rerun_note(entry)})",
+                f"{gradient_note(entry, names)}  ({took}, ETA {eta}{rerun_note(entry)}"
+                f"{dropped_note(entry)})",
                 file=stream or sys.stderr,
                 flush=True,
             )

@@ -30,6 +30,7 @@ from .ensemble import (
     AGREEING,
     ENSEMBLE_LOSSES,
     FILTERS,
+    MAX_BLOWN_SHARE,
     EnsembleObjective,
     ensemble_mesh,
     ensemble_runs,
@@ -152,6 +153,7 @@ class FitOptions:
     seed: int = 0
     average_last: int = 0
     ensemble_loss: str = "members"
+    max_blown_share: float = MAX_BLOWN_SHARE
 
     def __post_init__(self):
         object.__setattr__(self, "names", tuple(self.names))
@@ -186,6 +188,16 @@ class FitOptions:
         _real("fit_from", self.fit_from, "finite and ≥ 0 [s]", lambda v: v >= 0, 0)
         _real("window_periods", self.window_periods, "finite and > 0", lambda v: v > 0, 0.05)
         _real("sigma", self.sigma, "in (0, 1] (a log-parameter step)", lambda v: 0 < v <= 1, 0.1)
+        if isinstance(self.max_blown_share, bool):  # (a bool is a number to float())
+            raise FitOptionError(
+                "{0} must be a number in [0, 1) (e.g. {1})",
+                "max_blown_share",
+                self.max_blown_share,
+                ("max_blown_share", MAX_BLOWN_SHARE),
+            )
+        _real("max_blown_share", self.max_blown_share, "in [0, 1) (the share of an "
+              "iteration's pairs that may blow up and be left out; 0: any blow-up ends the fit)",
+              lambda v: 0 <= v < 1, MAX_BLOWN_SHARE)  # fmt: skip
 
 
 # ---- the plan --------------------------------------------------------------------------------
@@ -347,6 +359,7 @@ class FitPlan:
             sigma=o.sigma, window=window * self.record_every, filter=o.tangent_filter,
             scale=o.scale, seed=o.seed, mesh=ensemble_mesh(runs, mesh),
             ensemble_loss=o.ensemble_loss, progress=progress, neighbours=nb,
+            max_blown_share=o.max_blown_share,
             misfit=lambda rec: misfit(rec["depth"] - depth), misfit_scale=scale, **common,
         )  # fmt: skip
 

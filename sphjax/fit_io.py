@@ -5,7 +5,7 @@
   resume of another fit is refused naming what differs.
 - The output: :func:`write_fit` (HDF5) and :func:`plot_fit` (the figure).
 - The notes of a history entry on the command's iteration lines: :func:`gradient_note`,
-  :func:`rerun_note`.
+  :func:`rerun_note`, :func:`dropped_note`.
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ __all__ = [
     "plot_fit",
     "gradient_note",
     "rerun_note",
+    "dropped_note",
     "part_summary",
 ]
 
@@ -147,12 +148,41 @@ def rerun_note(entry: dict) -> str:
     return f", {entry['reruns']} re-run after a list overflow{steps}"
 
 
+def dropped_note(entry: dict) -> str:
+    """ ", N pair(s) left out after a blow-up (members i, j)" for a history entry whose
+    ensemble left members out (:meth:`sphjax.objective.Evaluation.notes`), else ""."""
+    if not entry.get("dropped"):
+        return ""
+    n, which = entry["dropped"], ", ".join(map(str, entry["dropped_members"]))
+    return f", {n} pair{'s' if n > 1 else ''} left out after a blow-up (member {which})"
+
+
 # ---- the fit's output -----------------------------------------------------------------
+
+
+# A history entry's notes of the members left out after a blow-up (Evaluation.notes): in the
+# HDF5 history, "dropped" [iterations] (0 where none was) and the others one JSON list each.
+DROPPED_KEYS = ("dropped", "dropped_members", "blowups")
+
+
+def _history_column(history, k):
+    """A history key over the entries, as the HDF5 history holds it: numbers [entries] (NaN
+    where an entry lacks one; 0 for ``dropped``), or where an entry holds a list
+    (``run_losses``, ``agreeing``, ``dropped_members``, ``blowups``) each entry's JSON
+    (``null`` where it lacks one)."""
+    if k == "dropped":
+        return np.asarray([e.get(k, 0) for e in history])
+    values = [e.get(k, np.nan) for e in history]
+    if not any(isinstance(v, (list, tuple, dict, str)) for v in values):
+        return np.asarray(values)
+    return np.asarray([json.dumps(e.get(k)) for e in history], dtype=object).astype("S")
 
 
 def write_fit(path, fit, scene: Scene, params: Params, case: dict | None = None) -> None:
     """The fit as HDF5 (atomic): fitted values, history, fitted/first/reference series, and
-    the command's ``case`` (:mod:`sphjax.case_file`) when given."""
+    the command's ``case`` (:mod:`sphjax.case_file`) when given. The history: one dataset
+    per key of its entries (:func:`_history_column`; the members left out after a blow-up:
+    :data:`DROPPED_KEYS`)."""
     fitted = params.replace(**fit.values)
     with atomic_h5(path) as f:
         f.attrs["kind"] = "calibration"
@@ -179,8 +209,10 @@ def write_fit(path, fit, scene: Scene, params: Params, case: dict | None = None)
         f.attrs["meta"] = json.dumps(meta)
         _write_params(f, fitted)
         h = f.create_group("history")
-        for k in fit.history[0]:
-            h.create_dataset(k, data=np.asarray([e.get(k, np.nan) for e in fit.history]))
+        keys = list(fit.history[0])  # and a blow-up's notes wherever an entry has them
+        keys += [k for k in DROPPED_KEYS if k not in keys and any(k in e for e in fit.history)]
+        for k in keys:
+            h.create_dataset(k, data=_history_column(fit.history, k))
         r = f.create_group("records")
         r.create_dataset("t", data=fit.t)
         r.create_dataset("elevation", data=fit.fitted)

@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .config import ConfigError, Params, Scene
-from .ensemble import ensemble_mesh, perturbed_states, spread
+from .ensemble import dropped_members, ensemble_mesh, perturbed_states, spread
 from .fit import (
     EXACT_STEPS,
     FitOptionError,
@@ -390,9 +390,12 @@ class JointObjective:
         return np.asarray(losses), None if jac is None else np.asarray(jac), depth, tries
 
     def _forward(self, g: int, rows):
-        """(depths [runs, T, P_union], counts) of the group's forward runs: every reference
-        of the group at the parameter rows ``rows`` [n, d] (n a multiple of ``members``),
-        from its members' starts, as one batch through :func:`sphjax.run.run` in chunks."""
+        """(depths [runs, T, P_union], counts, blown) of the group's forward runs: every
+        reference of the group at the parameter rows ``rows`` [n, d] (n a multiple of
+        ``members``), from its members' starts, as one batch through :func:`sphjax.run.run`
+        in chunks. A run that blows up is held, the others going on (``on_blowup="hold"``;
+        with ``max_blown_share`` 0 it raises), and named in ``blown`` ({run: message}; run
+        j of the batch is member j mod ``members``)."""
         rs, o, k = self.groups[g], self.plan.options, self.plan.record_every
         plans = [self.plan.plans[r] for r in rs]
         scene, n = plans[0].scene, rows.shape[0]
@@ -417,6 +420,7 @@ class JointObjective:
                 self.nb[g], b), chunk_steps=chunk_bound(scene.n_particles, k, b), mesh=shard,
             member_block=block, allow_unstable=o.allow_unstable, progress=self.progress,
             member_steps=None if len(set(counts)) == 1 else counts,
+            on_blowup="hold" if o.max_blown_share > 0 else "raise",
         )  # fmt: skip
         if res.n_retries:  # later calls start from the enlarged list
             self.reruns += res.n_retries
@@ -424,7 +428,7 @@ class JointObjective:
             self.nb[g] = allocate(scene, starts[0].x[0], **list_sizes(one))
         return np.asarray(res.records["depth"]), dict(
             reruns=int(res.n_retries), rerun_steps=int(res.rerun_steps),
-            rebuilds=int(res.n_rebuilds))  # fmt: skip
+            rebuilds=int(res.n_rebuilds)), res.blown  # fmt: skip
 
     def _rms(self, r: int, eta) -> float:
         """The rms [m] of reference r's misfit over its runs' elevations ``eta``."""
@@ -464,22 +468,30 @@ class JointObjective:
         vv = np.asarray(v, np.float64)
         steps = np.concatenate([sigma * xi, -sigma * xi])
         rows = vv[None] * np.exp(steps) if gradient else np.broadcast_to(vv, (m, d))
-        n_runs, runs, etas = rows.shape[0], {}, {}
+        n_runs, runs, etas, blown, first = rows.shape[0], {}, {}, {}, 0
         counts = dict(reruns=0, rerun_steps=0, rebuilds=0)
         for g, rs in enumerate(self.groups):
-            depth, c = self._forward(g, jnp.asarray(rows, self.plan.params.dtype))
+            depth, c, out = self._forward(g, jnp.asarray(rows, self.plan.params.dtype))
             counts = {key: counts[key] + c[key] for key in counts}
+            blown.update({first + j: why for j, why in out.items()})  # j mod m: its member
+            first += depth.shape[0]
             for j, r in enumerate(rs):
                 rec = self._sliced(depth[j * n_runs : (j + 1) * n_runs], r)
                 loss = jax.vmap(self.parts[r][0])({"depth": jnp.asarray(rec["depth"])})
                 runs[r] = np.asarray(loss, np.float64)
                 etas[r] = rec["depth"] - self.plan.plans[r].depth
-        n = len(self.plan.plans)
+        n, what = len(self.plan.plans), "pairs" if gradient else "members"
+        dropped = dropped_members(blown, m, self.plan.options.max_blown_share, what)
+        kept = np.asarray([i for i in range(m) if i not in dropped], np.int64)
+        left = np.asarray([j for j in range(n_runs) if j % m not in dropped], np.int64)
+        runs, etas = {r: runs[r][left] for r in runs}, {r: etas[r][left] for r in etas}
+        rows, xi, m = rows[left], xi[kept], len(kept)  # the members left alone
         losses = np.array([runs[r].mean() for r in range(n)])
         w = np.asarray(self.plan.weights)
         joint = sum(w[r] * runs[r] for r in range(n))  # each run's joint loss
         if not gradient:
-            return self._evaluation(v, losses, None, etas, counts, losses=joint, rows=rows)
+            return self._evaluation(v, losses, None, etas, counts, losses=joint, rows=rows,
+                                    dropped=dropped)  # fmt: skip
         per = np.stack(
             [((runs[r][:m] - runs[r][m:]) / (2 * sigma))[:, None] * xi / vv[None] for r in range(n)]
         )  # fmt: skip  [R, M, d]: each member's estimate
@@ -496,6 +508,7 @@ class JointObjective:
             losses=joint,
             rows=rows,
             grads=members,
+            dropped=dropped,
         )
 
     def evaluate(self, values=None, gradient: bool = True) -> Evaluation:

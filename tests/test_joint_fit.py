@@ -240,3 +240,73 @@ def test_a_joint_calibration_runs_end_to_end(tmp_path, capsys):
                                    [0.00075, 0.0015, 0.00225])  # fmt: skip
     with pytest.raises(ConfigError):
         calibrate(*_tank(), [], names=("alpha",))
+
+
+# ---- a blow-up in an ensemble's runs ------------------------------------------------------
+
+
+def test_a_joint_fit_leaves_a_blown_pair_out_and_goes_on(monkeypatch, tmp_path):
+    """Member 1 of three starts spoilt (a particle at a non-finite position: its runs blow up
+    at once, for both references): each evaluation leaves its pair out, the estimate that
+    of the two pairs left (their members' estimates those of the unspoilt evaluation), and
+    the fit goes on past every iteration, its history, its lines and its output saying which
+    pair was left out. Beyond the share, the iteration still ends the fit."""
+    import dataclasses
+    import io
+
+    import jax.numpy as jnp
+
+    from sphjax import joint
+    from sphjax.cli_calibrate import iteration_log
+    from sphjax.fit_io import write_fit
+    from sphjax.joint import fit_joint
+    from sphjax.retry import SimulationError
+
+    scene, params, entries = _entries()
+    options = FitOptions(names=("alpha",), iterations=2, records_per_period=200,
+                         estimator="perturbation", members=3)  # fmt: skip
+    plan = JointPlan.make(scene, params, entries, options)
+    clean = JointObjective(plan, mesh=None).evaluate({"alpha": 0.1})
+    real = joint.perturbed_states
+
+    def spoilt(*a, **k):
+        s = real(*a, **k)
+        return dataclasses.replace(s, x=s.x.at[1, 3].set(jnp.nan))
+
+    monkeypatch.setattr(joint, "perturbed_states", spoilt)
+    ev = JointObjective(plan, mesh=None).evaluate({"alpha": 0.1})
+    assert sorted(ev.dropped) == [1] and ev.grads.shape == (2, 1)
+    np.testing.assert_allclose(ev.grads, clean.grads[[0, 2]], rtol=1e-12)
+    assert ev.grad["alpha"] == pytest.approx(float(clean.grads[[0, 2]].mean()), rel=1e-12)
+    np.testing.assert_allclose(ev.losses, clean.losses[[0, 2, 3, 5]], rtol=1e-12)
+    lines = io.StringIO()
+    log = iteration_log(("alpha",), 2, True, stream=lines)
+    result = fit_joint(scene, params, entries, options, log=log, mesh=None)
+    assert len(result.history) == 3 and math.isfinite(result.loss)
+    for entry in result.history:
+        assert (entry["dropped"], entry["dropped_members"]) == (1, [1])
+        assert entry["blowups"][0].startswith("blow-up: non-finite")
+    assert lines.getvalue().count("1 pair left out after a blow-up (member 1)") == 2
+    write_fit(tmp_path / "fit.h5", result, scene, params)
+    with h5py.File(tmp_path / "fit.h5") as f:
+        assert f["history/dropped"][()].tolist() == [1, 1, 1]
+        assert json.loads(f["history/dropped_members"][0]) == [1]
+    tight = dataclasses.replace(options, max_blown_share=0.3)
+    with pytest.raises(SimulationError, match=r"iteration 0: .*1 of the 3 pairs blew up"):
+        fit_joint(scene, params, entries, tight, mesh=None)
+
+
+def test_the_blown_share_is_refused_in_the_options_own_words(tmp_path, capsys, monkeypatch):
+    from sphjax import joint
+    from sphjax.cli import main
+
+    for bad in (1.0, -0.5, math.inf, True):
+        with pytest.raises(ConfigError, match=rf"max_blown_share={bad!r} must be .*in \[0, 1\)"):
+            FitOptions(max_blown_share=bad)
+    monkeypatch.setattr(joint, "simulate_members", None)  # no run may start
+    monkeypatch.setattr(joint, "run", None)
+    a = _csv(tmp_path, "a.csv")
+    argv = ["calibrate", *CASE, "--reference", f"{a}@1.0", "--max-blown-share", "1.5",
+            "--output", str(tmp_path / "x.h5")]  # fmt: skip
+    assert main(argv) == 2
+    assert "--max-blown-share 1.5 must be in [0, 1)" in capsys.readouterr().err
