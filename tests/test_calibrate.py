@@ -329,6 +329,34 @@ def test_a_run_that_blows_up_in_a_gradient_names_the_iteration_and_keeps_its_cau
     assert json.loads(ck.read_text())["history"][0]["iteration"] == 0
 
 
+def test_an_ensemble_fit_leaves_a_blown_pair_out_and_goes_on(monkeypatch):
+    """Member 1 of three starts spoilt (a particle at a non-finite position: its runs blow up
+    at once): every iteration leaves its pair out and the fit goes on, each entry saying
+    which (its loss and standard error those of the four runs left); the fitted series and
+    misfit are the members' left."""
+    import jax.numpy as jnp
+
+    from sphjax import ensemble
+
+    real = ensemble.perturbed_states
+
+    def spoilt(*a, **k):
+        s = real(*a, **k)
+        return dataclasses.replace(s, x=s.x.at[1, 3].set(jnp.nan))
+
+    monkeypatch.setattr(ensemble, "perturbed_states", spoilt)
+    scene, params = _tank(alpha=0.1)
+    ref = _twin_reference(scene, params)
+    fit = calibrate(scene, params.replace(alpha=0.2), ref, names=("alpha",), iterations=2,
+                    records_per_period=200, estimator="perturbation", members=3)  # fmt: skip
+    assert len(fit.history) == 3 and fit.members == 2
+    assert all((e["dropped"], e["dropped_members"]) == (1, [1]) for e in fit.history)
+    e = fit.history[0]
+    assert len(e["run_losses"]) == 4 and e["grad_alpha_se"] > 0
+    np.testing.assert_allclose(np.mean(e["run_losses"]), e["loss"], rtol=1e-6)
+    assert math.isfinite(fit.rms) and np.isfinite(fit.fitted).all()
+
+
 def test_an_iteration_whose_runs_were_rerun_after_an_overflow_says_so(monkeypatch):
     """The history entry of an iteration whose gradient call re-ran after a neighbour-list
     overflow counts the re-runs (what made that iteration cost more); the others say
