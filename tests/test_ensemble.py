@@ -284,6 +284,25 @@ def test_a_pair_that_blows_up_is_left_out_of_the_estimate(tank):
     assert fwd.value == pytest.approx(float(clean_fwd.losses[keep].mean()), rel=1e-6)
 
 
+def test_with_the_loss_of_the_members_mean_a_blown_member_leaves_all_its_runs(tank):
+    """``ensemble_loss="mean"``: a blown member leaves its 2d runs out, and the objective, its
+    estimate and the members' jackknife estimates are those of an objective of the members
+    left alone, bit for bit."""
+    scene, params = tank
+    mis = lambda r: (r["depth"] - DEPTH) * 100.0
+    kw = dict(names=("mu",), n_steps=300, dt=2e-4, observe=_observe, record_every=20,
+              ensemble_loss="mean", misfit=mis, scale=0.2)  # fmt: skip
+    four = EnsembleObjective(scene, params, _loss, members=4, **kw)
+    three = EnsembleObjective(scene, params, _loss, members=3, **kw)
+    three.starts = jax.tree.map(lambda a: a[np.array([0, 2, 3])], four.starts)
+    _spoilt(four, [1])
+    ev, alone = four.evaluate(), three.evaluate()
+    assert sorted(ev.dropped) == [1] and alone.dropped == {}
+    assert (ev.value, ev.grad) == (alone.value, alone.grad)
+    np.testing.assert_array_equal(ev.grads, alone.grads)
+    np.testing.assert_array_equal(ev.losses, alone.losses)
+
+
 def test_too_many_blown_pairs_still_raise_and_the_share_is_checked(tank):
     """Beyond ``max_blown_share`` of the pairs, or with fewer than 2 left, the evaluation
     raises as a blow-up did before (with 0, the run's own message: at its step); the share
