@@ -220,7 +220,8 @@ def dropped_members(blown: dict, members: int, share: float, what: str) -> dict[
         first = next(iter(out.values()))
         raise SimulationError(
             f"{len(out)} of the {members} {what} blew up (members {sorted(out)}), more than "
-            f"max_blown_share={share:g} of them or fewer than 2 left: {first}"
+            f"max_blown_share={share:g} of them or fewer than 2 left (raise max_blown_share, "
+            f"or give more members, to leave them out): {first}"
         )
     return out
 

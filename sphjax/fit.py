@@ -547,7 +547,10 @@ class _Fit:
 
     def gradient(self, it: int, values) -> Evaluation:
         """The objective and its gradient at iteration ``it``'s ``values``, refused (naming
-        the iteration and what to change) when it is unstable, blows up or is not finite."""
+        the iteration and what to change) when it is unstable, blows up or is not finite.
+        An ensemble leaves the pairs whose runs blew up out of its estimate itself (the
+        evaluation's ``dropped``, in the entry's notes); what blows up here is more than
+        ``max_blown_share`` of them, or any run of an exact gradient."""
         plan, names, o = self.plan, self.plan.names, self.plan.options
         at = dict(zip(names, values.tolist()))
         ratio = self.objective.check_stable(values)

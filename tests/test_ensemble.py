@@ -322,7 +322,7 @@ def test_too_many_blown_pairs_still_raise_and_the_share_is_checked(tank):
         ens.evaluate()
     assert dropped_members({5: "why"}, 4, 0.5, "pairs") == {1: "why"}  # run 5: member 1
     assert dropped_members({}, 1, 0.5, "pairs") == {}
-    with pytest.raises(SimulationError, match="fewer than 2 left: why"):
+    with pytest.raises(SimulationError, match=r"fewer than 2 left \(raise .*\): why"):
         dropped_members({0: "why"}, 2, 0.5, "pairs")
 
 
