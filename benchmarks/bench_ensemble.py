@@ -37,7 +37,7 @@ import time
 
 import docs_tables
 
-PAGE = os.path.join(docs_tables.DOCS, "gradients.md")
+PAGE = os.path.join(docs_tables.DOCS, "gradient-checks.md")
 
 
 def _devices_first(argv) -> None:

@@ -9,10 +9,10 @@ the 10⁵-step programs; times are medians of runs after compilation.
     python benchmarks/bench_grad.py             # ~10 min: 10³-10⁵ steps, and the CLI case
     python benchmarks/bench_grad.py --memory-only    # the memory table alone (runs nothing)
     python benchmarks/bench_grad.py --json docs/grad.json
-    python benchmarks/bench_grad.py --report docs/grad.json    # docs/gradients.md's tables
+    python benchmarks/bench_grad.py --report docs/grad.json    # docs/gradient-checks.md's tables
 
 ``--json FILE`` writes every figure of the tables (with the command, XLA_FLAGS and jax
-version); ``--report FILE`` rewrites the tables of ``docs/gradients.md`` that the file holds,
+version); ``--report FILE`` rewrites the tables of ``docs/gradient-checks.md`` that the file holds,
 running nothing.
 """
 
@@ -35,7 +35,7 @@ from sphjax.integrate import stable_dt
 from sphjax.probes import depth_at
 
 PROBES = (0.0, 0.05)
-PAGE = os.path.join(docs_tables.DOCS, "gradients.md")
+PAGE = os.path.join(docs_tables.DOCS, "gradient-checks.md")
 
 
 def observe(scene, params, state):

@@ -10,10 +10,10 @@ at the wall probe x = 0 and mid-tank (sphjax.probes.depth_at, whose weight is tr
     python benchmarks/fd_check.py                  # 10⁴ steps, Gaussian and Wendland C2
     python benchmarks/fd_check.py --steps 1000 --kernel gaussian --loss probe
     python benchmarks/fd_check.py --steps 1000 --json docs/fd-check.json
-    python benchmarks/fd_check.py --report docs/fd-check.json   # docs/gradients.md's table
+    python benchmarks/fd_check.py --report docs/fd-check.json   # docs/gradient-checks.md's table
 
 ``--json FILE`` writes the table's figures with the command, XLA_FLAGS and jax version;
-``--report FILE`` rewrites the table of ``docs/gradients.md`` from it, running nothing.
+``--report FILE`` rewrites the table of ``docs/gradient-checks.md`` from it, running nothing.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from sphjax.kernels import Kernel
 from sphjax.probes import depth_at
 
 DEPTH = 0.03
-PAGE = os.path.join(docs_tables.DOCS, "gradients.md")
+PAGE = os.path.join(docs_tables.DOCS, "gradient-checks.md")
 PROBES = (0.0, 0.09)
 
 

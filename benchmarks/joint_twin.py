@@ -228,7 +228,7 @@ def main(argv=None):
         default=os.path.join(ROOT, "docs", "calibration-studies.json"),
         help="the single-record twin fits' JSON (their spread)",
     )
-    docs_tables.add_arguments(ap, os.path.join(ROOT, "docs", "gradients.md"))
+    docs_tables.add_arguments(ap, os.path.join(ROOT, "docs", "calibration-twin.md"))
     a = ap.parse_args(argv)
     if a.report:
         docs_tables.report(a.report, a.page, SCRIPT, {"joint_twin": table})

@@ -27,7 +27,7 @@ one loss (:meth:`EnsembleObjective.agreeing`).
   sensitivity: only the effect of θ over the last window), ``"smooth"`` replaces each
   particle's tangent by its kernel average over its neighbours (meant to remove the
   particle-scale part where neighbours trading places make the chaos). Measured
-  (benchmarks/studies/ensemble_gradient.py; docs/gradients.md): "smooth" does not contain the
+  (benchmarks/studies/ensemble_gradient.py; docs/gradient-checks.md): "smooth" does not contain the
   growth (10¹¹ after 2 periods with 0.1-period windows); "reset" stays finite but is biased
   towards zero by about the window over the record's memory (30× too small over one period
   with 0.1-period windows). Kept for short records and for study; "none" is the exact

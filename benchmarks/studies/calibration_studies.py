@@ -39,7 +39,8 @@ the JSON under "in_progress" until the fit ends, with the record fitted, so a fi
 from a fresh clone of the repository too, against the same record (a twin's reference run
 is not bit-identical on another CPU). ``python
 benchmarks/studies/calibration_studies.py --report FILE`` writes the tables of
-docs/gradients.md from that JSON. Costs: wall seconds of each fit and of one gradient
+docs/calibration-twin.md, calibration-interfoam.md and calibration-oil.md from that JSON
+(:data:`PAGES`). Costs: wall seconds of each fit and of one gradient
 against one forward run.
 """
 
@@ -591,6 +592,16 @@ RENDER = {
     "scan": scan_markdown,
 }
 
+# The page under docs/ of each table: the twins, the interFoam fits, the oil scan at H/dx = 12.
+PAGES = {
+    "twin_rows3": "calibration-twin.md",
+    "twin_rows6": "calibration-twin.md",
+    "twin_rows3_mean": "calibration-twin.md",
+    "twin_rows6_mean": "calibration-twin.md",
+    "interfoam": "calibration-interfoam.md",
+    "scan": "calibration-oil.md",
+}
+
 
 def main(argv=None):
     import sys
@@ -600,8 +611,16 @@ def main(argv=None):
         import docs_tables
 
         src = sys.argv[sys.argv.index("--report") + 1]
-        page = str(ROOT / "docs" / "gradients.md")
-        docs_tables.report(src, page, "calibration_studies", RENDER, "studies")
+        with open(src) as f:
+            held = json.load(f)
+        pages = [p for p in dict.fromkeys(PAGES.values()) if any(PAGES.get(k) == p for k in held)]
+        if not pages:
+            raise SystemExit(f"{src} holds none of the tables {', '.join(RENDER)}")
+        for page in pages:  # each page once, with the tables the JSON holds for it
+            render = {k: fn for k, fn in RENDER.items() if PAGES[k] == page}
+            docs_tables.report(
+                src, str(ROOT / "docs" / page), "calibration_studies", render, "studies"
+            )
         return
     from sphjax.devices import xla_flags_problem
 

@@ -28,7 +28,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__)))) 
 
 import docs_tables  # noqa: E402
 
-PAGE = os.path.join(docs_tables.DOCS, "gradients.md")
+PAGE = os.path.join(docs_tables.DOCS, "calibration-twin.md")
 
 
 def measure(a) -> dict:

@@ -21,7 +21,7 @@ what the members differ by later is rounding, which only a chaotic flow grows.
 
 ``--json FILE`` keeps the cases already in FILE that this run does not measure (processes
 with other cases add to one file). ``--report FILE`` rewrites the table of
-``docs/gradients.md`` from a ``--json`` file without running anything.
+``docs/calibration-oil.md`` from a ``--json`` file without running anything.
 """
 
 from __future__ import annotations
@@ -51,7 +51,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__)))) 
 
 import docs_tables  # noqa: E402
 
-PAGE = os.path.join(docs_tables.DOCS, "gradients.md")
+PAGE = os.path.join(docs_tables.DOCS, "calibration-oil.md")
 RATIOS = {"oil": 0.9, "glycerine": 1.0}  # ω/ω1 of the interFoam record of each liquid
 CASES = "oil,12,2.9633,0.1,9;oil,12,5.3994,0.1,9;oil,12,5.3994,none,3;glycerine,6,1,none,3"
 SAMPLE = 0.1  # [s] between samples (the paper's rezoning interval for oil)
