@@ -13,7 +13,13 @@ a/H = 1 % here, 0.6 % at 4 %.
     python benchmarks/period_error.py --sound-speed-only --json docs/period-error.json
     python benchmarks/period_error.py --variants-only --rows 6 9 --json docs/period-error.json
     python benchmarks/period_error.py --variants-only --variant "3 μ" --rows 6 9 --json FILE
+    python benchmarks/period_error.py --diagnostics-only --json docs/period-error.json
     python benchmarks/period_error.py --report docs/period-error.json  # docs/model-notes.md
+
+``--diagnostics-only`` measures the period a second and a third way, with δ-SPH on: the first
+of two damped sinusoids (near ω1 and ω3) fitted by least squares to the wall probe, and the
+same fitted to the liquid's horizontal force on the tank (a global measure, free of any
+probe), over 3 and 6 periods, at several amplitudes and with half the time step.
 """
 
 from __future__ import annotations
@@ -35,8 +41,8 @@ from sphjax import initial_state, scenes  # noqa: E402
 from sphjax.config import GhostPressure, Viscosity, WallCondition  # noqa: E402
 from sphjax.kernels import Kernel  # noqa: E402
 from sphjax.run import run  # noqa: E402
-from sphjax.tank import ProbeDepths  # noqa: E402
-from sphjax.theory import omega1  # noqa: E402
+from sphjax.tank import ProbeDepths, TankLoads  # noqa: E402
+from sphjax.theory import G, omega1  # noqa: E402
 
 LENGTH, DEPTH, RHO, MU = 1.0, 0.06, 1261.0, 0.934
 ROWS = (9, 15)
@@ -51,11 +57,41 @@ def nonlinear_ratio(a: float, length: float = LENGTH) -> float:
     return 1 + (k * a) ** 2 * (9 / t**4 - 12 / t**2 - 3 - 2 * t**2) / 64
 
 
+def first_mode_period(t, s, period: float, length: float = LENGTH) -> float:
+    """2π/ω1' [s] of the first of two damped sinusoids, started near ω1 (``period``) and
+    ω3, and a constant, fitted by least squares to the series ``s`` after a quarter period:
+    the first mode's own period, which the zero crossings of a signal also holding the third
+    mode only approximate."""
+    from scipy.optimize import least_squares
+
+    keep = t > period / 4
+    t, s = t[keep], s[keep]
+    k3 = 3 * math.pi / length
+    w1, w3 = 2 * math.pi / period, math.sqrt(G * k3 * math.tanh(k3 * DEPTH))
+
+    def model(p):
+        a, b, g, w, a3, b3, g3, ww3, c = p
+        return (np.exp(-g * t) * (a * np.sin(w * t) + b * np.cos(w * t))
+                + np.exp(-g3 * t) * (a3 * np.sin(ww3 * t) + b3 * np.cos(ww3 * t)) + c)  # fmt: skip
+
+    sd, best = 1.4 * float(np.std(s)), None
+    for quarter in range(4):  # four starting phases; the best fit kept
+        c, q = math.cos(quarter * math.pi / 2), math.sin(quarter * math.pi / 2)
+        p0 = [sd * c, sd * q, 0.0, w1, 0.1 * sd, 0.1 * sd, 0.0, w3, float(np.mean(s))]
+        r = least_squares(lambda p: model(p) - s, p0, x_scale="jac", max_nfev=20000)
+        best = r if best is None or r.cost < best.cost else best
+    return 2 * math.pi / best.x[3]
+
+
 def period_case(rows: int, a_over_h: float, sound_speed_factor: float = 20.0,
-                changes=None) -> dict:  # fmt: skip
-    """The free first mode's period at H/dx = ``rows`` and amplitude ``a_over_h``;
-    ``changes``: to the scene (the discretisation's variants), ``mu_factor``: μ's and
-    ``length``: the tank's [m]."""
+                changes=None, periods: int = PERIODS, dt_factor: float | None = None,
+                fitted: bool = False) -> dict:  # fmt: skip
+    """The free first mode's period at H/dx = ``rows`` and amplitude ``a_over_h`` over
+    ``periods``; ``changes``: to the scene (the discretisation's variants), ``mu_factor``:
+    μ's and ``length``: the tank's [m]; ``dt_factor``: the time step's (default the run's).
+    ``fitted``: also the period of :func:`first_mode_period` fitted to the wall probe
+    (``probe_fit``) and to the liquid's horizontal force on the tank (``force_fit``), as
+    errors against linear theory."""
     changes = dict(changes or {})
     mu = MU * changes.pop("mu_factor", 1.0)
     length = changes.pop("length", LENGTH)
@@ -73,8 +109,10 @@ def period_case(rows: int, a_over_h: float, sound_speed_factor: float = 20.0,
     v = amp * np.sinh(k * y) * np.cos(k * x)
     s = dataclasses.replace(s, v=np.stack([u, v], axis=1).astype(s.v.dtype))
     period = 2 * math.pi / w1
-    res = run(scene, params, t_end=PERIODS * period, record_every=10, state=s,
-              observe=ProbeDepths((0.0,)))  # fmt: skip
+    observe = TankLoads((0.0,)) if fitted else ProbeDepths((0.0,))
+    steps = {} if dt_factor is None else dict(dt_factor=dt_factor)
+    res = run(scene, params, t_end=periods * period, record_every=10, state=s,
+              observe=observe, **steps)  # fmt: skip
     t = np.asarray(res.records["t"], np.float64)
     eta = np.asarray(res.records["depth"], np.float64)[:, 0]
     eta = eta - np.mean(eta[t > period / 2])
@@ -82,11 +120,17 @@ def period_case(rows: int, a_over_h: float, sound_speed_factor: float = 20.0,
     tc = t[i] - eta[i] * (t[i + 1] - t[i]) / (eta[i + 1] - eta[i])
     half = np.polyfit(np.arange(len(tc)), tc, 1)[0]
     measured = 2 * half
-    return dict(rows=rows, a_over_h=a_over_h, c_s_factor=sound_speed_factor, dx=scene.dx,
-                steps=res.n_steps,
-                crossings=len(tc), period=measured, linear=period,
-                error=measured / period - 1, nonlinear=1 / nonlinear_ratio(a, length) - 1,
-                peak=float(np.max(np.abs(eta))))  # fmt: skip
+    out = dict(rows=rows, a_over_h=a_over_h, c_s_factor=sound_speed_factor, dx=scene.dx,
+               steps=res.n_steps,
+               crossings=len(tc), period=measured, linear=period,
+               error=measured / period - 1, nonlinear=1 / nonlinear_ratio(a, length) - 1,
+               peak=float(np.max(np.abs(eta))))  # fmt: skip
+    if fitted:
+        fx = np.asarray(res.records["force"], np.float64)[:, 0]
+        out.update(periods=periods, dt_factor=dt_factor,
+                   probe_fit=first_mode_period(t, eta, period, length) / period - 1,
+                   force_fit=first_mode_period(t, fx, period, length) / period - 1)  # fmt: skip
+    return out
 
 
 def period_table(cases) -> str:
@@ -158,7 +202,36 @@ def variants_table(cases) -> str:
         ["variant"] + [f"H/dx = {r}" for r in rows_list], rows)  # fmt: skip
 
 
-RENDER = {"period": period_table, "sound_speed": sound_speed_table, "variants": variants_table}
+# The period measured three ways (δ-SPH on): (H/dx, a/H, periods, dt factor).
+DIAGNOSTICS = [(6, 0.01, 3, None), (6, 0.0025, 6, None), (6, 0.01, 6, None), (6, 0.01, 6, 0.5),
+               (6, 0.04, 6, None), (12, 0.005, 6, None), (12, 0.01, 6, None)]  # fmt: skip
+
+
+def diagnostic_cases(keep=None) -> list:
+    out = []
+    for rows, amp, periods, dtf in DIAGNOSTICS:
+        out.append(period_case(rows, amp, changes=dict(density_diffusion=True), periods=periods,
+                               dt_factor=dtf, fitted=True))  # fmt: skip
+        print(out[-1], flush=True)
+        if keep:
+            keep(out)
+    return out
+
+
+def diagnostics_table(cases) -> str:
+    rows = [[c["rows"], f"{100 * c['a_over_h']:g} %", c["periods"],
+             "½" if c["dt_factor"] == 0.5 else "1", f"{100 * c['error']:+.2f} %",
+             f"{100 * c['probe_fit']:+.2f} %", f"{100 * c['force_fit']:+.2f} %",
+             f"{100 * c['nonlinear']:+.3f} %"] for c in cases]  # fmt: skip
+    cols = ["H/dx", "a/H", "periods", "Δt", "probe, crossings", "probe, fitted",
+            "force, fitted", "nonlinear shift"]  # fmt: skip
+    return markdown_table(
+        "The first mode's period error with δ-SPH (δ = 0.1), measured three ways:", cols, rows
+    )
+
+
+RENDER = {"period": period_table, "sound_speed": sound_speed_table, "variants": variants_table,
+          "diagnostics": diagnostics_table}  # fmt: skip
 SOUND_SPEED_FACTORS = (10.0, 20.0, 40.0)
 
 
@@ -185,6 +258,10 @@ def main(argv=None):
         "--variant", action="append", default=[],
         help="--variants-only: this variant alone (repeatable), the file's others kept",
     )  # fmt: skip
+    ap.add_argument(
+        "--diagnostics-only", action="store_true",
+        help="only the period measured three ways (δ-SPH on), added to --json's file",
+    )  # fmt: skip
     add_arguments(ap, os.path.join(DOCS, "model-notes.md"))
     a = ap.parse_args(argv)
     if a.report:
@@ -195,6 +272,10 @@ def main(argv=None):
         print(sound_speed_table(cs))
         if a.json:
             _add_to_json(a.json, "sound_speed", cs, argv)
+        return 0
+    if a.diagnostics_only:
+        keep = (lambda cs: _add_to_json(a.json, "diagnostics", cs, argv)) if a.json else None
+        print(diagnostics_table(diagnostic_cases(keep)))
         return 0
     if a.variants_only:
         keep = (lambda vs: _add_to_json(a.json, "variants", vs, argv)) if a.json else None
