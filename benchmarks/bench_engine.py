@@ -45,11 +45,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from sphjax import scenes
+from sphjax.driver import simulate
 from sphjax.forces import rates
 from sphjax.integrate import prime, stable_dt
 from sphjax.kernels import Kernel
 from sphjax.neighbours import CAPACITY_MULTIPLIER, allocate, enlarged, rebuild
-from sphjax.run import simulate
 from sphjax.state import initial_state
 
 

@@ -55,9 +55,9 @@ def measure(a) -> dict:
     import numpy as np
 
     from sphjax import scenes
+    from sphjax.driver import run
     from sphjax.ensemble import EnsembleObjective, ensemble_mesh
     from sphjax.probes import depth_at
-    from sphjax.run import run
     from sphjax.tank import still_depth
 
     scene, params = scenes.sloshing_tank(rows=a.rows, omega_ratio=1.0)

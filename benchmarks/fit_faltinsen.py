@@ -125,7 +125,7 @@ def grid_scan(scene, params, ref, a):
     is rough in α, so the gradient alone is not a reliable guide (see the report)."""
     import jax.numpy as jnp
 
-    from sphjax.calibrate import loss_function
+    from sphjax.calibration import loss_function
     from sphjax.grad import Objective
     from sphjax.probes import depth_at
     from sphjax.tank import still_depth
@@ -172,7 +172,7 @@ def _steps(scene, params, t_end):
 
 
 def main(argv=None):
-    from sphjax.calibrate import Reference, calibrate, plot_fit, write_fit
+    from sphjax.calibration import Reference, calibrate, plot_fit, write_fit
     from sphjax.tank import period_maxima
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -57,9 +57,9 @@ def twin_reference(rows: int, ratio: float, periods: float, seed: int):
     """Per-period maxima at the probes of one run at m = 1 from a start of ``seed``."""
     import jax
 
-    from sphjax.calibrate import Reference
+    from sphjax.calibration import Reference
+    from sphjax.driver import run
     from sphjax.ensemble import perturbed_states
-    from sphjax.run import run
     from sphjax.tank import ProbeDepths, period_maxima, still_depth
 
     scene, params = tank(rows, ratio)
@@ -76,7 +76,7 @@ def twin_reference(rows: int, ratio: float, periods: float, seed: int):
 
 def references(a, k: int):
     """Set k's references (made once, then read from OUT), with their ratios and seeds."""
-    from sphjax.calibrate import Reference
+    from sphjax.calibration import Reference
 
     ratios = [float(r) for r in a.ratios.split(",")]
     seeds = [a.first_seed + k + 100 * j for j in range(len(ratios))]
@@ -97,7 +97,7 @@ def references(a, k: int):
 
 def fit_set(a, k: int) -> dict:
     """The joint fit of set k, resumed from its checkpoint where one is left."""
-    from sphjax.calibrate import JointReference, calibrate, gradient_note
+    from sphjax.calibration import JointReference, calibrate, gradient_note
 
     refs, ratios, seeds = references(a, k)
     scene, params = tank(a.rows, ratios[0])

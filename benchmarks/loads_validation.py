@@ -50,8 +50,8 @@ from docs_tables import DOCS, add_arguments, markdown_table, meta, report, write
 
 from sphjax import scenes  # noqa: E402
 from sphjax.config import WallCondition  # noqa: E402
+from sphjax.driver import run  # noqa: E402
 from sphjax.loads import wall_pressure  # noqa: E402
-from sphjax.run import run  # noqa: E402
 from sphjax.tank import TankLoads, plan_case  # noqa: E402
 from sphjax.theory import G, omega1, roll_moment, sway_force_factor  # noqa: E402
 

@@ -276,7 +276,7 @@ def analyse(case: str, out: str) -> dict | None:
     if os.path.exists(times_path):
         with open(times_path) as f:
             res["times"] = json.load(f)
-    from sphjax.run import chunk_bound
+    from sphjax.driver import chunk_bound
 
     res["chunk_bound_steps_max"] = chunk_bound(scene.n_particles, 1)
     res["_draw"] = dict(t=st, x=sx, w=sw, period=period)
@@ -593,7 +593,7 @@ def _timed(scene, params, dt, state, steps: int, backend: str, threads: int = 1)
     import jax
 
     from sphjax import pairs
-    from sphjax.run import run
+    from sphjax.driver import run
 
     old = pairs.BACKEND, pairs.THREADS
     pairs.BACKEND, pairs.THREADS = backend, threads

@@ -39,8 +39,8 @@ from docs_tables import DOCS, add_arguments, markdown_table, meta, report, write
 
 from sphjax import initial_state, scenes  # noqa: E402
 from sphjax.config import GhostPressure, Viscosity, WallCondition  # noqa: E402
+from sphjax.driver import run  # noqa: E402
 from sphjax.kernels import Kernel  # noqa: E402
-from sphjax.run import run  # noqa: E402
 from sphjax.tank import ProbeDepths, TankLoads  # noqa: E402
 from sphjax.theory import G, omega1  # noqa: E402
 

@@ -34,8 +34,8 @@ from docs_tables import DOCS, add_arguments, markdown_table, report_or_measure  
 
 from sphjax import scenes  # noqa: E402
 from sphjax.config import Start  # noqa: E402
+from sphjax.driver import run  # noqa: E402
 from sphjax.probes import depth_at  # noqa: E402
-from sphjax.run import run  # noqa: E402
 from sphjax.tank import plan_case  # noqa: E402
 from sphjax.theory import omega1  # noqa: E402
 

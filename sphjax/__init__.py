@@ -1,11 +1,11 @@
 """sphjax: differentiable weakly-compressible SPH for viscous shallow-depth sloshing."""
 
 from ._version import __version__ as __version__
-from .calibrate import FitResult as FitResult
-from .calibrate import JointReference as JointReference
-from .calibrate import Reference as Reference
-from .calibrate import calibrate as calibrate
-from .calibrate import load_reference as load_reference
+from .calibration import FitResult as FitResult
+from .calibration import JointReference as JointReference
+from .calibration import Reference as Reference
+from .calibration import calibrate as calibrate
+from .calibration import load_reference as load_reference
 from .compile_cache import enable as enable_compilation_cache  # noqa: F401 (public)
 from .config import Block as Block
 from .config import ConfigError as ConfigError
@@ -16,6 +16,11 @@ from .config import Start as Start
 from .config import Viscosity as Viscosity
 from .config import Wall as Wall
 from .config import WallCondition as WallCondition
+from .driver import RunResult as RunResult
+from .driver import SimulationError as SimulationError
+from .driver import run as run
+from .driver import simulate as simulate
+from .driver import stack_params as stack_params
 from .ensemble import EnsembleObjective as EnsembleObjective
 from .grad import Objective as Objective
 from .integrate import dt_limits as dt_limits
@@ -24,11 +29,6 @@ from .integrate import stable_dt as stable_dt
 from .io import read_result as read_result
 from .kernels import Kernel as Kernel
 from .neighbours import allocate as allocate
-from .run import RunResult as RunResult
-from .run import SimulationError as SimulationError
-from .run import run as run
-from .run import simulate as simulate
-from .run import stack_params as stack_params
 from .state import State as State
 from .state import initial_state as initial_state
 from .sweep import SweepResult as SweepResult

@@ -23,11 +23,11 @@ from .case_file import case_of, expand, write_case
 from .config import ConfigError, Start
 from .damper import structure_summary
 from .devices import xla_flags_problem
+from .driver import SimulationError
 from .fields import displacement_thickness, slips
 from .figures import loads_figure, run_figures
 from .io import write_result
 from .progress import Progress
-from .run import SimulationError
 from .sloshing import (
     CaseOptions,
     add_case_arguments,

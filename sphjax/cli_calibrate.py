@@ -25,7 +25,7 @@ import time
 
 import jax
 
-from .calibrate import (
+from .calibration import (
     JointReference,
     calibrate,
     dropped_note,
@@ -343,7 +343,7 @@ def _fit_options(a, case: CaseOptions) -> FitOptions:
 
 
 def iteration_log(names, iterations: int, enabled: bool, stream=None, labels=None):
-    """``log(entry)`` for :func:`sphjax.calibrate.calibrate`: one line per iteration on
+    """``log(entry)`` for :func:`sphjax.calibration.calibrate`: one line per iteration on
     ``stream`` (default stderr; kept in logs) with its loss, values, rate and ETA, unless
     not ``enabled``; with a joint fit's reference ``labels``, a line for each reference
     after it (:func:`reference_line`)."""
@@ -380,7 +380,7 @@ def reference_line(entry: dict, r: int, label: str) -> str:
 
 
 def runs_progress(enabled: bool | None, stream=None):
-    """``run_progress(done, total)`` for :func:`sphjax.calibrate.calibrate`: a bar of the
+    """``run_progress(done, total)`` for :func:`sphjax.calibration.calibrate`: a bar of the
     steps of each call's ensemble runs (an iteration's gradient, the start's and the final
     runs), drawn on a terminal unless ``enabled`` is False; a call's first chunk starts a new
     bar, with its own rate and ETA."""

@@ -47,6 +47,7 @@ import numpy as np
 from .checks import check_run
 from .config import ConfigError, Params, Scene
 from .devices import device_mesh
+from .driver import chunk_bound, run, simulate
 from .forces import rates
 from .grad import _check_names, fixed_steps, parameter_vector, stable_ratio
 from .integrate import prime
@@ -54,7 +55,6 @@ from .kernels import kernel_w
 from .neighbours import Neighbours, allocate, enlarged, list_sizes
 from .objective import Evaluation
 from .retry import SimulationError, retry_overflow
-from .run import chunk_bound, run, simulate
 from .scan import resolve_member_block, simulate_members
 from .state import State, initial_state
 
@@ -208,9 +208,9 @@ def check_blown_share(value) -> float:
 
 def dropped_members(blown: dict, members: int, share: float, what: str) -> dict[int, str]:
     """{member: message} of the members (pairs) left out of an evaluation of ``members``
-    whose runs ``blown`` ({run: message}, from :func:`sphjax.run.run` with
+    whose runs ``blown`` ({run: message}, from :func:`sphjax.driver.run` with
     ``on_blowup="hold"``; run j is member j mod ``members``) blew up. More than ``share``
-    of them, or fewer than 2 left, raise :class:`sphjax.run.SimulationError` naming ``what``
+    of them, or fewer than 2 left, raise :class:`sphjax.driver.SimulationError` naming ``what``
     blew up (the first blow-up's message with it)."""
     out: dict[int, str] = {}
     for j in sorted(blown):
@@ -275,10 +275,10 @@ class EnsembleObjective:
     ``last_grads``, ``last_records``, ``last_value``); ``agreeing()`` names the rows where
     members from different starts gave one loss.
     The forward runs (``values``, and the gradients of "perturbation") advance in chunks of
-    ``chunk_steps`` steps (default: :func:`sphjax.run.chunk_bound` of all the runs
-    together) through :func:`sphjax.run.run`: a chunk whose lists overflow is re-run alone,
+    ``chunk_steps`` steps (default: :func:`sphjax.driver.chunk_bound` of all the runs
+    together) through :func:`sphjax.driver.run`: a chunk whose lists overflow is re-run alone,
     from its start, with larger lists. A run that blows up is held there
-    (``on_blowup="hold"`` of :func:`sphjax.run.run`: the other runs go on as they would
+    (``on_blowup="hold"`` of :func:`sphjax.driver.run`: the other runs go on as they would
     without it) and its member left out of the call: with "perturbation" its pair (both of
     its runs, as the estimate pairs them; all 2d of them with ``ensemble_loss="mean"``), so
     that the estimate, its spread and ⟨L⟩ are those of the pairs left; forward, the member
@@ -286,7 +286,7 @@ class EnsembleObjective:
     message, which names the run's index in the call's batch}) and its ``records``,
     ``losses``, ``rows`` and ``grads`` hold the others alone. More than
     ``max_blown_share`` of the members (default 0.5), or fewer than 2 left, raise
-    :class:`sphjax.run.SimulationError` naming them and the first blow-up; with
+    :class:`sphjax.driver.SimulationError` naming them and the first blow-up; with
     ``max_blown_share=0`` any blow-up raises, naming its step, run and particle. (The
     "tangent" estimator's runs are one program, not checked: a blow-up there gives a
     non-finite estimate.)
@@ -543,11 +543,11 @@ class EnsembleObjective:
 
     def _forward(self, pvals) -> tuple[dict, dict, dict]:
         """(records, counts, blown) of forward runs with parameter rows ``pvals`` [B, d], B a
-        multiple of M, the members' starts repeated: by :func:`sphjax.run.run` in chunks of
+        multiple of M, the members' starts repeated: by :func:`sphjax.driver.run` in chunks of
         ``chunk_steps``, so that a chunk whose lists overflow is re-run alone with larger ones
         (counted in ``reruns``, and kept for the later calls). A run that blows up is held
         (``on_blowup="hold"``: the others go on, unaffected) and named in ``blown`` ({run:
-        message}); with ``max_blown_share`` 0 it raises :class:`sphjax.run.SimulationError`
+        message}); with ``max_blown_share`` 0 it raises :class:`sphjax.driver.SimulationError`
         naming its chunk. ``counts``: the call's ``reruns``, ``rerun_steps`` and
         ``rebuilds``."""
         pvals = jnp.asarray(pvals)

@@ -126,7 +126,7 @@ def _one_of(field, value, choices: Sequence[str]) -> None:
 
 @dataclasses.dataclass(frozen=True)
 class FitOptions:
-    """The settings of a fit, as :func:`sphjax.calibrate.calibrate` documents them, each
+    """The settings of a fit, as :func:`sphjax.calibration.calibrate` documents them, each
     refused on construction (:class:`FitOptionError`) unless valid; ``names`` becomes a
     tuple. What they imply for a case is :meth:`FitPlan.make`'s."""
 

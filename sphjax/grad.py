@@ -42,12 +42,12 @@ import numpy as np
 
 from .checks import check_run
 from .config import ConfigError, Params, Scene
+from .driver import choose_dt, simulate
 from .integrate import prime, stable_dt
 from .neighbours import allocate, enlarged
 from .objective import Evaluation
 from .remat import AUTO_STEPS_BYTES, REMAT_POLICIES, nested_scan, remat_levels
 from .retry import retry_overflow
-from .run import choose_dt, simulate
 from .state import initial_state
 from .tank import period_windows
 

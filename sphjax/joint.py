@@ -11,7 +11,7 @@ different liquids when μ is shared, probes the case lacks, two references at on
 The runs are the members (reference × ensemble start): those of one scene are advanced as
 one batch, each member with its own parameters, Δt and step count (the sweeps' machinery:
 :func:`sphjax.scan.simulate_members` held past its records for the exact gradient,
-:func:`sphjax.run.run` with ``member_steps`` in chunks for the ensemble's forward runs).
+:func:`sphjax.driver.run` with ``member_steps`` in chunks for the ensemble's forward runs).
 Each iteration's history entry holds every reference's loss (``ref<r>_loss``), the rms of
 its misfit [m] (``ref<r>_rms_m``), its gradient (``ref<r>_grad_<name>``) and its share of
 the step (``ref<r>_share``: w_r ∇L_r · G / |G|², G = Σ w_r ∇L_r in log-parameters; the
@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .config import ConfigError, Params, Scene
+from .driver import chunk_bound, run, stack_params
 from .ensemble import dropped_members, ensemble_mesh, perturbed_states, spread
 from .fit import (
     EXACT_STEPS,
@@ -48,7 +49,6 @@ from .neighbours import allocate, enlarged, list_sizes
 from .objective import Evaluation
 from .reference import Reference
 from .retry import retry_overflow
-from .run import chunk_bound, run, stack_params
 from .scan import resolve_member_block, simulate_members
 from .state import initial_state
 from .tank import ProbeDepths, still_depth
@@ -392,7 +392,7 @@ class JointObjective:
     def _forward(self, g: int, rows):
         """(depths [runs, T, P_union], counts, blown) of the group's forward runs: every
         reference of the group at the parameter rows ``rows`` [n, d] (n a multiple of
-        ``members``), from its members' starts, as one batch through :func:`sphjax.run.run`
+        ``members``), from its members' starts, as one batch through :func:`sphjax.driver.run`
         in chunks. A run that blows up is held, the others going on (``on_blowup="hold"``;
         with ``max_blown_share`` 0 it raises), and named in ``blown`` ({run: message}; run
         j of the batch is member j mod ``members``)."""
@@ -611,7 +611,7 @@ def fit_joint(
     spell: Callable[[int], str] | None = None,
 ) -> FitResult:
     """Fit ``options.names`` to all ``references`` at once (the joint loss Σ w_r L_r;
-    :func:`sphjax.calibrate.calibrate` documents the settings and the other arguments):
+    :func:`sphjax.calibration.calibrate` documents the settings and the other arguments):
     the plan (:meth:`JointPlan.make`, refused before any compute; ``spell`` names a
     reference in a refusal), then the fit loop over :class:`JointObjective`."""
     t0 = time.perf_counter()

@@ -2,7 +2,7 @@
 
 The lists are allocated on the host with a fixed capacity (:mod:`sphjax.neighbours`); a run
 whose particles need more reports it as data (``overflowed``) and its result is wrong. The
-policy is the same wherever a run is made (a chunk of :func:`sphjax.run.run`, the run of a
+policy is the same wherever a run is made (a chunk of :func:`sphjax.driver.run`, the run of a
 gradient, :class:`sphjax.grad.Objective`, an ensemble's tangent runs,
 :class:`sphjax.ensemble.EnsembleObjective`): run again from the same start with lists
 enlarged to what the overflowed run needed, up to :data:`MAX_ENLARGEMENTS` times; lists that

@@ -21,6 +21,7 @@ from .case_file import add_case_file_arguments
 from .checks import RefusedValue, UnstableResolution, below_eq7, check_run
 from .config import ConfigError, Params, Scene, Start, Viscosity
 from .damper import add_structure_arguments, ground_motion, structure_options
+from .driver import SimulationError, batch_size, chunk_bound, run
 from .energy import TERMS as ENERGY_TERMS
 from .energy import budget_closure
 from .fields import bottom_profile, vorticity
@@ -28,7 +29,6 @@ from .kernels import Kernel
 from .loads import check_sensors
 from .probes import check_probes
 from .rezone import with_rezoning
-from .run import SimulationError, batch_size, chunk_bound, run
 from .series import harmonic_series, parse_harmonics, read_motion_csv
 from .tank import TankLoads, excitation_period, period_stats, plan_case, still_depth
 from .theory import LIQUIDS, liquid, omega1

@@ -48,6 +48,7 @@ import numpy as np
 from .checks import check_run
 from .config import ConfigError, Params, Scene, Viscosity
 from .devices import device_mesh
+from .driver import batch_size, run, stack_params
 from .energy import TERMS as ENERGY_KEYS
 from .energy import budget_closure
 from .figures import response_figure
@@ -55,7 +56,6 @@ from .io import FORMAT_VERSION, atomic_h5, read_group, read_header, scene_to_dic
 from .probes import check_probes
 from .progress import Progress
 from .rezone import with_rezoning
-from .run import batch_size, run, stack_params
 from .scan import resolve_member_block
 from .tank import (
     TankLoads,

@@ -15,10 +15,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from .config import ConfigError, Params, Scene
+from .driver import choose_dt, chunk_bound
 from .energy import energy_terms
 from .loads import tank_loads, wall_pressure
 from .probes import depth_at
-from .run import choose_dt, chunk_bound
 
 __all__ = [
     "still_depth",
@@ -55,7 +55,7 @@ def excitation_period(params: Params) -> np.ndarray:
 
 
 # ---- record plans ----------------------------------------------------------------------------
-# Each plan takes the stable step count of :func:`sphjax.run.choose_dt` for the run's
+# Each plan takes the stable step count of :func:`sphjax.driver.choose_dt` for the run's
 # duration, picks a record interval and rounds the step count up to whole intervals (Δt only
 # shrinks). The three differ in how they round the interval, and each command's runs depend
 # on its own rounding (n_steps and so Δt follow from it): they are kept as they are so that
@@ -88,7 +88,7 @@ def plan_batch(scene, params, periods, duration, records_per_period, dt_factor, 
     """(n_steps, dt [B], record_every, chunk_steps) of a sweep: a common step count, each
     member's Δt within ``dt_factor`` of its stable step, ``records_per_period`` records per
     period of the fastest member, and n_steps a whole number of equal chunks (one compiled
-    chunk), at least ``n_chunks`` and each within :func:`sphjax.run.chunk_bound`.
+    chunk), at least ``n_chunks`` and each within :func:`sphjax.driver.chunk_bound`.
     ``duration``: "own" (each member ``periods`` of its own periods) or "common" (all
     ``periods`` periods of the slowest member)."""
     period = excitation_period(params)
@@ -101,7 +101,7 @@ def plan_batch(scene, params, periods, duration, records_per_period, dt_factor, 
     record_every = max(1, n_steps // records)
     n_records = math.ceil(n_steps / record_every)
     per_chunk = math.ceil(n_records / max(1, min(n_chunks, n_records)))
-    # no longer than the driver's bound on the work one chunk may repeat (run.chunk_bound)
+    # no longer than the driver's bound on the work one chunk may repeat (driver.chunk_bound)
     bound = chunk_bound(scene.n_particles, record_every, period.shape[0])
     chunk = min(per_chunk * record_every, bound)
     n_steps = _whole(n_steps, chunk)  # ≥ the stable count: Δt only shrinks

@@ -21,7 +21,7 @@ import pytest
 
 import sphjax as sj
 from sphjax import scenes, tank
-from sphjax.calibrate import (
+from sphjax.calibration import (
     FitOptionError,
     FitOptions,
     Reference,
@@ -524,7 +524,7 @@ def test_a_parameter_the_record_does_not_determine_is_reported():
     every 0.1 s: ∂L/∂ln m ≈ 2·10⁻⁴ on a loss of 0.73, so doubling μ moves the loss by 0.02 %
     and m only drifts at Adam's step (1 → 0.45 with the loss flat to 4 digits): reported.
     Glycerine: |∂L/∂ln m| up to 0.40 on a loss ≤ 0.09: determined, not reported."""
-    from sphjax.calibrate import undetermined
+    from sphjax.calibration import undetermined
 
     def history(rows):
         return [dict(iteration=i, loss=loss, mu=m, grad_mu=g / m) for i, (m, loss, g) in

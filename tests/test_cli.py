@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from sphjax import __version__, cli_calibrate
-from sphjax.calibrate import FitResult
+from sphjax.calibration import FitResult
 from sphjax.checks import UnstableResolution, check_run
 from sphjax.cli import _parser, main, probe_lines
 from sphjax.config import ConfigError
@@ -194,7 +194,7 @@ TINY = ["run", "--rows", "3", "--periods", "0.3", "--snapshots", "3", "--no-figu
 
 
 def test_resume_after_an_interruption_equals_the_uninterrupted_run(tmp_path, monkeypatch, capsys):
-    run_mod = importlib.import_module("sphjax.run")  # (sphjax.run is also the function)
+    run_mod = importlib.import_module("sphjax.driver")
 
     ref_out = tmp_path / "ref.h5"
     assert main(TINY + ["--output", str(ref_out)]) == 0
@@ -232,7 +232,7 @@ def test_resume_without_a_checkpoint_is_refused(tmp_path, capsys):
 def test_blow_up_is_reported_and_what_ran_before_is_written(tmp_path, monkeypatch, capsys):
     """The CLI path of a blow-up (its detection is tested in test_run.py): a failure in the
     third chunk is reported with exit code 3 and the first two chunks are written."""
-    run_mod = importlib.import_module("sphjax.run")  # (sphjax.run is also the function)
+    run_mod = importlib.import_module("sphjax.driver")
 
     calls = []
     real = run_mod._diagnose

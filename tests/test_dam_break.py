@@ -69,8 +69,8 @@ import numpy as np
 import pytest
 
 from sphjax import scenes
+from sphjax.driver import run
 from sphjax.integrate import stable_dt
-from sphjax.run import run
 
 pytestmark = pytest.mark.slow
 

@@ -18,8 +18,8 @@ import numpy as np
 
 from sphjax import scenes
 from sphjax.config import Params
+from sphjax.driver import run
 from sphjax.energy import budget_closure, elastic_energy, energy_terms
-from sphjax.run import run
 from sphjax.tank import plan_case
 
 

@@ -15,6 +15,7 @@ import pytest
 
 from sphjax import scenes
 from sphjax.config import ConfigError
+from sphjax.driver import SimulationError, simulate
 from sphjax.ensemble import (
     EnsembleObjective,
     _smooth,
@@ -27,7 +28,6 @@ from sphjax.grad import Objective
 from sphjax.integrate import prime
 from sphjax.neighbours import allocate
 from sphjax.probes import depth_at
-from sphjax.run import SimulationError, simulate
 from sphjax.state import initial_state
 
 # A short tank (0.3 m, H/dx = 3: 45 particles) swayed at its first mode: cheap, and its

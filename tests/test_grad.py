@@ -213,9 +213,9 @@ def test_extremes_give_finite_gradients():
     x = 0, float32: the loss and its gradient w.r.t. α, c_s and A stay finite."""
     import equinox as eqx
 
+    from sphjax.driver import simulate
     from sphjax.integrate import prime
     from sphjax.neighbours import allocate
-    from sphjax.run import simulate
     from sphjax.state import initial_state
 
     scene, params = scenes.sloshing_tank(
@@ -320,7 +320,7 @@ def test_checkpoint_policies_give_the_same_gradient():
     record nested within itself (one record of 100 steps, longer than RECORD_GROUPING blocks
     of √100 steps; records grouped into the blocks: test_reverse_equals_forward...). The loss
     reads the last record, the same in both."""
-    from sphjax.run import RECORD_GROUPING
+    from sphjax.driver import RECORD_GROUPING
 
     assert 100 > RECORD_GROUPING * 100**0.5  # the one-record case takes the other branch
     with jax.enable_x64(True):

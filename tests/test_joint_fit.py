@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from sphjax import scenes
-from sphjax.calibrate import FitOptions, JointPlan, JointReference, Reference, calibrate
+from sphjax.calibration import FitOptions, JointPlan, JointReference, Reference, calibrate
 from sphjax.config import ConfigError, Start, Viscosity
 from sphjax.fit import FitPlan
 from sphjax.joint import JointObjective

@@ -21,11 +21,11 @@ import numpy as np
 
 from sphjax import initial_state, pairs, scenes
 from sphjax.config import WallCondition
+from sphjax.driver import run
 from sphjax.forces import wall_accelerations
 from sphjax.loads import tank_loads, wall_loads, wall_pressure
 from sphjax.motion import body_force_field, frame
 from sphjax.neighbours import allocate
-from sphjax.run import run
 from sphjax.tank import TankLoads, plan_case
 from sphjax.theory import omega1, roll_moment, sway_force_factor
 

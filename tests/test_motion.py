@@ -22,9 +22,9 @@ import pytest
 from sphjax import motion, scenes
 from sphjax.checks import RefusedValue, check_run
 from sphjax.config import ConfigError, Params, Scene, Start
+from sphjax.driver import run
 from sphjax.grad import Objective, central_difference
 from sphjax.kernels import Kernel
-from sphjax.run import run
 from sphjax.sloshing import CaseOptions, build_case
 
 G = 9.81

@@ -34,11 +34,11 @@ import pytest
 import sphjax
 from sphjax import initial_state, pairs, scenes
 from sphjax.config import GhostPressure, Viscosity, Wall, WallCondition
+from sphjax.driver import simulate, stack_params
 from sphjax.forces import rates_and_bands
 from sphjax.integrate import prime
 from sphjax.kernels import Kernel
 from sphjax.neighbours import allocate
-from sphjax.run import simulate, stack_params
 
 pytestmark = pytest.mark.skipif(not pairs.kernel_available(), reason="no C++ compiler here")
 

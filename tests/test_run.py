@@ -12,8 +12,8 @@ import pytest
 
 import sphjax as sj
 from sphjax import scenes
+from sphjax.driver import choose_dt
 from sphjax.neighbours import allocate, rebuild
-from sphjax.run import choose_dt
 
 
 @pytest.fixture(scope="module")
@@ -121,7 +121,7 @@ def test_chunks_are_bounded_apart_from_snapshots(tank):
 
 
 def test_chunk_bound_keeps_whole_records():
-    from sphjax.run import CHUNK_PARTICLE_STEPS, chunk_bound
+    from sphjax.driver import CHUNK_PARTICLE_STEPS, chunk_bound
 
     k = chunk_bound(15_000, 500)
     assert k % 500 == 0 and 0 < k * 15_000 <= CHUNK_PARTICLE_STEPS

@@ -22,8 +22,8 @@ import pytest
 
 from sphjax import motion, scenes
 from sphjax.config import ConfigError
+from sphjax.driver import run
 from sphjax.kernels import Kernel
-from sphjax.run import run
 from sphjax.series import read_motion_csv, spline_coefficients
 from sphjax.sloshing import CaseOptions, build_case
 from sphjax.sweep import sweep_params

@@ -30,13 +30,13 @@ from scipy.optimize import curve_fit
 from sphjax import initial_state, scenes
 from sphjax.cli import main
 from sphjax.config import ConfigError, Kernel
+from sphjax.driver import run
 from sphjax.energy import energy_terms
 from sphjax.forces import rates_and_bands
 from sphjax.grad import Objective, central_difference
 from sphjax.io import read_result
 from sphjax.loads import wall_loads
 from sphjax.motion import structure_force
-from sphjax.run import run
 from sphjax.structure import bind, liquid_force, structure_energy
 from sphjax.sweep import sweep_params
 from sphjax.theory import coupled_frequencies, omega1

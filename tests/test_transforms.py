@@ -19,14 +19,13 @@ import pytest
 
 import sphjax
 from sphjax import initial_state, scenes
+from sphjax.driver import simulate, stack_params
 from sphjax.forces import rates
 from sphjax.integrate import prime
 from sphjax.neighbours import allocate
-from sphjax.run import simulate, stack_params
 
-# `sphjax.run` is the driver function (re-exported by the package); its module holds the
-# driver's compiled scan, whose cache the trace-count test inspects.
-run_module = importlib.import_module("sphjax.run")
+# The driver's module holds its compiled scan, whose cache the trace-count test inspects.
+run_module = importlib.import_module("sphjax.driver")
 
 EPS32 = float(np.finfo(np.float32).eps)
 N_STEPS = 200  # ~0.034 s of simulated time: each member's sway has moved the liquid

@@ -48,9 +48,9 @@ import pytest
 
 from sphjax import scenes
 from sphjax.config import Viscosity, WallCondition
+from sphjax.driver import run
 from sphjax.equations import Fields, pair_sums
 from sphjax.integrate import stable_dt
-from sphjax.run import run
 
 WIDTH = 1e-3  # L [m]
 NU = 1e-6  # [m²/s]

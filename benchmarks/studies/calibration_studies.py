@@ -74,10 +74,10 @@ def twin_reference(scene, params, periods, seed):
     import jax
     import jax.numpy as jnp
 
-    from sphjax.calibrate import Reference
+    from sphjax.calibration import Reference
+    from sphjax.driver import run
     from sphjax.ensemble import perturbed_states
     from sphjax.probes import depth_at
-    from sphjax.run import run
     from sphjax.tank import period_maxima, still_depth
 
     period = 2 * math.pi / float(params.omega)
@@ -112,7 +112,7 @@ def fitted_liquids(a) -> list[str]:
 def against(path, liquid, rows, ratio):
     """(scene, params, period, reference): the tank of ``liquid`` at H/dx = ``rows`` and
     ω/ω1 = ``ratio``, and the interFoam record at ``path`` as its per-period maxima."""
-    from sphjax.calibrate import load_reference
+    from sphjax.calibration import load_reference
 
     scene, params = tank(liquid, rows, ratio)
     period = 2 * math.pi / float(params.omega)
@@ -134,7 +134,7 @@ def method(liquid) -> dict:
 
 
 def fit(name, scene, params, ref, m0, a, out, **extra):
-    from sphjax.calibrate import calibrate, gradient_note, rerun_note
+    from sphjax.calibration import calibrate, gradient_note, rerun_note
 
     log_path, ck = fit_files(out, name)
     mu_liquid = float(params.mu)
@@ -215,7 +215,7 @@ def reference_json(ref) -> dict:
 def kept_reference(path, name):
     """The record that fit ``name``, in progress in the JSON ``path``, was started with
     (:func:`keep_progress`), or None."""
-    from sphjax.calibrate import Reference
+    from sphjax.calibration import Reference
 
     r = entry(progress_file(path), "in_progress").get(name, {}).get("reference")
     if r is None:
@@ -245,7 +245,7 @@ def restore_progress(path, name, log_path, ck):
 
 def misfit(scene, params, ref, members, **extra):
     """Ensemble-mean rms misfit [m] of the per-period maxima at ``params`` (no fit)."""
-    from sphjax.calibrate import calibrate
+    from sphjax.calibration import calibrate
 
     # iterations=0: forward runs only, no gradient
     r = calibrate(scene, params, ref, names=("mu",), iterations=0, estimator="perturbation",
@@ -438,7 +438,7 @@ def scan(a):
     ``--m`` value, without fitting. Rows are kept per case, resolution, m and seed, so
     processes with other seeds (or other m) add to the same entry; the spread over seeds is
     the runs' chaos, which a change of m must exceed to be seen."""
-    from sphjax.calibrate import calibrate
+    from sphjax.calibration import calibrate
     from sphjax.tank import period_maxima
 
     for liquid in fitted_liquids(a):

@@ -58,7 +58,7 @@ PROBES = {"eta_1cm": 0.01, "eta_5cm": 0.05, "eta_50cm": 0.5}
 
 def reference_maxima(path, period):
     """The interFoam series as per-period maxima (a :class:`Reference` of kind "maxima")."""
-    from sphjax.calibrate import Reference, load_reference
+    from sphjax.calibration import Reference, load_reference
     from sphjax.tank import period_maxima
 
     ref = load_reference(path, probes=PROBES)
@@ -72,10 +72,10 @@ def build(rows, ratio, periods, members, seed, records_per_period, neighbours=No
     import jax.numpy as jnp
 
     from sphjax import scenes
-    from sphjax.calibrate import loss_function
+    from sphjax.calibration import loss_function
+    from sphjax.driver import choose_dt
     from sphjax.ensemble import EnsembleObjective
     from sphjax.probes import depth_at
-    from sphjax.run import choose_dt
     from sphjax.tank import still_depth
 
     scene, params = scenes.sloshing_tank(rows=rows, omega_ratio=ratio)

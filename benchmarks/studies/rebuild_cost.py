@@ -36,10 +36,10 @@ def measure(a) -> dict:
     import jax.numpy as jnp
     from calibration_studies import tank
 
-    from sphjax.calibrate import calibrate
+    from sphjax.calibration import calibrate
+    from sphjax.driver import simulate_jit
     from sphjax.integrate import prime
     from sphjax.neighbours import allocate, enlarged
-    from sphjax.run import simulate_jit
     from sphjax.state import initial_state
     from sphjax.tank import plan_fit
 

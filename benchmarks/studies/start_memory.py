@@ -39,9 +39,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from sphjax import scenes
+from sphjax.driver import run
 from sphjax.ensemble import perturbed_states
 from sphjax.rezone import lattice_shape, with_rezoning
-from sphjax.run import run
 from sphjax.scan import resolve_member_block, stack_params
 from sphjax.state import initial_state
 from sphjax.tank import plan_fit

@@ -42,7 +42,7 @@ PAGE = os.path.join(docs_tables.DOCS, "calibration-twin.md")
 def measure(rows: int, members: int, m_values, seeds, periods: float) -> dict:
     import jax.numpy as jnp
 
-    from sphjax.calibrate import loss_function
+    from sphjax.calibration import loss_function
     from sphjax.ensemble import EnsembleObjective
     from sphjax.tank import ProbeDepths, plan_fit, still_depth
 

@@ -143,7 +143,7 @@ def calibrate(
     out of the loss), and the entry says so in ``dropped`` (how many), ``dropped_members``
     (which) and ``blowups`` (the messages; :func:`dropped_note` on the command's lines).
     More than ``max_blown_share`` of the pairs blown (default 0.5), or fewer than 2 left,
-    and the iteration raises :class:`sphjax.run.SimulationError` as any blow-up did before;
+    and the iteration raises :class:`sphjax.driver.SimulationError` as any blow-up did before;
     ``max_blown_share=0``: any blow-up does.
     ``rezone_interval`` [s]: rezone onto the lattice this often
     (:mod:`sphjax.rezone`).
