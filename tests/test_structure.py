@@ -83,6 +83,46 @@ def test_bare_structure_is_the_damped_oscillator(drive):
     assert np.max(np.abs(x - exact)) <= 1e-5 * np.max(np.abs(exact))
 
 
+def _burst(t):
+    """x_g(t) [m]: an earthquake-like burst of two tones under a sin² envelope over 1.5 s,
+    at rest with zero velocity at t = 0."""
+    env = np.sin(np.pi * t / 1.5) ** 2
+    return env * (0.004 * np.sin(2 * np.pi * 1.3 * t) + 0.0015 * np.sin(2 * np.pi * 2.7 * t))
+
+
+def test_bare_structure_follows_a_ground_record(tmp_path):
+    """μ = 0 on ground moved by a record (the burst above sampled at 100 Hz and written as
+    the CSV that ``--ground-motion`` reads, through :func:`sphjax.damper.ground_motion`):
+    X'' + 2ζ_s ω_s X' + ω_s² X = −x_g''(t), x_g the natural cubic spline through the samples
+    (scipy's, the same spline), integrated by scipy (DOP853, rtol 1e-11) from rest. Within
+    1e-5 of the peak over 1.5 s (measured 7.4e-7); without the ground's acceleration in the
+    structure's equation it is off by the whole response."""
+    from scipy.integrate import solve_ivp
+    from scipy.interpolate import CubicSpline
+
+    from sphjax.damper import ground_motion
+
+    ts = np.round(np.arange(0.0, 1.6001, 0.01), 10)
+    path = tmp_path / "quake.csv"
+    np.savetxt(path, np.stack([ts, _burst(ts)], axis=1), delimiter=",", header="t,x",
+               comments="")  # fmt: skip
+    ws, z = 2 * math.pi * 1.5, 0.05
+    with jax.enable_x64(True):
+        scene, params = scenes.sloshing_tank(
+            length=0.2, depth=0.04, height=0.1, rows=6, amplitude=0.0, omega=ws,
+            structure=True, structure_omega=ws, structure_damping=z, dtype=jnp.float64,
+        )  # fmt: skip
+        scene, params = ground_motion(scene, params, str(path))
+        res = run(scene, params, t_end=1.5, record_every=50)
+    x, t = np.asarray(res.records["structure"])[:, 0], np.asarray(res.records["t"])
+    acc = CubicSpline(ts, _burst(ts), bc_type="natural").derivative(2)
+    rhs = lambda tt, y: [y[1], -acc(tt) - 2 * z * ws * y[1] - ws**2 * y[0]]
+    ref = solve_ivp(rhs, (0.0, 1.5), [0.0, 0.0], method="DOP853", t_eval=t, rtol=1e-11,
+                    atol=1e-14).y[0]  # fmt: skip
+    assert np.max(np.abs(ref)) > 2e-3
+    assert np.max(np.abs(x - ref)) <= 1e-5 * np.max(np.abs(ref)), np.max(np.abs(x - ref))
+
+
 def test_liquid_filling_its_tank_moves_as_a_rigid_mass():
     """A closed tank filled to its lid (no free surface) on a structure at 2 Hz, μ = 0.4,
     released from X = 1 mm: it vibrates at ω_s / √(1 + μ) = 0.8452 ω_s (measured 0.8451;
