@@ -13,6 +13,7 @@ import dataclasses
 import json
 import math
 import os
+import sys
 
 import jax
 
@@ -362,6 +363,7 @@ def cmd_sweep(a) -> int:
     }
     if not lead:
         return 0
+    _warn_blown(sw)
     write_sweep(c.output, scene, sw, meta=meta)
     figures = {} if c.no_figures else sweep_figures(c.output, os.path.splitext(c.output)[0])
     out = {**meta, **summary(sw), **figures}
@@ -385,6 +387,14 @@ def cmd_sweep(a) -> int:
     if figures:
         print(f"  figures: {', '.join(figures.values())}")
     return 0
+
+
+def _warn_blown(sw) -> None:
+    """A line on stderr per member held after a blow-up (the others ran to their end)."""
+    for i, message in sorted(sw.blown.items()):
+        print(f"sphjax: warning: ω/ω1 = {sw.omega_ratio[i]:.3g} {message}; its statistics are "
+              "NaN, the other members are complete (a smaller --dx, --delta-sph 0.1 or a "
+              "smaller --dt-factor may carry it through)", file=sys.stderr)  # fmt: skip
 
 
 def sweep_figures(path, base) -> dict:

@@ -109,7 +109,9 @@ class SweepResult:
     [J/m] (``tank_work``, the energy the liquid dissipates once steady; :mod:`sphjax.energy`);
     on a structure also the mean per-period maximum of its |X| [m] (``structure_x``) and of
     the tank's absolute acceleration [m/s²] (``structure_acc``), and the damping ratio the
-    liquid adds to it (``zeta_added``, :func:`_damping_added`).
+    liquid adds to it (``zeta_added``, :func:`_damping_added`). blown: {member: message} of
+    the members that blew up (``on_blowup="hold"``): held where they blew up, their records
+    NaN from there and their statistics and loads NaN.
     """
 
     params: Params
@@ -133,6 +135,7 @@ class SweepResult:
     n_rebuilds: int
     n_retries: int
     loads: dict = dataclasses.field(default_factory=dict)
+    blown: dict = dataclasses.field(default_factory=dict)
 
 
 def _as_list(name, values, n, *, positive):
@@ -282,9 +285,30 @@ def balanced_order(counts, n_dev: int) -> np.ndarray:
     return np.asarray([i for deck in decks for i in deck], dtype=np.int64)
 
 
-def _period_maxima(t, eta, period, k):
+def _run_time(calls, n_steps: int) -> float:
+    """The run's time [s] at the rate of its chunks after the first (without compilation),
+    from ``calls`` [(time, steps done)], NaN with fewer than two."""
+    if len(calls) < 2 or calls[-1][1] <= calls[0][1]:
+        return float("nan")
+    return (calls[-1][0] - calls[0][0]) * n_steps / (calls[-1][1] - calls[0][1])
+
+
+def _blown_members(blown: dict, order, b: int) -> dict:
+    """{member: message} in the caller's order of the batch's blown runs ({run: message},
+    the runs in ``order``; padding dropped), each message naming the caller's member."""
+    out = {}
+    for k, msg in blown.items():
+        if order[k] < b:
+            out[int(order[k])] = msg.replace(f"member {k},", f"member {int(order[k])},", 1)
+    return out
+
+
+def _period_maxima(t, eta, period, k, held: bool = False):
     """Maxima of eta [T, P] in each of the last k whole periods [k, P]
-    (:func:`sphjax.tank.period_windows`); refuses a record of fewer than k periods."""
+    (:func:`sphjax.tank.period_windows`); refuses a record of fewer than k periods. NaN for
+    a member ``held`` after a blow-up."""
+    if held:
+        return np.full((k, np.shape(eta)[-1]), np.nan)
     windows = period_windows(t, period, k)
     if len(windows) < k:
         n = len(period_windows(t, period))
@@ -350,6 +374,7 @@ def run_sweep(
     member_steps: str = "own",
     steady_periods: int | None = None,
     probe_smoothing: float | None = None,
+    on_blowup: str = "hold",
 ) -> SweepResult:
     """Run the batch ``params`` (from :func:`sweep_params` or :func:`sphjax.stack_params`) of
     the swaying tank ``scene``, recording the elevation at ``probes`` [m from the left wall]
@@ -368,7 +393,9 @@ def run_sweep(
     duration). ``steady_periods``: the statistics (maxima, loads) over the last so many whole
     periods (default: all ``periods``), leaving a start-up transient out. Bad input is refused
     before any compute (:class:`ConfigError`). ``probe_smoothing``: the probes' ℓ [m]
-    (default h, :mod:`sphjax.probes`)."""
+    (default h, :mod:`sphjax.probes`). ``on_blowup``: ``"hold"`` (default) holds a member
+    that blows up and lets the others finish (:func:`sphjax.run`; the member is named in
+    ``blown``, its statistics NaN); ``"raise"`` ends the sweep at the first blow-up."""
     t0 = time.perf_counter()
     b = batch_size(params)
     if b is None:
@@ -409,8 +436,10 @@ def run_sweep(
         mesh=mesh,
         member_block=member_block,
         member_steps=None if counts is None else counts[order],
+        on_blowup=on_blowup,
     )
     back = np.argsort(order)[:b]  # the caller's order, padding dropped
+    blown = _blown_members(res.blown, order, b)
     depth = still_depth(scene)
     t = np.asarray(res.records["t"])[back]
     eta = np.asarray(res.records["depth"])[back] - depth
@@ -418,14 +447,11 @@ def run_sweep(
     period = excitation_period(params)
     k = steady_periods or int(math.floor(periods + 1e-9))
     n_rec = taken // record_every
-    maxima = np.stack(
-        [_period_maxima(t[i, : n_rec[i]], eta[i, : n_rec[i]], period[i], k) for i in range(b)]
-    )
+    maxima = np.stack([_period_maxima(t[i, : n_rec[i]], eta[i, : n_rec[i]], period[i], k,
+                                      held=i in blown) for i in range(b)])  # fmt: skip
     loads = _member_loads({key: np.asarray(v)[back] for key, v in res.records.items()},
-                          t, n_rec, period, k, scene, params)  # fmt: skip
+                          t, n_rec, period, k, scene, params, skip=blown)  # fmt: skip
     w1 = first_mode(scene.length, depth) if omega1 is None else float(omega1)
-    run_time = calls[-1][0] - calls[0][0] if len(calls) > 1 else float("nan")
-    run_steps = calls[-1][1] - calls[0][1] if len(calls) > 1 else 0
     return SweepResult(
         params=params,
         omega_ratio=np.asarray(jax.device_get(params.omega), dtype=np.float64) / w1,
@@ -444,21 +470,28 @@ def run_sweep(
         n_devices=n_dev,
         member_block=member_block,
         wall_time=time.perf_counter() - t0,
-        run_time=run_time * n_steps / run_steps if run_steps else float("nan"),
+        run_time=_run_time(calls, n_steps),
         n_rebuilds=res.n_rebuilds,
         n_retries=res.n_retries,
         loads=loads,
+        blown=blown,
     )
 
 
-def _member_loads(records: dict, t, n_rec, period, k: int, scene: Scene, params) -> dict:
+def _member_loads(records: dict, t, n_rec, period, k: int, scene: Scene, params,
+                  skip=()) -> dict:  # fmt: skip
     """The loads' statistics of :class:`SweepResult` per member, over its last k periods
-    (on a structure, with the damping the liquid adds: :func:`_damping_added`)."""
+    (on a structure, with the damping the liquid adds: :func:`_damping_added`); NaN for the
+    members in ``skip`` (those held after a blow-up)."""
     names = ("force_x", "moment", "tank_work")
     if "structure" in records:
         names += ("structure_x", "structure_acc")
     out = {name: np.zeros(len(n_rec)) for name in names}
     for i, n in enumerate(n_rec):
+        if i in skip:
+            for v in out.values():
+                v[i] = np.nan
+            continue
         ti = t[i, :n]
         if "structure" in records:  # |X| and the absolute acceleration's |x_g'' + X''|
             s = np.abs(np.asarray(records["structure"])[i, :n])
@@ -532,6 +565,7 @@ def summary(sw: SweepResult) -> dict:
         "run_time_s": sw.run_time,
         "n_rebuilds": sw.n_rebuilds,
         "n_retries": sw.n_retries,
+        "blown": {str(i): msg for i, msg in sorted(sw.blown.items())},
     }
 
 

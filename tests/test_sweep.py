@@ -477,3 +477,44 @@ def test_an_overflow_in_one_member_reruns_only_that_chunk(tiny):
     assert res.n_retries >= 1
     assert seen == sorted(seen) and seen[-1] == sw.steps
     np.testing.assert_allclose(res.records["depth"] - TANK["depth"], sw.eta, atol=2e-5)
+
+
+def test_a_member_that_blows_up_is_held_and_the_others_finish(tiny, monkeypatch, capsys):
+    """A blow-up of one member (injected at the second chunk into the member moving fastest)
+    no longer ends the sweep: the member is held, named with its message in ``blown``, its
+    statistics are NaN, and the others' maxima are those of the sweep without it (to the
+    rounding of the vmapped batch's shared rebuilds, 2e-5 m as above). With
+    ``on_blowup="raise"`` the sweep ends as before."""
+    import jax.numpy as jnp
+
+    import sphjax.driver as driver
+
+    scene, params, batch, clean = tiny
+    real, calls = driver._diagnose_members, []
+
+    def injected(scene_, state, when, running):
+        found = real(scene_, state, when, running)
+        calls.append(1)
+        if len(calls) == 2:
+            speed = np.asarray(jnp.max(jnp.abs(state.v), axis=(1, 2)))
+            speed = np.where(np.asarray(running), speed, -1.0)
+            found = {**found, int(np.argmax(speed)): "blow-up: injected " + when}
+        return found
+
+    monkeypatch.setattr(driver, "_diagnose_members", injected)
+    sw = run_sweep(scene, batch, PROBES, **SWEEP)
+    ((i, message),) = sw.blown.items()
+    assert "injected" in message
+    assert np.all(np.isnan(sw.maxima[i])) and np.isnan(sw.loads["force_x"][i])
+    others = [j for j in range(len(RATIOS)) if j != i]
+    assert np.all(np.isfinite(sw.maxima[others]))
+    np.testing.assert_allclose(sw.maxima[others], clean.maxima[others], rtol=0, atol=2e-5)
+    whole, checks = driver._diagnose, []
+
+    def injected_whole(scene_, state, when, b):  # the check of the whole batch, "raise"
+        checks.append(1)
+        return "blow-up: injected " + when if len(checks) == 2 else whole(scene_, state, when, b)
+
+    monkeypatch.setattr(driver, "_diagnose", injected_whole)
+    with pytest.raises(sj.SimulationError, match="injected"):
+        run_sweep(scene, batch, PROBES, **SWEEP, on_blowup="raise")
