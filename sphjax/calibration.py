@@ -19,6 +19,7 @@ import dataclasses
 from collections.abc import Callable, Sequence
 
 from .config import Params, Scene
+from .ensemble import MAX_BLOWN_SHARE
 from .fit import (
     ESTIMATORS,
     EXACT_STEPS,
@@ -98,7 +99,7 @@ def calibrate(
     resume: bool = False,
     ensemble_loss: str = "members",
     run_progress: Callable[[int, int], None] | None = None,
-    max_blown_share: float = 0.5,
+    max_blown_share: float = MAX_BLOWN_SHARE,
 ) -> FitResult:
     """Fit ``names`` (from α, μ, ω, A, c_s) of ``params`` to ``reference`` by Adam.
 
@@ -142,9 +143,10 @@ def calibrate(
     the pairs left, the loss the mean of their runs; a forward evaluation leaves the member
     out of the loss), and the entry says so in ``dropped`` (how many), ``dropped_members``
     (which) and ``blowups`` (the messages; :func:`dropped_note` on the command's lines).
-    More than ``max_blown_share`` of the pairs blown (default 0.5), or fewer than 2 left,
-    and the iteration raises :class:`sphjax.driver.SimulationError` as any blow-up did before;
-    ``max_blown_share=0``: any blow-up does.
+    More than ``max_blown_share`` of the pairs blown (default 0.5, the ensemble's
+    ``MAX_BLOWN_SHARE``), or fewer than 2 left, and the iteration raises
+    :class:`sphjax.driver.SimulationError` as any blow-up did before; ``max_blown_share=0``:
+    any blow-up does.
     ``rezone_interval`` [s]: rezone onto the lattice this often
     (:mod:`sphjax.rezone`).
     ``checkpoint``: a path written (atomically) after every iteration with what resuming

@@ -37,7 +37,7 @@ from .calibration import (
 )
 from .config import ConfigError
 from .devices import cpu_devices, device_mesh, split_cpu
-from .ensemble import ensemble_mesh, ensemble_runs
+from .ensemble import MAX_BLOWN_SHARE, ensemble_mesh, ensemble_runs
 from .fit import ESTIMATORS, MODES, FitOptionError, FitOptions
 from .fit_io import part_summary
 from .joint import ReferenceRefused
@@ -165,11 +165,11 @@ def _add_estimator_arguments(c) -> None:
     c.add_argument(
         "--max-blown-share",
         type=float,
-        default=0.5,
+        default=MAX_BLOWN_SHARE,
         metavar="S",
         help="ensemble: the share of an iteration's pairs that may blow up and be left out "
         "of its estimate (more, or fewer than 2 pairs left, ends the fit; 0: any blow-up "
-        "does; default 0.5)",
+        f"does; default {MAX_BLOWN_SHARE})",
     )
     c.add_argument(
         "--devices",
